@@ -1,0 +1,419 @@
+"""Typed configuration: one dataclass per part, presets and methods as named overlays.
+
+A `Config` is built as: defaults -> preset overlay (`debug`, `cpu`, `paper`) -> method overlay
+(`s2hwm`, `gas_dreamerv3`, ...) -> user `--set key=value` overrides. Every step is validated:
+unknown keys and values of the wrong type are errors that name the key and what is allowed.
+Each field's comment gives its meaning and the source of its default (paper, DESIGN.md, or the
+DreamerV3/THICK/Director reference).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import types
+import typing
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import yaml
+
+
+@dataclass
+class EnvConfig:
+    name: str = "peg_transfer"  # "peg_transfer", a registered Gymnasium id, or "module:Class"
+    setting: str = "single"  # single | repeat | perturb (PegTransfer only)
+    obs: str = "dsa4"  # dsa4 | rgb | state (PegTransfer only)
+    action_mode: str = "discrete"  # discrete (9 GAS actions) | continuous (SurRoL 5-D)
+    randomize: bool = True  # GAS depth-window/camera randomisation + image noise, training only
+    num_envs: int = 1  # environments stepped in parallel during training
+    parallel: bool = False  # subprocess vector env (True) or in-process (False)
+    kwargs: dict = field(default_factory=dict)  # extra constructor arguments for the env
+
+
+@dataclass
+class WorldModelConfig:
+    # Sizes (DESIGN.md 8; DreamerV3 12M is deter 2048 / hidden 256 / classes 16 / depth 16).
+    deter: int = 256
+    hidden: int = 256
+    stoch: int = 32  # number of categorical latents
+    classes: int = 32  # classes per latent
+    units: int = 256  # MLP width of encoder/decoder/heads
+    mlp_layers: int = 2
+    cnn_depth: int = 16
+    gru_blocks: int = 8  # block-diagonal GRU
+    act: str = "silu"  # silu (DreamerV3) | elu (DreamerV2)
+    norm: str = "layer"  # layer | none
+    unimix: float = 0.01  # uniform mix of RSSM categoricals (DreamerV3)
+    symlog_inputs: bool = True  # symlog vector inputs/targets (DreamerV3); False for DreamerV2
+    twohot: bool = True  # twohot reward head (DreamerV3); False -> Gaussian MSE (DreamerV2)
+    bins: int = 255  # twohot bins in symlog space on [-20, 20]
+    # KL (DreamerV3 paper): dyn 0.5, rep 0.1, free bits 1 nat; DreamerV2 uses balance 0.8.
+    free_bits: float = 1.0
+    dyn_scale: float = 0.5
+    rep_scale: float = 0.1
+    kl_balance: float = -1.0  # >= 0 switches to DreamerV2 KL balancing with this alpha
+    kl_scale: float = 1.0  # DreamerV2 KL scale (used only with kl_balance >= 0)
+    image_scale: float = 1.0
+    vector_scale: float = 1.0
+    reward_scale: float = 1.0
+    cont_scale: float = 1.0
+    lr: float = 1e-4
+    eps: float = 1e-8
+    grad_clip: float = 1000.0
+    # Sparse context dynamics (paper Eq. sparse-context-update; THICK ContextRSSM).
+    context: bool = False
+    context_size: int = 16
+    gate_noise: float = 0.1  # std of gate pre-activation noise, training only
+    lambda_sparse: float = 1.0  # weight of mean(g) (L0 sparsity)
+    coarse_scale: float = 1.0  # weight of coarse prior KL and coarse heads
+
+
+@dataclass
+class ActorCriticConfig:
+    horizon: int = 15  # imagination horizon H (DreamerV3)
+    gamma: float = 0.997  # 1 - 1/333
+    lam: float = 0.95  # lambda-return
+    actor_lr: float = 3e-5
+    critic_lr: float = 3e-5
+    eps: float = 1e-5
+    grad_clip: float = 100.0
+    entropy: float = 3e-4
+    unimix: float = 0.01  # policy unimix (discrete)
+    slow_critic_rate: float = 0.02  # EMA rate of the slow critic
+    slow_critic_reg: float = 1.0  # weight of the slow-critic regulariser
+    retnorm_decay: float = 0.99  # EMA of return percentiles
+    retnorm_low: float = 0.05  # P5
+    retnorm_high: float = 0.95  # P95
+    retnorm_limit: float = 1.0  # divide by max(limit, P95 - P5)
+    actor_grad: str = "auto"  # auto | reinforce | dynamics (auto: reinforce for discrete)
+
+
+@dataclass
+class EventsConfig:
+    # Acceptance rules on event evidence g (DESIGN.md 5).
+    manager_threshold: float = 1.0  # sum_i g_{t,i} needed to accept a manager update
+    manager_min_gap: int = 4
+    manager_max_gap: int = 32
+    fixed_k: int = 0  # > 0: manager every K steps, ignoring g (w/o Event-Gated Updates, K = 15)
+    etm_threshold: float = 1.0
+    etm_max_len: int = 32
+
+
+@dataclass
+class ETMConfig:
+    enabled: bool = False
+    modes: int = 8  # categorical transition modes u
+    units: int = 512
+    layers: int = 3
+    kl_balance: float = 0.8
+    kl_scale: float = 1.0
+    lr: float = 1e-4
+    grad_clip: float = 100.0
+    chain: int = 3  # K chained ETM steps in B_event
+    omega: float = 0.5  # B_M = (1 - omega) B_short + omega B_event
+
+
+@dataclass
+class HierarchyConfig:
+    enabled: bool = False
+    codes: int = 64  # codebook size
+    goal_units: int = 512
+    goal_kl_target: float = 3.0  # nats, beta adapted to hold it
+    horizon: int = 16  # imagination horizon with the hierarchy (Director)
+    worker_goal_weight: float = 1.0
+    worker_extr_weight: float = 0.0
+    manager_extr_weight: float = 1.0
+    manager_expl_weight: float = 0.1
+    manager_entropy: float = 1e-3
+
+
+@dataclass
+class TrainConfig:
+    steps: int = 100_000  # total env steps
+    batch_size: int = 16
+    batch_length: int = 64
+    train_ratio: float = 64.0  # replayed steps per env step (DESIGN.md 8: 64 cpu, 512 paper)
+    replay_capacity: int = 500_000
+    replay_chunk: int = 1024  # steps per persisted replay chunk
+    prefill_random: int = 7000  # GAS: 7k random + 3k scripted-oracle steps
+    prefill_oracle: int = 3000
+    eval_every: int = 10_000
+    eval_episodes: int = 10
+    checkpoint_every: int = 5000
+    log_every: int = 1000
+    device: str = "cpu"
+    precision: str = "fp32"  # fp32 | bf16 (bf16 autocast for matmuls)
+    threads: int = 0  # torch threads, 0 = leave as is
+
+
+@dataclass
+class Config:
+    method: str = "gas_dreamerv3"
+    preset: str = "cpu"
+    seed: int = 0
+    env: EnvConfig = field(default_factory=EnvConfig)
+    world_model: WorldModelConfig = field(default_factory=WorldModelConfig)
+    actor_critic: ActorCriticConfig = field(default_factory=ActorCriticConfig)
+    events: EventsConfig = field(default_factory=EventsConfig)
+    etm: ETMConfig = field(default_factory=ETMConfig)
+    hierarchy: HierarchyConfig = field(default_factory=HierarchyConfig)
+    train: TrainConfig = field(default_factory=TrainConfig)
+
+
+# Named overlays: nested dicts of overrides applied on top of the defaults.
+PRESETS: dict[str, dict[str, Any]] = {
+    # Seconds per run: for tests and smoke checks.
+    "debug": {
+        "world_model": {
+            "deter": 64,
+            "hidden": 64,
+            "stoch": 8,
+            "classes": 8,
+            "units": 64,
+            "mlp_layers": 1,
+            "cnn_depth": 4,
+            "gru_blocks": 1,
+        },
+        "etm": {"units": 64, "layers": 2},
+        "hierarchy": {"goal_units": 64, "codes": 16},
+        "train": {
+            "batch_size": 8,
+            "batch_length": 16,
+            "train_ratio": 32.0,
+            "replay_capacity": 20_000,
+            "prefill_random": 500,
+            "prefill_oracle": 0,
+            "eval_every": 1000,
+            "eval_episodes": 5,
+            "checkpoint_every": 1000,
+            "log_every": 200,
+            "replay_chunk": 256,
+        },
+    },
+    # A 2-core laptop.
+    "cpu": {
+        "world_model": {"deter": 256, "hidden": 256, "stoch": 32, "classes": 16, "units": 256},
+        "train": {"train_ratio": 64.0},
+    },
+    # A GPU, DreamerV3 12M scale.
+    "paper": {
+        "world_model": {
+            "deter": 2048,
+            "hidden": 256,
+            "stoch": 32,
+            "classes": 16,
+            "units": 256,
+            "mlp_layers": 3,
+            "cnn_depth": 32,
+        },
+        "train": {"train_ratio": 512.0, "device": "cuda", "precision": "bf16"},
+    },
+}
+
+METHODS: dict[str, dict[str, Any]] = {
+    "gas_dreamerv3": {"env": {"obs": "dsa4"}},
+    "s2hwm": {
+        "env": {"obs": "dsa4"},
+        "world_model": {"context": True},
+        "etm": {"enabled": True},
+        "hierarchy": {"enabled": True},
+    },
+    "s2hwm_fixed_k": {
+        "env": {"obs": "dsa4"},
+        "world_model": {"context": True},
+        "etm": {"enabled": True},
+        "hierarchy": {"enabled": True},
+        "events": {"fixed_k": 15},
+    },
+    "s2hwm_no_etm": {
+        "env": {"obs": "dsa4"},
+        "world_model": {"context": True},
+        "etm": {"enabled": False, "omega": 0.0},
+        "hierarchy": {"enabled": True},
+    },
+    "s2hwm_flat": {"env": {"obs": "dsa4"}, "world_model": {"context": True}},
+    "dreamerv2": {
+        "env": {"obs": "rgb"},
+        "world_model": {
+            "act": "elu",
+            "symlog_inputs": False,
+            "twohot": False,
+            "kl_balance": 0.8,
+            "kl_scale": 1.0,
+            "free_bits": 0.0,
+            "unimix": 0.0,
+        },
+        "actor_critic": {"entropy": 2e-3, "gamma": 0.99, "unimix": 0.0},
+    },
+    "ppo": {"env": {"obs": "rgb"}},
+}
+
+
+class ConfigError(ValueError):
+    """A bad config key or value; the message names it and what is allowed."""
+
+
+def _field_types(cls: type) -> dict[str, Any]:
+    hints = typing.get_type_hints(cls)
+    return {f.name: hints[f.name] for f in dataclasses.fields(cls)}
+
+
+def _coerce(value: Any, typ: Any, key: str) -> Any:
+    """Check (and gently convert) `value` to the annotated type `typ`."""
+    if isinstance(typ, types.GenericAlias) or typing.get_origin(typ) is dict or typ is dict:
+        if not isinstance(value, dict):
+            raise ConfigError(f"config key '{key}' must be a mapping, got {value!r}")
+        return dict(value)
+    if typ is bool:
+        if isinstance(value, bool):
+            return value
+        raise ConfigError(f"config key '{key}' must be true or false, got {value!r}")
+    if typ is int:
+        if isinstance(value, bool) or not isinstance(value, int | float) or int(value) != value:
+            raise ConfigError(f"config key '{key}' must be an integer, got {value!r}")
+        return int(value)
+    if typ is float:
+        if isinstance(value, bool) or not isinstance(value, int | float):
+            raise ConfigError(f"config key '{key}' must be a number, got {value!r}")
+        return float(value)
+    if typ is str:
+        if not isinstance(value, str):
+            raise ConfigError(f"config key '{key}' must be a string, got {value!r}")
+        return value
+    return value
+
+
+def apply_overrides(cfg: Any, overrides: dict[str, Any], prefix: str = "") -> None:
+    """Apply a nested dict of overrides in place, validating every key and value."""
+    types_ = _field_types(type(cfg))
+    for key, value in overrides.items():
+        full = f"{prefix}{key}"
+        if key not in types_:
+            allowed = ", ".join(sorted(types_))
+            where = prefix.rstrip(".") or "the top level"
+            raise ConfigError(f"unknown config key '{full}' (allowed in {where}: {allowed})")
+        current = getattr(cfg, key)
+        if dataclasses.is_dataclass(current):
+            if not isinstance(value, dict):
+                raise ConfigError(f"config key '{full}' is a section; set '{full}.<field>' instead")
+            apply_overrides(current, value, prefix=f"{full}.")
+        else:
+            setattr(cfg, key, _coerce(value, types_[key], full))
+
+
+def parse_set(items: list[str]) -> dict[str, Any]:
+    """Turn `["world_model.deter=512", "seed=1"]` into a nested dict (values parsed as YAML)."""
+    out: dict[str, Any] = {}
+    for item in items:
+        if "=" not in item:
+            raise ConfigError(f"--set expects key=value, got {item!r}")
+        key, raw = item.split("=", 1)
+        value = yaml.safe_load(raw) if raw != "" else ""
+        node = out
+        parts = key.strip().split(".")
+        for part in parts[:-1]:
+            node = node.setdefault(part, {})
+        node[parts[-1]] = value
+    return out
+
+
+def _validate(cfg: Config) -> None:
+    choices = {
+        "env.setting": (cfg.env.setting, ("single", "repeat", "perturb")),
+        "env.obs": (cfg.env.obs, ("dsa4", "rgb", "state")),
+        "env.action_mode": (cfg.env.action_mode, ("discrete", "continuous")),
+        "world_model.act": (cfg.world_model.act, ("silu", "elu")),
+        "world_model.norm": (cfg.world_model.norm, ("layer", "none")),
+        "actor_critic.actor_grad": (cfg.actor_critic.actor_grad, ("auto", "reinforce", "dynamics")),
+        "train.precision": (cfg.train.precision, ("fp32", "bf16")),
+        "method": (cfg.method, tuple(METHODS)),
+        "preset": (cfg.preset, tuple(PRESETS)),
+    }
+    for key, (value, allowed) in choices.items():
+        if value not in allowed:
+            raise ConfigError(f"config key '{key}' = {value!r} is not one of {', '.join(allowed)}")
+    positive = {
+        "world_model.deter": cfg.world_model.deter,
+        "world_model.stoch": cfg.world_model.stoch,
+        "world_model.classes": cfg.world_model.classes,
+        "world_model.units": cfg.world_model.units,
+        "world_model.context_size": cfg.world_model.context_size,
+        "actor_critic.horizon": cfg.actor_critic.horizon,
+        "train.batch_size": cfg.train.batch_size,
+        "train.batch_length": cfg.train.batch_length,
+        "env.num_envs": cfg.env.num_envs,
+        "hierarchy.codes": cfg.hierarchy.codes,
+        "etm.modes": cfg.etm.modes,
+    }
+    for key, value in positive.items():
+        if value <= 0:
+            raise ConfigError(f"config key '{key}' must be > 0, got {value}")
+    if cfg.world_model.deter % cfg.world_model.gru_blocks:
+        raise ConfigError(
+            f"config key 'world_model.deter' = {cfg.world_model.deter} must be divisible by "
+            f"world_model.gru_blocks = {cfg.world_model.gru_blocks}"
+        )
+    if not 0.0 <= cfg.etm.omega <= 1.0:
+        raise ConfigError(f"config key 'etm.omega' must be in [0, 1], got {cfg.etm.omega}")
+    if not 0.0 < cfg.actor_critic.gamma <= 1.0:
+        gamma = cfg.actor_critic.gamma
+        raise ConfigError(f"config key 'actor_critic.gamma' must be in (0, 1], got {gamma}")
+
+
+def make_config(
+    method: str = "gas_dreamerv3",
+    preset: str = "cpu",
+    overrides: dict[str, Any] | None = None,
+) -> Config:
+    """Defaults -> preset -> method -> overrides, validated."""
+    if preset not in PRESETS:
+        raise ConfigError(f"unknown preset {preset!r} (allowed: {', '.join(PRESETS)})")
+    if method not in METHODS:
+        raise ConfigError(f"unknown method {method!r} (allowed: {', '.join(METHODS)})")
+    cfg = Config(method=method, preset=preset)
+    apply_overrides(cfg, PRESETS[preset])
+    apply_overrides(cfg, METHODS[method])
+    if overrides:
+        apply_overrides(cfg, overrides)
+    _validate(cfg)
+    return cfg
+
+
+def to_dict(cfg: Config) -> dict[str, Any]:
+    return dataclasses.asdict(cfg)
+
+
+def from_dict(data: dict[str, Any]) -> Config:
+    """Rebuild a config from `to_dict` output (e.g. a run directory's config.yaml)."""
+    cfg = Config()
+    apply_overrides(cfg, data)
+    _validate(cfg)
+    return cfg
+
+
+def save_yaml(cfg: Config, path: str | Path) -> None:
+    Path(path).write_text(yaml.safe_dump(to_dict(cfg), sort_keys=False))
+
+
+def load_yaml(path: str | Path) -> Config:
+    data = yaml.safe_load(Path(path).read_text())
+    if not isinstance(data, dict):
+        raise ConfigError(f"{path}: expected a YAML mapping of config sections")
+    return from_dict(data)
+
+
+def diff(a: Config, b: Config) -> dict[str, tuple[Any, Any]]:
+    """Keys whose values differ between two configs: {'world_model.deter': (256, 512)}."""
+    out: dict[str, tuple[Any, Any]] = {}
+
+    def walk(x: dict, y: dict, prefix: str) -> None:
+        for key in sorted(set(x) | set(y)):
+            vx, vy = x.get(key), y.get(key)
+            if isinstance(vx, dict) and isinstance(vy, dict) and key != "kwargs":
+                walk(vx, vy, f"{prefix}{key}.")
+            elif vx != vy:
+                out[f"{prefix}{key}"] = (vx, vy)
+
+    walk(to_dict(a), to_dict(b), "")
+    return out

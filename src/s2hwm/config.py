@@ -148,6 +148,22 @@ class TrainConfig:
 
 
 @dataclass
+class PPOConfig:
+    # stable-baselines3 PPO defaults (Schulman et al. 2017; sb3 2.x), used by method `ppo` only.
+    policy: str = "auto"  # auto (CnnPolicy for images, MlpPolicy otherwise) | CnnPolicy | MlpPolicy
+    n_steps: int = 2048  # env steps per rollout (per environment)
+    batch_size: int = 64
+    n_epochs: int = 10
+    lr: float = 3e-4
+    gamma: float = 0.99
+    gae_lambda: float = 0.95
+    clip_range: float = 0.2
+    ent_coef: float = 0.0
+    vf_coef: float = 0.5
+    max_grad_norm: float = 0.5
+
+
+@dataclass
 class Config:
     method: str = "gas_dreamerv3"
     preset: str = "cpu"
@@ -159,6 +175,7 @@ class Config:
     etm: ETMConfig = field(default_factory=ETMConfig)
     hierarchy: HierarchyConfig = field(default_factory=HierarchyConfig)
     train: TrainConfig = field(default_factory=TrainConfig)
+    ppo: PPOConfig = field(default_factory=PPOConfig)
 
 
 # Named overlays: nested dicts of overrides applied on top of the defaults.

@@ -145,6 +145,8 @@ class TrainConfig:
     device: str = "cpu"
     precision: str = "fp32"  # fp32 | bf16 (bf16 autocast for matmuls)
     threads: int = 0  # torch threads, 0 = leave as is
+    keep_checkpoints: int = 3  # newest checkpoints kept in RUN_DIR/checkpoints (>= 1)
+    keep_eval_checkpoints: bool = False  # also keep the checkpoints at eval steps (analyses)
 
 
 @dataclass

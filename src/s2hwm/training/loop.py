@@ -1,0 +1,345 @@
+"""The training loop: collect, store, train, log, evaluate, checkpoint, repeat.
+
+`train(cfg, run_dir)` starts a run, or resumes the one in `run_dir` from its newest readable
+checkpoint (the stored config must match, except `train.steps`). Episodes that were running
+when the checkpoint was written are not restored: every env starts a fresh episode, so the
+replay sees is_first there.
+"""
+
+from __future__ import annotations
+
+import math
+import os
+import random
+import sys
+import time
+from collections import deque
+from collections.abc import Callable
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+from tqdm import tqdm
+
+from s2hwm import config as config_lib
+from s2hwm.config import Config, ConfigError
+from s2hwm.training import checkpoint as ckpt_lib
+from s2hwm.training.checkpoint import Checkpoints
+from s2hwm.training.driver import Driver
+from s2hwm.training.envs import make_env, make_vector_env, row_spec
+from s2hwm.training.evaluate import eval_seed, run_episodes, save_records, write_json
+from s2hwm.training.logging import Mean, MetricsLogger
+from s2hwm.training.prefill import OraclePolicy, RandomPolicy, oracle_available
+from s2hwm.training.replay import Replay, rng_state, set_rng_state
+from s2hwm.training.run_dir import RunPaths, default_run_dir
+
+AgentFactory = Callable[[Config, Any, Any], Any]
+CKPT_FORMAT = 1
+
+
+class TrainingDiverged(RuntimeError):
+    """A training metric became NaN/inf; the run stops, the last good checkpoint stays."""
+
+
+def default_agent_factory(cfg: Config, obs_space, act_space):
+    from s2hwm.agents import make_agent
+
+    return make_agent(cfg, obs_space, act_space)
+
+
+def check_resume_config(stored: Config, requested: Config, where: Path) -> None:
+    """Raise ConfigError naming every differing key except train.steps."""
+    changed = {k: v for k, v in config_lib.diff(stored, requested).items() if k != "train.steps"}
+    if changed:
+        lines = ", ".join(f"{k} (run: {a!r}, requested: {b!r})" for k, (a, b) in changed.items())
+        raise ConfigError(
+            f"run directory {where} was trained with a different config: {lines}. "
+            "Use another --run-dir, or repeat the original settings (only train.steps may change)."
+        )
+
+
+def _write_config(cfg: Config, path: Path) -> None:
+    tmp = path.with_name(f".{path.name}.tmp")
+    config_lib.save_yaml(cfg, tmp)
+    os.replace(tmp, path)
+
+
+def _crossed(before: int, after: int, every: int) -> bool:
+    return every > 0 and before // every != after // every
+
+
+def _to_torch(batch: dict[str, np.ndarray], device: str) -> dict[str, torch.Tensor]:
+    return {k: torch.from_numpy(v).to(device, non_blocking=True) for k, v in batch.items()}
+
+
+def _seed_everything(seed: int) -> None:
+    random.seed(seed)
+    np.random.seed(seed % 2**32)  # noqa: NPY002 - for code that still uses the global RNG
+    torch.manual_seed(seed)
+
+
+def _reset_seeds(seed: int, env_steps: int, num_envs: int) -> list[int]:
+    """Distinct, reproducible env seeds for the fresh episodes of a start or resume."""
+    if env_steps == 0:
+        return [seed + i for i in range(num_envs)]
+    state = np.random.SeedSequence([seed, env_steps]).generate_state(num_envs)
+    return [int(s) for s in state]
+
+
+class Trainer:
+    def __init__(
+        self,
+        cfg: Config,
+        run_dir: str | Path | None = None,
+        agent_factory: AgentFactory | None = None,
+        progress: bool = True,
+    ):
+        self.cfg = cfg
+        self.paths = RunPaths(Path(run_dir) if run_dir is not None else default_run_dir(cfg))
+        self.agent_factory = agent_factory or default_agent_factory
+        self.progress = progress
+        t = cfg.train
+        self.ckpts = Checkpoints(self.paths.checkpoints, keep=t.keep_checkpoints)
+        self.counters = {"env_steps": 0, "updates": 0, "episodes": 0, "train_acc": 0.0}
+        self.recent_success: deque[float] = deque(maxlen=20)
+        self.last_eval_step = -1
+        self.last_ckpt_step = -1
+
+    # ---- setup / resume -------------------------------------------------------------------
+    def _load_or_init(self) -> None:
+        cfg, paths = self.cfg, self.paths
+        paths.root.mkdir(parents=True, exist_ok=True)
+        if paths.config.exists():
+            check_resume_config(config_lib.load_yaml(paths.config), cfg, paths.root)
+        loaded = self.ckpts.load_latest()
+        if loaded is not None:
+            data, path = loaded
+            check_resume_config(config_lib.from_dict(data["config"]), cfg, path)
+        _write_config(cfg, paths.config)
+        _seed_everything(cfg.seed)
+        if cfg.train.threads > 0:
+            torch.set_num_threads(cfg.train.threads)
+
+        env_cfg = config_lib.to_dict(cfg)["env"]
+        self.envs = make_vector_env(env_cfg, cfg.seed, cfg.env.num_envs, cfg.env.parallel)
+        self.obs_space = self.envs.single_observation_space
+        self.act_space = self.envs.single_action_space
+        self.agent = self.agent_factory(cfg, self.obs_space, self.act_space)
+        self.replay = Replay(
+            row_spec(self.obs_space, self.act_space),
+            cfg.env.num_envs,
+            cfg.train.replay_capacity,
+            seed=cfg.seed + 1,
+            directory=paths.replay,
+            chunk=cfg.train.replay_chunk,
+        )
+        self.action_rng = np.random.default_rng([cfg.seed, 2])
+        self.random_policy = RandomPolicy(self.act_space, cfg.env.num_envs, self.action_rng)
+        self.oracle_policy = OraclePolicy(self.envs) if oracle_available(cfg.env.name) else None
+
+        if loaded is None:
+            self.replay.drop_after(0)  # files of a start that died before its first checkpoint
+            self.logger = MetricsLogger(paths.root)
+        else:
+            data, path = loaded
+            self.agent.load_state(data["agent"])
+            self.replay.load(data["replay"])
+            self.counters = {**self.counters, **data["counters"]}
+            ckpt_lib.set_global_rng_states(data["rng"])
+            set_rng_state(self.action_rng, data["action_rng"])
+            self.last_eval_step = int(data.get("last_eval_step", -1))
+            self.last_ckpt_step = self.counters["env_steps"]
+            self.logger = MetricsLogger(paths.root, resume_step=self.counters["env_steps"])
+            print(
+                f"resumed {paths.root} from {path.name} at step {self.last_ckpt_step}",
+                file=sys.stderr,
+            )
+        self.driver = Driver(self.envs, self.replay)
+        self.driver.reset(_reset_seeds(cfg.seed, self.counters["env_steps"], cfg.env.num_envs))
+        self.agent_state = None
+
+    # ---- acting ---------------------------------------------------------------------------
+    def _policy(self, step: int):
+        t = self.cfg.train
+        if step < t.prefill_random:
+            return self.random_policy
+        if step < t.prefill_random + t.prefill_oracle:
+            return self.oracle_policy or self.random_policy
+        if self.agent_state is None:
+            self.agent_state = self.agent.initial_state(self.cfg.env.num_envs)
+            self._first_agent_step = True
+        return self._agent_policy
+
+    def _agent_policy(self, obs: np.ndarray, is_first: np.ndarray) -> np.ndarray:
+        if self._first_agent_step:  # the agent's state starts here, so treat it as a start
+            is_first = np.ones_like(is_first)
+            self._first_agent_step = False
+        with torch.no_grad():
+            action, self.agent_state, _ = self.agent.policy(
+                obs, is_first, self.agent_state, mode="train"
+            )
+        return np.asarray(action)
+
+    # ---- training -------------------------------------------------------------------------
+    def _train_updates(self, num_new: int, means: Mean) -> None:
+        t = self.cfg.train
+        if self.counters["env_steps"] < t.prefill_random + t.prefill_oracle:
+            return
+        if self.replay.steps_per_stream < t.batch_length:
+            return
+        self.counters["train_acc"] += num_new * t.train_ratio / (t.batch_size * t.batch_length)
+        while self.counters["train_acc"] >= 1.0:
+            batch = _to_torch(self.replay.sample(t.batch_size, t.batch_length), t.device)
+            metrics = self.agent.train_step(batch)
+            self.counters["updates"] += 1
+            self.counters["train_acc"] -= 1.0
+            for key, value in metrics.items():
+                if not math.isfinite(float(value)):
+                    last = self.ckpts.latest_path()
+                    raise TrainingDiverged(
+                        f"training metric {key} = {value} at env step "
+                        f"{self.counters['env_steps']} (update {self.counters['updates']}); "
+                        f"stopped. Last good checkpoint: {last or 'none'}"
+                    )
+            means.add(metrics)
+
+    def _evaluate(self, step: int) -> dict[str, Any]:
+        cfg = self.cfg
+        env_cfg = config_lib.to_dict(cfg)["env"]
+
+        def make(i: int):
+            return make_env(env_cfg, eval_seed(cfg.seed) + i, randomize=False)
+
+        summary, records = run_episodes(
+            self.agent, make, cfg.train.eval_episodes, eval_seed(cfg.seed)
+        )
+        summary = {"step": step, "setting": cfg.env.setting, **summary}
+        write_json(self.paths.eval / f"step_{step}.json", summary)
+        save_records(self.paths.eval / f"episodes_step_{step}.npz", summary, records)
+        self.logger.write(
+            step,
+            {
+                "eval/success_rate": summary["success_rate"],
+                "eval/return": summary["mean_return"],
+                "eval/length": summary["mean_length"],
+            },
+        )
+        self.last_eval_step = step
+        return summary
+
+    def _checkpoint(self, step: int) -> Path:
+        self.logger.flush()
+        data = {
+            "format": CKPT_FORMAT,
+            "step": step,
+            "agent": self.agent.save_state(),
+            "counters": dict(self.counters),
+            "replay": self.replay.save(),
+            "rng": ckpt_lib.global_rng_states(),
+            "action_rng": rng_state(self.action_rng),
+            "last_eval_step": self.last_eval_step,
+            "config": config_lib.to_dict(self.cfg),
+        }
+        t = self.cfg.train
+        protect = set()
+        if t.keep_eval_checkpoints and t.eval_every > 0:
+            protect = {s for s in self.ckpts.steps() if s % t.eval_every == 0}
+        path = self.ckpts.save(data, step, protect)
+        self.replay.prune(min(self.ckpts.steps()) // self.cfg.env.num_envs)
+        self.last_ckpt_step = step
+        return path
+
+    # ---- main loop ------------------------------------------------------------------------
+    def run(self) -> dict[str, Any]:
+        self._load_or_init()
+        cfg, t, c = self.cfg, self.cfg.train, self.counters
+        num_envs = cfg.env.num_envs
+        means = Mean()
+        bar = tqdm(
+            total=t.steps,
+            initial=c["env_steps"],
+            unit="step",
+            dynamic_ncols=True,
+            mininterval=1.0,
+            disable=not self.progress,
+            file=sys.stderr,
+        )
+        last_log = (time.perf_counter(), c["env_steps"], c["updates"])
+        rates = {"fps": 0.0, "updates_per_s": 0.0}
+        try:
+            while c["env_steps"] < t.steps:
+                before = c["env_steps"]
+                episodes = self.driver.step(self._policy(before))
+                c["env_steps"] = step = before + num_envs
+                for ep in episodes:
+                    c["episodes"] += 1
+                    item = {"episode/return": ep.ret, "episode/length": ep.length}
+                    if ep.success is not None:
+                        item["episode/success"] = ep.success
+                        self.recent_success.append(ep.success)
+                    self.logger.write(step, item)
+                self._train_updates(num_envs, means)
+                bar.update(num_envs)
+                if _crossed(before, step, t.log_every):
+                    now = time.perf_counter()
+                    dt = max(now - last_log[0], 1e-9)
+                    rates = {
+                        "fps": (step - last_log[1]) / dt,
+                        "updates_per_s": (c["updates"] - last_log[2]) / dt,
+                    }
+                    last_log = (now, step, c["updates"])
+                    train_metrics = {f"train/{k}": v for k, v in means.result().items()}
+                    self.logger.write(
+                        step,
+                        {
+                            **train_metrics,
+                            **rates,
+                            "replay/size": len(self.replay),
+                            "train/updates": c["updates"],
+                            "episodes": c["episodes"],
+                        },
+                    )
+                    succ = np.mean(self.recent_success) if self.recent_success else float("nan")
+                    bar.set_postfix(
+                        fps=f"{rates['fps']:.0f}",
+                        upd_s=f"{rates['updates_per_s']:.1f}",
+                        success=f"{succ:.2f}",
+                        refresh=False,
+                    )
+                if _crossed(before, step, t.eval_every):
+                    self._evaluate(step)
+                keep_eval = t.keep_eval_checkpoints and _crossed(before, step, t.eval_every)
+                if keep_eval or _crossed(before, step, t.checkpoint_every):
+                    self._checkpoint(step)
+            step = c["env_steps"]
+            if t.eval_episodes > 0 and self.last_eval_step != step:
+                self._evaluate(step)
+            if self.last_ckpt_step != step:
+                self._checkpoint(step)
+        finally:
+            bar.close()
+            self.logger.close()
+            self.envs.close()
+        return {"run_dir": str(self.paths.root), **c}
+
+
+def train(
+    config: Config,
+    run_dir: str | Path | None = None,
+    *,
+    agent_factory: AgentFactory | None = None,
+    progress: bool = True,
+) -> dict[str, Any]:
+    """Train (or resume) a run; returns the final counters and the run directory."""
+    return Trainer(config, run_dir, agent_factory, progress).run()
+
+
+def load_run_config(run_dir: str | Path) -> Config:
+    path = RunPaths(Path(run_dir)).config
+    if not path.exists():
+        raise FileNotFoundError(f"{run_dir} is not a run directory (no config.yaml)")
+    return config_lib.load_yaml(path)
+
+
+__all__ = ["TrainingDiverged", "Trainer", "train", "check_resume_config", "load_run_config"]

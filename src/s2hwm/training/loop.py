@@ -184,8 +184,8 @@ class Trainer:
     # ---- training -------------------------------------------------------------------------
     def _train_updates(self, num_new: int, means: Mean) -> None:
         t = self.cfg.train
-        if self.counters["env_steps"] < t.prefill_random + t.prefill_oracle:
-            return
+        if self.counters["env_steps"] - num_new < t.prefill_random + t.prefill_oracle:
+            return  # prefill steps add data but no updates
         if self.replay.steps_per_stream < t.batch_length:
             return
         self.counters["train_acc"] += num_new * t.train_ratio / (t.batch_size * t.batch_length)

@@ -1,0 +1,176 @@
+"""The training loop end to end with a fake agent: counters, files, rows, resume, errors."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+import torch
+
+from s2hwm.config import ConfigError, make_config
+from s2hwm.training.envs import EnvSpaceError, make_env
+from s2hwm.training.logging import read_metrics
+from s2hwm.training.loop import TrainingDiverged, train
+from training.fakes import FakeAgent
+
+LINE = "training.fakes:Line"
+
+
+def _cfg(env=LINE, **train_kw):
+    t = {
+        "steps": 400,
+        "prefill_random": 100,
+        "eval_every": 200,
+        "eval_episodes": 3,
+        "checkpoint_every": 200,
+        "log_every": 100,
+        "replay_chunk": 64,
+    }
+    t.update(train_kw)
+    return make_config("gas_dreamerv3", "debug", {"env": {"name": env, "num_envs": 2}, "train": t})
+
+
+def test_run_writes_counters_metrics_eval_and_checkpoints(tmp_path):
+    cfg = _cfg(train_ratio=20.0)  # 20 / (8 * 16) updates per env step: fractional
+    out = train(cfg, tmp_path, agent_factory=FakeAgent, progress=False)
+    assert out["env_steps"] == 400
+    assert out["updates"] == int(300 * 20 / 128)  # accumulator carries the fractions
+    assert (tmp_path / "config.yaml").exists()
+    assert (tmp_path / "checkpoints" / "latest").read_text().strip() == "ckpt_0000000400.pt"
+    lines = read_metrics(tmp_path / "metrics.jsonl")
+    names = set().union(*lines)
+    for name in (
+        "episode/return",
+        "episode/length",
+        "episode/success",
+        "train/loss",
+        "fps",
+        "updates_per_s",
+        "eval/success_rate",
+        "eval/return",
+        "eval/length",
+    ):
+        assert name in names, name
+    summary = json.loads((tmp_path / "eval" / "step_200.json").read_text())
+    assert len(summary["returns"]) == 3 and summary["step"] == 200
+    rec = np.load(tmp_path / "eval" / "episodes_step_200.npz")
+    total = rec["lengths"].sum()
+    assert rec["action"].shape == (total,) and rec["reward"].shape == (total,)
+    assert rec["extra_gate"].shape == (total, 2) and rec["phase"][0] == "start"
+    assert list(tmp_path.glob("tb/events.*"))
+
+
+def test_replay_rows_follow_the_data_conventions(tmp_path):
+    from s2hwm.training.driver import Driver
+    from s2hwm.training.envs import make_vector_env, row_spec
+    from s2hwm.training.replay import Replay
+
+    env_cfg = {
+        "name": LINE,
+        "setting": "single",
+        "obs": "state",
+        "action_mode": "discrete",
+        "randomize": False,
+        "kwargs": {"size": 2, "max_steps": 5},
+    }
+    envs = make_vector_env(env_cfg, 0, 1, parallel=False)
+    replay = Replay(row_spec(envs.single_observation_space, envs.single_action_space), 1, 100, 0)
+    driver = Driver(envs, replay)
+    driver.reset([0])
+    always_right = lambda obs, first: np.ones(len(obs), np.int64)  # noqa: E731
+    episodes = [ep for _ in range(7) for ep in driver.step(always_right)]
+    d = {k: v[0, :7] for k, v in replay.data.items()}
+    # Two steps right reach the goal: rows reset, mid, final (terminal) and again.
+    np.testing.assert_array_equal(d["is_first"], [1, 0, 0, 1, 0, 0, 1])
+    np.testing.assert_array_equal(d["is_last"], [0, 0, 1, 0, 0, 1, 0])
+    np.testing.assert_array_equal(d["is_terminal"], [0, 0, 1, 0, 0, 1, 0])
+    np.testing.assert_array_equal(d["reward"], [0, 0, 1, 0, 0, 1, 0])
+    np.testing.assert_allclose(d["obs"][:, 0], [0, 0.5, 1, 0, 0.5, 1, 0])
+    assert [(e.ret, e.length, e.success) for e in episodes] == [(1.0, 2, 1.0), (1.0, 2, 1.0)]
+    envs.close()
+
+
+def test_resume_in_process_continues_counters_and_metrics(tmp_path):
+    train(_cfg(steps=200), tmp_path, agent_factory=FakeAgent, progress=False)
+    out = train(_cfg(steps=400), tmp_path, agent_factory=FakeAgent, progress=False)
+    assert out["env_steps"] == 400
+    assert out["updates"] == 300 * 32 // 128
+    steps = [m["step"] for m in read_metrics(tmp_path / "metrics.jsonl")]
+    assert steps == sorted(steps)
+    data = torch.load(tmp_path / "checkpoints" / "ckpt_0000000400.pt", weights_only=True)
+    assert int(data["agent"]["seen"]) == out["updates"]
+    assert data["replay"]["count"] == 200  # 400 env steps over 2 streams
+
+
+def test_config_mismatch_names_the_differing_keys(tmp_path):
+    train(_cfg(steps=200), tmp_path, agent_factory=FakeAgent, progress=False)
+    changed = make_config(
+        "gas_dreamerv3",
+        "debug",
+        {
+            "env": {"name": LINE, "num_envs": 2},
+            "world_model": {"deter": 128},
+            "train": {"steps": 200, "batch_size": 4},
+        },
+    )
+    with pytest.raises(ConfigError) as err:
+        train(changed, tmp_path, agent_factory=FakeAgent, progress=False)
+    message = str(err.value)
+    assert "world_model.deter" in message and "train.batch_size" in message
+    assert "train.steps (" not in message
+
+
+def test_nan_metric_stops_with_clear_message_and_keeps_checkpoint(tmp_path):
+    class NanAgent(FakeAgent):
+        def __init__(self, *a):
+            super().__init__(*a)
+            self.nan_after = 30  # the 200-step checkpoint holds 25 updates
+
+    with pytest.raises(TrainingDiverged, match=r"loss = nan at env step .*ckpt_0000000200\.pt"):
+        train(_cfg(), tmp_path, agent_factory=NanAgent, progress=False)
+    assert [p.name for p in (tmp_path / "checkpoints").glob("ckpt_*")] == ["ckpt_0000000200.pt"]
+
+
+def test_gymnasium_id_and_image_envs_train(tmp_path):
+    out = train(
+        _cfg("CartPole-v1", steps=300), tmp_path / "cp", agent_factory=FakeAgent, progress=False
+    )
+    assert out["env_steps"] == 300
+    cfg = _cfg(LINE, steps=200)
+    cfg.env.kwargs = {"image": True}
+    train(cfg, tmp_path / "img", agent_factory=FakeAgent, progress=False)
+    env = make_env(
+        {
+            "name": LINE,
+            "setting": "single",
+            "obs": "state",
+            "action_mode": "discrete",
+            "randomize": False,
+            "kwargs": {"image": True},
+        },
+        seed=0,
+    )
+    assert env.observation_space.shape == (3, 8, 8)  # HWC delivered as CHW
+    assert env.reset(seed=0)[0].shape == (3, 8, 8)
+
+
+def test_unsupported_spaces_are_rejected_clearly():
+    base = {
+        "setting": "single",
+        "obs": "state",
+        "action_mode": "discrete",
+        "randomize": False,
+        "kwargs": {},
+    }
+    with pytest.raises(EnvSpaceError, match="observation space"):
+        make_env({**base, "name": "Blackjack-v1"}, seed=0)  # Tuple observations
+    with pytest.raises(EnvSpaceError, match="action space"):
+        make_env({**base, "name": "training.fakes:MultiDiscreteLine"}, seed=0)
+
+
+def test_parallel_vector_env(tmp_path):
+    cfg = _cfg(steps=200)
+    cfg.env.parallel = True
+    out = train(cfg, tmp_path, agent_factory=FakeAgent, progress=False)
+    assert out["env_steps"] == 200

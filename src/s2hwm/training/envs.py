@@ -1,6 +1,6 @@
 """Environments for training and evaluation: construction by name, space checks, vector envs.
 
-`env.name` may be `peg_transfer` (built by `s2hwm.envs.make_env`), a registered Gymnasium id
+`env.name` is anything `s2hwm.envs.make_env` builds: `peg_transfer`, a registered Gymnasium id
 (`CartPole-v1`, `s2hwm/Corridor-v0`), or `module:Attr` where Attr is an env class/factory or a
 Gymnasium id registered by importing the module. Observations must be a Box: images
 (uint8 `[C, H, W]`, `[H, W, C]` or `[H, W]`, all delivered as CHW) or float vectors; actions
@@ -12,45 +12,17 @@ This module does not import torch, so subprocess workers start quickly.
 from __future__ import annotations
 
 import functools
-import importlib
 from typing import Any
 
 import gymnasium as gym
 import numpy as np
 from gymnasium import spaces
 
+from s2hwm.training.prefill import OracleHook
+
 
 class EnvSpaceError(ValueError):
     """An environment whose observation or action space the agents cannot handle."""
-
-
-def _build_raw(
-    name: str,
-    setting: str,
-    obs: str,
-    action_mode: str,
-    seed: int,
-    randomize: bool,
-    kwargs: dict[str, Any],
-) -> gym.Env:
-    if name == "peg_transfer" or name.startswith("s2hwm/PegTransfer"):
-        from s2hwm.envs import make_env
-
-        return make_env(name, setting, obs, action_mode, seed, randomize, **kwargs)
-    if name.startswith("s2hwm/"):
-        importlib.import_module("s2hwm.envs")  # registers the s2hwm/ ids
-        return gym.make(name, **kwargs)
-    if ":" in name:
-        module_name, attr = name.split(":", 1)
-        module = importlib.import_module(module_name)
-        target = getattr(module, attr, None)
-        if callable(target):
-            env = target(**kwargs)
-            if not isinstance(env, gym.Env):
-                raise EnvSpaceError(f"{name} did not return a gymnasium.Env (got {type(env)})")
-            return env
-        return gym.make(attr, **kwargs)  # an id the module registered on import
-    return gym.make(name, **kwargs)
 
 
 def _image_layout(space: spaces.Box) -> str | None:
@@ -119,16 +91,22 @@ def make_env(
     env_cfg: dict[str, Any], seed: int, randomize: bool | None = None, setting: str | None = None
 ) -> gym.Env:
     """One wrapped environment from an EnvConfig-shaped dict (picklable for subprocesses)."""
-    env = _build_raw(
+    from s2hwm.envs import make_env as build  # registers the s2hwm/ Gymnasium ids
+
+    env = build(
         env_cfg["name"],
         setting or env_cfg["setting"],
         env_cfg["obs"],
         env_cfg["action_mode"],
         seed,
         env_cfg["randomize"] if randomize is None else randomize,
-        dict(env_cfg.get("kwargs") or {}),
+        **dict(env_cfg.get("kwargs") or {}),
     )
     check_action_space(env.action_space)
+    if type(env.unwrapped).__name__ == "PegTransferEnv" and isinstance(
+        env.action_space, spaces.Discrete
+    ):
+        env = OracleHook(env)
     env = ToAgentObs(env)
     env.action_space.seed(seed)
     return env

@@ -136,7 +136,9 @@ class Trainer:
         )
         self.action_rng = np.random.default_rng([cfg.seed, 2])
         self.random_policy = RandomPolicy(self.act_space, cfg.env.num_envs, self.action_rng)
-        self.oracle_policy = OraclePolicy(self.envs) if oracle_available(cfg.env.name) else None
+        self.oracle_policy = OraclePolicy(self.envs)
+        if not oracle_available(cfg.env.name, cfg.env.action_mode):
+            self.oracle_policy = None
 
         if loaded is None:
             self.replay.drop_after(0)  # files of a start that died before its first checkpoint

@@ -28,27 +28,37 @@ class RandomPolicy:
         return self.rng.uniform(low, high, size=(n, *self.space.shape)).astype(np.float32)
 
 
+class OracleHook(gym.Wrapper):
+    """Gives a PegTransfer env an `oracle_action()` method (the scripted expert's next action),
+    so a vector env can query it in every sub-env, in-process or in a subprocess."""
+
+    def __init__(self, env: gym.Env):
+        super().__init__(env)
+        from s2hwm.envs.oracle import Oracle
+
+        self._oracle = Oracle(env)
+        self._oracle.reset()
+
+    def reset(self, **kwargs):
+        out = self.env.reset(**kwargs)
+        self._oracle.reset()
+        return out
+
+    def oracle_action(self) -> int:
+        return int(self._oracle.act())
+
+
 class OraclePolicy:
-    """The scripted PegTransfer expert, queried inside each (sub)env via `VectorEnv.call`.
-
-    Each env is wrapped by `s2hwm.envs.oracle` lazily on its side; the call returns one
-    action per env, so it works for in-process and subprocess vector envs alike.
-    """
-
-    method = "oracle_action"
+    """The scripted PegTransfer expert of every sub-env (`OracleHook`), via `VectorEnv.call`."""
 
     def __init__(self, envs: gym.vector.VectorEnv):
         self.envs = envs
 
     def __call__(self, obs: np.ndarray, is_first: np.ndarray) -> np.ndarray:
-        return np.asarray(self.envs.call(self.method), dtype=np.int64)
+        return np.asarray(self.envs.call("oracle_action"), dtype=np.int64)
 
 
-def oracle_available(env_name: str) -> bool:
-    if not (env_name == "peg_transfer" or env_name.startswith("s2hwm/PegTransfer")):
-        return False
-    try:
-        import s2hwm.envs.oracle  # noqa: F401
-    except ImportError:
-        return False
-    return True
+def oracle_available(env_name: str, action_mode: str) -> bool:
+    """PegTransfer with discrete actions: `make_env` gives it an `OracleHook`."""
+    peg = env_name == "peg_transfer" or env_name.startswith("s2hwm/PegTransfer")
+    return peg and action_mode == "discrete"

@@ -1,0 +1,82 @@
+"""Returns and return normalisation for actor-critic learning in imagination (DreamerV3).
+
+Time-major indexing over an imagined trajectory s_0..s_H (s_0 = a replayed posterior state):
+    reward[t] = r_{t+1}  (reward on arriving at s_{t+1}), t = 0..H-1     [H, N]
+    cont[t]   = c_{t+1}  (1 - P(s_{t+1} terminal)),       t = 0..H-1     [H, N]
+    value[t]  = v(s_t),                                   t = 0..H       [H+1, N]
+These functions are pure and used by the flat agent and the hierarchy (manager/worker).
+"""
+
+from __future__ import annotations
+
+import torch
+from torch import Tensor, nn
+
+
+def lambda_returns(reward: Tensor, cont: Tensor, value: Tensor, gamma: float, lam: float) -> Tensor:
+    """R_t = r_{t+1} + gamma c_{t+1} ((1 - lam) v_{t+1} + lam R_{t+1}), R_H = v_H.
+
+    DreamerV3 Eq. (lambda-return). reward, cont: [H, N]; value: [H+1, N] -> returns [H, N]
+    """
+    H = reward.shape[0]
+    disc = gamma * cont
+    # Everything but the recursive term in one vectorised op; the loop adds lam * disc * R_{t+1}.
+    base = reward + disc * (1 - lam) * value[1:]
+    coef = disc * lam
+    last, out = value[H], []
+    for t in range(H - 1, -1, -1):
+        last = torch.addcmul(base[t], coef[t], last)
+        out.append(last)
+    return torch.stack(out[::-1])
+
+
+def discount_weights(cont: Tensor, gamma: float) -> Tensor:
+    """Loss weights w_t = gamma^t prod_{k<=t} c_k: zero once a terminal state is reached.
+
+    cont: [H+1, N] with cont[0] = 1 - is_terminal(s_0) and cont[t] = c_t -> [H+1, N]
+    """
+    disc = torch.full_like(cont, gamma)
+    disc[0] = 1.0
+    return torch.cumprod(disc * cont, 0)
+
+
+def percentiles(x: Tensor, low: float, high: float) -> tuple[Tensor, Tensor]:
+    """Empirical quantiles (linear interpolation) of all entries of x. [...] -> ([], [])"""
+    q = torch.tensor([low, high], device=x.device, dtype=torch.float32)
+    lo, hi = torch.quantile(x.detach().float().flatten(), q)
+    return lo, hi
+
+
+def ema(old: Tensor, new: Tensor, decay: float) -> Tensor:
+    """decay * old + (1 - decay) * new."""
+    return decay * old + (1 - decay) * new
+
+
+def return_scale(lo: Tensor, hi: Tensor, limit: float) -> Tensor:
+    """S = max(limit, P95 - P5): divide advantages by S (DreamerV3 return normalisation)."""
+    return torch.clamp(hi - lo, min=limit)
+
+
+class ReturnNormalizer(nn.Module):
+    """EMA of the return percentiles (P5, P95); `update(returns)` -> scale S.
+
+    State (buffers `lo`, `hi`, zero-initialised like DreamerV3) is saved with the agent.
+    """
+
+    def __init__(
+        self, decay: float = 0.99, low: float = 0.05, high: float = 0.95, limit: float = 1.0
+    ):
+        super().__init__()
+        self.decay, self.low, self.high, self.limit = decay, low, high, limit
+        self.register_buffer("lo", torch.zeros(()))
+        self.register_buffer("hi", torch.zeros(()))
+
+    @torch.no_grad()
+    def update(self, returns: Tensor) -> Tensor:
+        lo, hi = percentiles(returns, self.low, self.high)
+        self.lo.copy_(ema(self.lo, lo, self.decay))
+        self.hi.copy_(ema(self.hi, hi, self.decay))
+        return self.scale()
+
+    def scale(self) -> Tensor:
+        return return_scale(self.lo, self.hi, self.limit)

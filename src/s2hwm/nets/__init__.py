@@ -1,0 +1,1 @@
+"""Network building blocks: layers (MLP, CNN encoder/decoder, block GRU) and distributions."""

@@ -1,0 +1,232 @@
+"""Network layers: split-input linear, MLP, CNN encoder/decoder, block-diagonal normalised GRU.
+
+Speed notes (CPU): a layer that reads several inputs keeps one weight per input
+(`SplitLinear`) instead of concatenating the inputs, so a recurrent loop can project the inputs
+known in advance (embeddings, actions) for all steps at once and add only the recurrent parts
+per step. LayerNorm runs in fp32 (inputs upcast), so under bf16 autocast only matmuls and convs
+change precision.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Sequence
+
+import torch
+import torch.nn.functional as F
+from torch import Tensor, nn
+
+
+def activation(name: str):
+    """silu (DreamerV3) | elu (DreamerV2)."""
+    return {"silu": F.silu, "elu": F.elu}[name]
+
+
+def _init_(weight: Tensor, fan_in: int, fan_out: int, scale: float = 1.0) -> None:
+    # Truncated normal, variance scale / fan_avg (DreamerV3 'trunc_normal' fan_avg init).
+    std = math.sqrt(scale / ((fan_in + fan_out) / 2)) / 0.87962566103423978
+    nn.init.trunc_normal_(weight, 0.0, std, -2 * std, 2 * std)
+
+
+class SplitLinear(nn.Module):
+    """y = sum_i W_i x_i + b: a linear layer on [x_1, ..., x_n] without concatenating.
+
+    Initialised as one linear layer over the concatenation (fan_in = sum of input sizes).
+    Parts of size 0 are allowed (and ignored), so optional inputs keep one code path.
+    """
+
+    def __init__(self, in_sizes: Sequence[int], out: int, bias: bool = True, zero: bool = False):
+        super().__init__()
+        self.in_sizes = list(in_sizes)
+        self.out = out
+        fan_in = max(1, sum(self.in_sizes))
+        self.weights = nn.ParameterList()
+        for size in self.in_sizes:
+            w = nn.Parameter(torch.empty(out, size))
+            if zero:
+                nn.init.zeros_(w)
+            elif size:
+                _init_(w, fan_in, out)
+            self.weights.append(w)
+        self.bias = nn.Parameter(torch.zeros(out)) if bias else None
+
+    def part(self, i: int, x: Tensor, bias: bool = False) -> Tensor:
+        """W_i x_i (+ b). [..., in_i] -> [..., out]"""
+        return F.linear(x, self.weights[i], self.bias if bias else None)
+
+    def forward(self, *xs: Tensor) -> Tensor:
+        """[..., in_1], ..., [..., in_n] -> [..., out]"""
+        y = None
+        for i, x in enumerate(xs):
+            if self.in_sizes[i] == 0:
+                continue
+            p = self.part(i, x, bias=y is None)
+            y = p if y is None else y + p
+        if y is None:
+            raise ValueError("SplitLinear got no non-empty input")
+        return y
+
+
+class Norm(nn.Module):
+    """LayerNorm over the last axis, computed in fp32 (identity when norm='none')."""
+
+    def __init__(self, size: int, kind: str = "layer", eps: float = 1e-3):
+        super().__init__()
+        self.kind = kind
+        self.eps = eps  # DreamerV3 uses 1e-3
+        if kind == "layer":
+            self.weight = nn.Parameter(torch.ones(size))
+            self.bias = nn.Parameter(torch.zeros(size))
+
+    def forward(self, x: Tensor) -> Tensor:
+        if self.kind == "none":
+            return x
+        return F.layer_norm(x.float(), (x.shape[-1],), self.weight, self.bias, self.eps)
+
+
+class MLP(nn.Module):
+    """Hidden layers Linear -> Norm -> act; optional output layer (zero-init for twohot heads).
+
+    forward(*xs): the first layer reads the inputs xs as separate parts (see SplitLinear).
+    """
+
+    def __init__(
+        self,
+        in_sizes: Sequence[int],
+        units: int,
+        layers: int,
+        out: int | None = None,
+        act: str = "silu",
+        norm: str = "layer",
+        zero_out: bool = False,
+    ):
+        super().__init__()
+        self.act = activation(act)
+        use_bias = norm == "none"
+        self.first = SplitLinear(in_sizes, units, bias=use_bias)
+        self.hidden = nn.ModuleList(
+            [SplitLinear([units], units, bias=use_bias) for _ in range(layers - 1)]
+        )
+        self.norms = nn.ModuleList([Norm(units, norm) for _ in range(layers)])
+        self.out = SplitLinear([units], out, zero=zero_out) if out else None
+        self.out_size = out or units
+
+    def forward(self, *xs: Tensor) -> Tensor:
+        x = self.act(self.norms[0](self.first(*xs)))
+        for layer, norm in zip(self.hidden, self.norms[1:]):
+            x = self.act(norm(layer(x)))
+        return self.out(x) if self.out is not None else x
+
+
+class ChannelNorm(nn.Module):
+    """LayerNorm over the channels of [N, C, H, W] (per pixel), in fp32."""
+
+    def __init__(self, channels: int, kind: str = "layer"):
+        super().__init__()
+        self.norm = Norm(channels, kind)
+
+    def forward(self, x: Tensor) -> Tensor:
+        if self.norm.kind == "none":
+            return x
+        return self.norm(x.permute(0, 2, 3, 1)).permute(0, 3, 1, 2)
+
+
+class ConvEncoder(nn.Module):
+    """uint8 [N, C, 64, 64] -> [N, 8 * depth * 4 * 4]: four k4 s2 convs, depth x (1, 2, 4, 8).
+
+    Pixels are scaled to [0, 1] and shifted by -0.5 (DreamerV3). Channels-last layout (faster
+    oneDNN convs on CPU, and the per-pixel LayerNorm reads contiguous channels).
+    """
+
+    def __init__(self, channels: int, depth: int, act: str = "silu", norm: str = "layer"):
+        super().__init__()
+        self.act = activation(act)
+        chans = [channels] + [depth * m for m in (1, 2, 4, 8)]
+        self.convs = nn.ModuleList(
+            [nn.Conv2d(chans[i], chans[i + 1], 4, 2, 1, bias=norm == "none") for i in range(4)]
+        )
+        self.norms = nn.ModuleList([ChannelNorm(c, norm) for c in chans[1:]])
+        for conv in self.convs:
+            _init_(conv.weight, conv.in_channels * 16, conv.out_channels * 16)
+        self.out_size = chans[-1] * 4 * 4
+
+    def forward(self, obs: Tensor) -> Tensor:
+        if obs.shape[-2:] != (64, 64):
+            raise ValueError(f"ConvEncoder expects 64x64 images, got {tuple(obs.shape)}")
+        x = obs.to(memory_format=torch.channels_last).float() / 255.0 - 0.5
+        for conv, norm in zip(self.convs, self.norms):
+            x = self.act(norm(conv(x)))
+        return x.permute(0, 2, 3, 1).reshape(x.shape[0], -1)  # NHWC flatten: no copy
+
+
+class ConvDecoder(nn.Module):
+    """[N, F] -> [N, C, 64, 64] pixel means in [0, 1] - 0.5: linear to 4x4x8d, 4 k4 s2 deconvs."""
+
+    def __init__(
+        self, in_size: int, channels: int, depth: int, act: str = "silu", norm: str = "layer"
+    ):
+        super().__init__()
+        self.act = activation(act)
+        self.depth = depth
+        chans = [depth * m for m in (8, 4, 2, 1)] + [channels]
+        self.linear = SplitLinear([in_size], 16 * chans[0])
+        self.norm0 = Norm(chans[0], norm)
+        self.deconvs = nn.ModuleList(
+            [
+                nn.ConvTranspose2d(chans[i], chans[i + 1], 4, 2, 1, bias=(i == 3 or norm == "none"))
+                for i in range(4)
+            ]
+        )
+        self.norms = nn.ModuleList([ChannelNorm(c, norm) for c in chans[1:4]])
+        for dc in self.deconvs:
+            _init_(dc.weight, dc.in_channels * 4, dc.out_channels * 4)
+        self.channels = channels
+
+    def forward(self, feat: Tensor) -> Tensor:
+        n = feat.shape[0]
+        x = self.linear(feat).view(n, 4, 4, 8 * self.depth)  # NHWC
+        x = self.act(self.norm0(x)).permute(0, 3, 1, 2)  # channels-last NCHW view
+        for i, dc in enumerate(self.deconvs):
+            x = dc(x)
+            if i < 3:
+                x = self.act(self.norms[i](x))
+        return x.float()
+
+
+class BlockGRU(nn.Module):
+    """Normalised GRU with a block-diagonal recurrent matrix (DreamerV3 RSSM core).
+
+    gates = LN(W_x [x_1, ...] + blockdiag(U_1..U_G) h); r, c, u = split(gates)
+    c = tanh(sigmoid(r) * c); u = sigmoid(u - 1); h' = u * c + (1 - u) * h.
+    The inputs are projected densely onto all gates (each block sees every input); block g's
+    gates are entries [g * 3d, (g + 1) * 3d) in the order (reset, cand, update), d = deter / G.
+    """
+
+    def __init__(self, in_sizes: Sequence[int], deter: int, blocks: int, norm: str = "layer"):
+        super().__init__()
+        if deter % blocks:
+            raise ValueError(f"deter {deter} not divisible by blocks {blocks}")
+        self.deter, self.blocks, self.bsize = deter, blocks, deter // blocks
+        self.inp = SplitLinear(in_sizes, 3 * deter, bias=norm == "none")
+        d = self.bsize
+        self.rec = nn.Parameter(torch.empty(blocks, d, 3 * d))
+        _init_(self.rec, d + sum(in_sizes), 3 * d)
+        self.norm = Norm(3 * deter, norm)
+
+    def recurrent(self, h: Tensor) -> Tensor:
+        """blockdiag(U) h: [N, D] -> [N, 3D] (block-major gate layout)."""
+        n = h.shape[0]
+        hb = h.reshape(n, self.blocks, self.bsize).transpose(0, 1)  # [G, N, d]
+        return torch.bmm(hb, self.rec).transpose(0, 1).reshape(n, 3 * self.deter)
+
+    def step(self, gx: Tensor, h: Tensor) -> Tensor:
+        """One update from precomputed input gates gx = W_x x. gx: [N, 3D], h: [N, D] -> [N, D]"""
+        n = h.shape[0]
+        gates = self.norm(gx + self.recurrent(h)).view(n, self.blocks, 3, self.bsize)
+        reset = torch.sigmoid(gates[:, :, 0])
+        cand = torch.tanh(reset * gates[:, :, 1])
+        update = torch.sigmoid(gates[:, :, 2] - 1.0)
+        return torch.lerp(h, cand.reshape(n, self.deter), update.reshape(n, self.deter))
+
+    def forward(self, xs: Sequence[Tensor], h: Tensor) -> Tensor:
+        return self.step(self.inp(*xs), h)

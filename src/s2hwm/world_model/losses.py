@@ -1,0 +1,62 @@
+"""World-model loss terms as pure functions (DreamerV3 Eq. 5; DreamerV2 KL balancing; THICK L0).
+
+Inputs are log-probabilities of the (unimix) categoricals, [..., S, K]; KLs are summed over the
+S latents *before* free bits are applied (DreamerV3).
+"""
+
+from __future__ import annotations
+
+from torch import Tensor
+
+from s2hwm.nets.distributions import categorical_kl
+
+
+def kl_value(post_logp: Tensor, prior_logp: Tensor) -> Tensor:
+    """KL(q || p) summed over latents. [..., S, K] x2 -> [...]"""
+    return categorical_kl(post_logp, prior_logp).sum(-1)
+
+
+def kl_dyn_rep(
+    post_logp: Tensor,
+    prior_logp: Tensor,
+    free_bits: float = 1.0,
+    dyn_scale: float = 0.5,
+    rep_scale: float = 0.1,
+) -> tuple[Tensor, Tensor, Tensor]:
+    """DreamerV3 Eq. 5: dyn * max(1, KL(sg q || p)) + rep * max(1, KL(q || sg p)).
+
+    post_logp, prior_logp: [..., S, K] -> (loss [...], dyn KL [...], rep KL [...])
+    """
+    dyn = kl_value(post_logp.detach(), prior_logp)
+    rep = kl_value(post_logp, prior_logp.detach())
+    loss = dyn_scale * dyn.clamp(min=free_bits) + rep_scale * rep.clamp(min=free_bits)
+    return loss, dyn, rep
+
+
+def kl_balanced(
+    post_logp: Tensor,
+    prior_logp: Tensor,
+    alpha: float = 0.8,
+    scale: float = 1.0,
+    free_bits: float = 0.0,
+) -> tuple[Tensor, Tensor, Tensor]:
+    """DreamerV2 KL balancing: scale * (alpha KL(sg q || p) + (1 - alpha) KL(q || sg p)).
+
+    Free nats (if any) are applied to each term per step. -> (loss, dyn KL, rep KL) [...]
+    """
+    dyn = kl_value(post_logp.detach(), prior_logp)
+    rep = kl_value(post_logp, prior_logp.detach())
+    loss = scale * (alpha * dyn.clamp(min=free_bits) + (1 - alpha) * rep.clamp(min=free_bits))
+    return loss, dyn, rep
+
+
+def kl_loss(post_logp: Tensor, prior_logp: Tensor, cfg) -> tuple[Tensor, Tensor, Tensor]:
+    """Dispatch on `cfg.kl_balance`: >= 0 is DreamerV2 balancing, else DreamerV3 dyn/rep."""
+    if cfg.kl_balance >= 0:
+        return kl_balanced(post_logp, prior_logp, cfg.kl_balance, cfg.kl_scale, cfg.free_bits)
+    return kl_dyn_rep(post_logp, prior_logp, cfg.free_bits, cfg.dyn_scale, cfg.rep_scale)
+
+
+def sparsity_loss(gate: Tensor) -> Tensor:
+    """L0 penalty mean(g) over everything (THICK; paper Eq. sparse-context-update). [...] -> []"""
+    return gate.mean()

@@ -41,11 +41,11 @@ def default_evaluator(run: Run, setting: str, step: int, episodes: int) -> None:
 
         ppo.evaluate(run.path, setting=setting, episodes=episodes, step=step)
         return
-    try:
-        from s2hwm.training.evaluate import evaluate
-    except ImportError as err:
-        raise RuntimeError(f"s2hwm.training.evaluate is not available ({err})") from err
-    evaluate(run.path, setting=setting, episodes=episodes, step=step)
+    from s2hwm.training.eval_run import evaluate
+
+    evaluate(
+        run.path, setting=setting, episodes=episodes, checkpoint=checkpoint_path(run.path, step)
+    )
 
 
 def ensure_evaluated(
@@ -83,7 +83,18 @@ def _episodes_at(run: Run, step: int | None) -> list[tuple[str, list[dict[str, n
     if step is None:
         return []
     default = str(run.config.get("env", {}).get("setting", "single"))
-    return [(episode_setting(p, default), load_episodes(p)) for p in episode_files(run.path, step)]
+    chosen: dict[str, Path] = {}
+    for path in episode_files(run.path, step):
+        setting = episode_setting(path, default)
+        # `s2hwm eval`'s episodes_<setting>_<step>.npz wins over training's episodes_step_<step>.
+        if setting not in chosen or setting in path.stem:
+            chosen[setting] = path
+    return [
+        (s, load_episodes(p))
+        for s, p in sorted(
+            chosen.items(), key=lambda x: SETTINGS.index(x[0]) if x[0] in SETTINGS else 9
+        )
+    ]
 
 
 def build_report(

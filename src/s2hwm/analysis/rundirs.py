@@ -103,10 +103,13 @@ def checkpoint_steps(run_dir: str | Path) -> list[int]:
 
 
 def checkpoint_path(run_dir: str | Path, step: int) -> Path | None:
-    for ext in ("pt", "zip"):
-        path = Path(run_dir) / "checkpoints" / f"ckpt_{step}.{ext}"
-        if path.exists():
-            return path
+    """The checkpoint file of `step` (names may be zero-padded: ckpt_0000003000.pt)."""
+    folder = Path(run_dir) / "checkpoints"
+    if not folder.is_dir():
+        return None
+    for p in sorted(folder.iterdir()):
+        if (m := _CKPT.match(p.name)) and int(m.group(1)) == step:
+            return p
     return None
 
 
@@ -186,7 +189,7 @@ def episode_files(run_dir: str | Path, step: int | None = None) -> list[Path]:
     files = sorted(folder.glob("*episodes*.npz"))
     if step is None:
         return files
-    return [p for p in files if str(step) in re.findall(r"\d+", p.stem)]
+    return [p for p in files if int(step) in map(int, re.findall(r"\d+", p.stem))]
 
 
 def episode_setting(path: Path, default: str = "single") -> str:

@@ -67,6 +67,9 @@ class WorldModelConfig:
     gate_noise: float = 0.1  # std of gate pre-activation noise, training only
     lambda_sparse: float = 1.0  # weight of mean(g) (L0 sparsity)
     coarse_scale: float = 1.0  # weight of coarse prior KL and coarse heads
+    # THICK has a coarse image decoder; off by default: the image decoder is the costliest head
+    # on CPU (vector observations always get a coarse decoder).
+    coarse_image: bool = False
 
 
 @dataclass

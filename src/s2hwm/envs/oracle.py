@@ -1,0 +1,120 @@
+"""Scripted expert for PegTransfer acting only through the nine discrete actions.
+
+It follows SurRoL's waypoints (above the block, down to the grasp point, close, lift, over the
+goal peg with the block's offset, down, open), but re-plans every step from the simulator state
+instead of fixing the waypoints at reset, so it also handles the second transfer of `repeat`
+and re-grasps after the drop of `perturb`. One discrete action moves one axis by 0.01, so it
+moves the axis with the largest remaining error first.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+from s2hwm.envs import scene
+from s2hwm.envs.actions import TOGGLE
+from s2hwm.envs.tool import WORKSPACE_HIGH, WORKSPACE_LOW, YAW_LIMIT
+
+POS_TOL = 0.0051  # half a discrete step: a closer waypoint cannot be reached
+YAW_TOL = math.radians(2.01)
+SAFE_Z = 3.62  # tip height that clears the blocks with open jaws
+CARRY_Z = scene.BLOCK_REST_Z + 0.16  # carried block centre height that clears the pegs
+RELEASE_DZ = 0.004  # open the jaws this high above the resting height
+OUTER_JAW_R = 0.045  # distance of the outer jaw from the block centre
+CLEARANCE = 0.065  # keep the outer jaw this far from other blocks' centres
+
+
+def _wrap_half_turn(a: float) -> float:
+    """Wrap an angle to [-pi/2, pi/2): the jaws are symmetric under a half turn."""
+    return (a + math.pi / 2) % math.pi - math.pi / 2
+
+
+def _move(axis: int, err: float) -> int:
+    return 2 * axis + (1 if err > 0 else 0)
+
+
+class Oracle:
+    """`act(env)` returns the next discrete action for the (unwrapped) PegTransferEnv."""
+
+    def __init__(self, env):
+        self.env = env.unwrapped
+
+    def reset(self) -> None:
+        self._failed_closes = 0
+
+    def grasp_plan(self) -> tuple[np.ndarray, float]:
+        """Grasp point (world) and tool yaw for the best wall of the target block."""
+        e = self.env
+        points, normals = scene.grasp_points(e.block_pos, e.block_orn)
+        others = [e.body_position(b)[:2] for b in e.blocks if b != e.target]
+        best, best_cost = None, math.inf
+        for pt, n in zip(points, normals):
+            yaw = _wrap_half_turn(math.atan2(n[1], n[0]) - math.pi / 2)
+            if abs(yaw) > YAW_LIMIT:
+                continue
+            outer = e.block_pos[:2] + OUTER_JAW_R * n[:2] / max(np.linalg.norm(n[:2]), 1e-9)
+            near = min((np.linalg.norm(outer - o) for o in others), default=1.0)
+            outside = np.any(pt < WORKSPACE_LOW - 0.002) or np.any(pt > WORKSPACE_HIGH + 0.002)
+            cost = abs(yaw - e.tool.yaw) + (10.0 if near < CLEARANCE else 0.0) + 2 * abs(n[2])
+            cost += 100.0 if outside else 0.0
+            if cost < best_cost:
+                best, best_cost = (pt, yaw), cost
+        return best
+
+    def act(self) -> int:
+        e = self.env
+        tip = e.tool.target
+        if e.held:
+            self._failed_closes = 0
+            offset = e.block_pos[:2] - e.tip_pos[:2]
+            err = e.goal_position[:2] - offset - tip[:2]
+            if np.max(np.abs(err)) > POS_TOL:
+                if e.block_pos[2] < CARRY_Z:
+                    return 5
+                axis = int(np.argmax(np.abs(err)))
+                return _move(axis, err[axis])
+            if e.block_pos[2] > scene.BLOCK_REST_Z + RELEASE_DZ:
+                return 4
+            return TOGGLE
+        if not e.jaw_open:
+            # Closed without a grasp: open again (and go a little deeper next time).
+            self._failed_closes = getattr(self, "_failed_closes", 0) + 1
+            return TOGGLE
+        if np.hypot(*(e.block_pos[:2] - e.goal_position[:2])) < 0.025:
+            return 5  # released on the goal peg: back off upwards while it settles
+        point, yaw = self.grasp_plan()
+        err = point - tip
+        if np.max(np.abs(err[:2])) > POS_TOL:
+            if tip[2] < SAFE_Z and np.max(np.abs(err[:2])) > 0.03:
+                return 5
+            dyaw = yaw - e.tool.yaw
+            if abs(dyaw) > YAW_TOL and tip[2] >= SAFE_Z:
+                return 7 if dyaw > 0 else 6
+            axis = int(np.argmax(np.abs(err[:2])))
+            return _move(axis, err[axis])
+        dyaw = yaw - e.tool.yaw
+        if abs(dyaw) > YAW_TOL:
+            return 7 if dyaw > 0 else 6
+        depth = 0.005 * min(getattr(self, "_failed_closes", 0), 2)
+        if err[2] < -POS_TOL - depth:
+            return 4
+        return TOGGLE
+
+
+def run_episode(env, oracle: Oracle | None = None, seed: int | None = None, on_step=None):
+    """Roll out one oracle episode; returns (success, steps, infos)."""
+    oracle = oracle or Oracle(env)
+    oracle.reset()
+    _, info = env.reset(seed=seed)
+    infos = [info]
+    steps = 0
+    while True:
+        obs, _, terminated, truncated, info = env.step(oracle.act())
+        steps += 1
+        infos.append(info)
+        if on_step is not None:
+            on_step(obs, info)
+        if terminated or truncated:
+            return bool(info["is_success"]), steps, infos

@@ -1,0 +1,497 @@
+"""PegTransfer (SurRoL re-creation) as a Gymnasium environment: task, settings, grasp rule.
+
+Settings: single (one transfer, 300 steps), repeat (two transfers, a new goal peg after the
+first, 800 steps), perturb (repeat, and during the second transfer the grasp is broken at a
+random carried step so the block drops).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import gymnasium as gym
+import numpy as np
+import pybullet as p
+from gymnasium import spaces
+from gymnasium.error import ResetNeeded
+
+from s2hwm.envs import dsa, scene
+from s2hwm.envs.actions import (
+    ACTION_MODES,
+    POS_STEP,
+    YAW_STEP,
+    action_space,
+    check_action,
+    discrete_to_continuous,
+)
+from s2hwm.envs.phases import CLEAR_Z, phase_label
+from s2hwm.envs.tool import (
+    INITIAL_TIP,
+    WORKSPACE_HIGH,
+    WORKSPACE_LOW,
+    YAW_LIMIT,
+    Tool,
+)
+
+
+@dataclass(frozen=True)
+class Setting:
+    transfers: int
+    max_steps: int
+    drop: bool
+
+
+SETTINGS = {
+    "single": Setting(transfers=1, max_steps=300, drop=False),
+    "repeat": Setting(transfers=2, max_steps=800, drop=False),
+    "perturb": Setting(transfers=2, max_steps=800, drop=True),
+}
+OBS_MODES = ("dsa4", "rgb", "state")
+STATE_DIM = 20
+
+STEP_SECONDS = 0.2  # one env step = 48 substeps of 1/240 s (SurRoL)
+SUBSTEPS = 48
+SOLVER_ITERATIONS = 50
+SETTLE_SECONDS = 0.25
+GOAL_XY_TOL = 0.025  # SurRoL's success tolerances (world units)
+GOAL_Z_TOL = 0.02
+STILL_SPEED = 0.02  # block speed (world units / s) counted as still
+STILL_STEPS = 3  # consecutive still steps for a placement to count
+LIFT_FOR_GRASP = 0.01  # friction lift (above the height at activation) that fixes the grasp
+GRASP_FORCE = 20.0  # SurRoL's grasp constraint max force
+DROP_WINDOW = (2, 30)  # perturb: grasp broken after this many carried steps (uniform)
+WS_CENTER = (WORKSPACE_LOW + WORKSPACE_HIGH) / 2
+
+
+class PegTransferEnv(gym.Env):
+    """Surgical peg transfer with a PSM-like tool; see docs/envs.md.
+
+    Args:
+      setting: "single" | "repeat" | "perturb".
+      obs: "dsa4" (uint8 [4, 64, 64]) | "rgb" (uint8 [3, 64, 64]) | "state" (float32 [20]).
+      action_mode: "discrete" (Discrete(9), GAS) | "continuous" (Box(-1, 1, (5,)), SurRoL).
+      seed: used by the first reset() that is not given a seed.
+      randomize: training-time camera / depth-window jitter and GAS image noise (dsa4, rgb).
+      shaping: add GAS's dense terms (step, workspace-limit, slide, out-of-window penalties).
+      virtual_clutch: ignore the agent's actions for this many first steps (GAS: 6).
+      action_noise: uniform noise of this amplitude on the continuous action (GAS: 0.04).
+      max_steps: override the setting's step limit.
+      render_mode: None or "rgb_array" (render() returns a 256 x 256 view).
+    """
+
+    metadata = {"render_modes": ["rgb_array"], "render_fps": 5}
+
+    def __init__(
+        self,
+        setting: str = "single",
+        obs: str = "dsa4",
+        action_mode: str = "discrete",
+        seed: int | None = None,
+        randomize: bool = False,
+        shaping: bool = False,
+        virtual_clutch: int = 0,
+        action_noise: float = 0.0,
+        max_steps: int | None = None,
+        render_mode: str | None = None,
+    ):
+        if setting not in SETTINGS:
+            raise ValueError(f"unknown setting {setting!r}; allowed: {', '.join(SETTINGS)}")
+        if obs not in OBS_MODES:
+            raise ValueError(f"unknown obs {obs!r}; allowed: {', '.join(OBS_MODES)}")
+        if action_mode not in ACTION_MODES:
+            raise ValueError(
+                f"unknown action_mode {action_mode!r}; allowed: {', '.join(ACTION_MODES)}"
+            )
+        if render_mode not in (None, "rgb_array"):
+            raise ValueError(f"unknown render_mode {render_mode!r}; allowed: None, 'rgb_array'")
+        if virtual_clutch < 0 or action_noise < 0:
+            raise ValueError("virtual_clutch and action_noise must be >= 0")
+        self.setting_name = setting
+        self.setting = SETTINGS[setting]
+        self.max_steps = int(max_steps or self.setting.max_steps)
+        self.obs_mode, self.action_mode = obs, action_mode
+        self.randomize, self.shaping = bool(randomize), bool(shaping)
+        self.virtual_clutch, self.action_noise = int(virtual_clutch), float(action_noise)
+        self.render_mode = render_mode
+        self._init_seed = seed
+        self.action_space = action_space(action_mode)
+        if obs == "dsa4":
+            self.observation_space = spaces.Box(0, 255, (4, 64, 64), np.uint8)
+        elif obs == "rgb":
+            self.observation_space = spaces.Box(0, 255, (3, 64, 64), np.uint8)
+        else:
+            self.observation_space = spaces.Box(-np.inf, np.inf, (STATE_DIM,), np.float32)
+        self._build_world()
+        self._needs_reset = True
+        self._noise = dsa.ImageNoise()
+
+    # ----------------------------------------------------------------- world construction
+    def _build_world(self) -> None:
+        self.client = c = p.connect(p.DIRECT)
+        p.setGravity(0, 0, -9.81, physicsClientId=c)
+        p.setPhysicsEngineParameter(
+            fixedTimeStep=STEP_SECONDS,
+            numSubSteps=SUBSTEPS,
+            numSolverIterations=SOLVER_ITERATIONS,
+            deterministicOverlappingPairs=1,
+            physicsClientId=c,
+        )
+        _, self.board, self.pegs = scene.create_board_and_pegs(c)
+        self.blocks = [scene.create_block(c, scene.TARGET_RGBA)]
+        self.blocks += [scene.create_block(c, scene.DISTRACTOR_RGBA) for _ in range(3)]
+        self.target = self.blocks[0]
+        self.tool = Tool(c)
+        for body in [self.board, *self.pegs]:
+            self.tool.ignore_collisions_with(body)
+        self.camera = dsa.Camera(c)
+        corners = np.array(
+            [[x, y, z] for x in (0, 1) for y in (0, 1) for z in (0, 1)], dtype=np.float64
+        )
+        self._ws_corners = WORKSPACE_LOW + corners * (WORKSPACE_HIGH - WORKSPACE_LOW)
+        self._big_camera = None
+        self._grasp_cid: int | None = None
+
+    def close(self) -> None:
+        if getattr(self, "client", None) is not None:
+            p.disconnect(self.client)
+            self.client = None
+
+    # ----------------------------------------------------------------- reset
+    def reset(self, *, seed: int | None = None, options: dict | None = None):
+        if seed is None and self._init_seed is not None:
+            seed, self._init_seed = self._init_seed, None
+        super().reset(seed=seed)
+        rng = self.np_random
+        c = self.client
+        self._release_grasp()
+        # SurRoL's randomisation: goal on pegs 0-5, the four blocks on pegs 6-11, yaw +-30 deg.
+        self.goal_peg = int(rng.integers(6))
+        sources = rng.permutation(np.arange(6, 12))[:4]
+        yaws = rng.uniform(-math.pi / 6, math.pi / 6, size=4)
+        self.block_pegs = [int(s) for s in sources]
+        for block, peg, yaw in zip(self.blocks, sources, yaws):
+            x, y = scene.PEG_XY[peg]
+            p.resetBasePositionAndOrientation(
+                block,
+                (x, y, scene.BLOCK_REST_Z + 0.002),
+                (0, 0, math.sin(yaw / 2), math.cos(yaw / 2)),
+                physicsClientId=c,
+            )
+            p.resetBaseVelocity(block, (0, 0, 0), (0, 0, 0), physicsClientId=c)
+            p.changeDynamics(
+                block, -1, activationState=p.ACTIVATION_STATE_WAKE_UP, physicsClientId=c
+            )
+        self.tool.reset(INITIAL_TIP, 0.0, jaw_open=True)
+        p.setPhysicsEngineParameter(
+            fixedTimeStep=SETTLE_SECONDS,
+            numSubSteps=int(round(SETTLE_SECONDS * 240)),
+            physicsClientId=c,
+        )
+        p.stepSimulation(physicsClientId=c)
+        p.setPhysicsEngineParameter(
+            fixedTimeStep=STEP_SECONDS, numSubSteps=SUBSTEPS, physicsClientId=c
+        )
+        for block in self.blocks:  # resting blocks sleep until the tool touches them
+            p.changeDynamics(block, -1, activationState=p.ACTIVATION_STATE_SLEEP, physicsClientId=c)
+        # Camera and depth windows (jittered per episode only with randomize=True).
+        eye, target = dsa.EYE.copy(), dsa.TARGET.copy()
+        self._zoom_width, self._zoom_shift = dsa.ZOOM_DEPTH_WIDTH, 0.0
+        if self.randomize:
+            eye += rng.uniform(-0.02, 0.02, 3)
+            target += rng.uniform(-0.02, 0.02, 3)
+            self._zoom_width *= rng.uniform(0.9, 1.1)
+            self._zoom_shift = rng.uniform(-0.1, 0.1) * self._zoom_width
+        self.camera.set_pose(eye, target)
+        lo, hi = self.camera.depth_range(self._ws_corners)
+        if self.randomize:
+            w = (hi - lo) * rng.uniform(0.9, 1.1)
+            mid = (hi + lo) / 2 + rng.uniform(-0.1, 0.1) * (hi - lo)
+            lo, hi = mid - w / 2, mid + w / 2
+        self._global_range = (lo, hi)
+        # Episode state.
+        self.jaw_open = True
+        self.steps = 0
+        self.transfers_done = 0
+        self.still_steps = 0
+        self.activated = False
+        self.activation_z = 0.0
+        self.lifted_clear = False
+        self.carried_steps = 0
+        self.dropped = False
+        self.drop_step: int | None = None
+        self._drop_after = int(rng.integers(DROP_WINDOW[0], DROP_WINDOW[1] + 1))
+        self._needs_reset = False
+        self._read_state()
+        return self._observation(), self._info()
+
+    # ----------------------------------------------------------------- step
+    def step(self, action):
+        if self._needs_reset:
+            raise ResetNeeded(
+                "step() called on a PegTransfer episode that has ended (terminated or "
+                "truncated) or was never reset; call reset() first"
+            )
+        a = check_action(action, self.action_space)
+        if self.action_mode == "discrete":
+            vec, self.jaw_open = discrete_to_continuous(a, self.jaw_open)
+        else:
+            vec = a.copy()
+            self.jaw_open = bool(vec[4] >= 0)
+        if self.action_noise > 0:
+            vec[:4] += self.np_random.uniform(-self.action_noise, self.action_noise, 4)
+            vec[:4] = np.clip(vec[:4], -1, 1)
+        if self.steps < self.virtual_clutch:
+            vec[:4] = 0.0
+        self.steps += 1
+
+        raw = self.tool.target + vec[:3] * POS_STEP
+        tip = np.clip(raw, WORKSPACE_LOW, WORKSPACE_HIGH)
+        hit_limit = bool(np.any(tip != raw))
+        yaw = float(np.clip(self.tool.yaw + vec[3] * YAW_STEP, -YAW_LIMIT, YAW_LIMIT))
+        if self.jaw_open:
+            self._release_grasp()
+        self.tool.command(tip, yaw, self.jaw_open)
+        p.stepSimulation(physicsClientId=self.client)
+        self._read_state()
+        self._update_grasp()
+        self._maybe_drop()
+        self._read_state()
+
+        reward = 0.0
+        terminated = False
+        if self._placed():
+            self.still_steps += 1
+        else:
+            self.still_steps = 0
+        if self.still_steps >= STILL_STEPS:
+            self.transfers_done += 1
+            self.still_steps = 0
+            reward += 1.0
+            if self.transfers_done >= self.setting.transfers:
+                terminated = True
+            else:
+                self._new_goal()
+        if self.shaping:
+            reward += self._shaping(hit_limit)
+        truncated = not terminated and self.steps >= self.max_steps
+        self._needs_reset = terminated or truncated
+        return self._observation(), reward, terminated, truncated, self._info()
+
+    # ----------------------------------------------------------------- task logic
+    def _read_state(self) -> None:
+        c = self.client
+        pos, orn = p.getBasePositionAndOrientation(self.target, physicsClientId=c)
+        self.block_pos, self.block_orn = np.array(pos), orn
+        self.block_vel = np.array(p.getBaseVelocity(self.target, physicsClientId=c)[0])
+        self.tip_pos, self.tip_yaw = self.tool.tip_pose()
+
+    def _jaw_contacts(self) -> tuple[bool, bool]:
+        c, tool = self.client, self.tool.body
+        return tuple(
+            len(p.getContactPoints(tool, self.target, link, physicsClientId=c)) > 0
+            for link in self.tool.jaw_links
+        )
+
+    def _update_grasp(self) -> None:
+        """SurRoL's rule: closing with both jaws on the block activates the grasp; once the
+        block has been lifted by friction a fixed constraint holds it; losing contact (or
+        opening, see step) releases it."""
+        if self.jaw_open:
+            return
+        left, right = self._jaw_contacts()
+        if not self.activated:
+            if left and right:
+                self.activated = True
+                self.activation_z = float(self.block_pos[2])
+                self.lifted_clear = False
+            return
+        if not (left or right):
+            self._release_grasp()
+            return
+        if self._grasp_cid is None and self.block_pos[2] > self.activation_z + LIFT_FOR_GRASP:
+            self._attach()
+        if self.block_pos[2] > scene.BLOCK_REST_Z + CLEAR_Z:
+            self.lifted_clear = True
+
+    def _attach(self) -> None:
+        c = self.client
+        tpos, torn = p.getBasePositionAndOrientation(self.tool.body, physicsClientId=c)
+        inv_pos, inv_orn = p.invertTransform(tpos, torn)
+        rel_pos, rel_orn = p.multiplyTransforms(inv_pos, inv_orn, self.block_pos, self.block_orn)
+        self._grasp_cid = p.createConstraint(
+            self.tool.body,
+            -1,
+            self.target,
+            -1,
+            p.JOINT_FIXED,
+            (0, 0, 0),
+            rel_pos,
+            (0, 0, 0),
+            rel_orn,
+            (0, 0, 0, 1),
+            physicsClientId=c,
+        )
+        p.changeConstraint(self._grasp_cid, maxForce=GRASP_FORCE, physicsClientId=c)
+
+    def _release_grasp(self) -> None:
+        if self._grasp_cid is not None:
+            p.removeConstraint(self._grasp_cid, physicsClientId=self.client)
+            self._grasp_cid = None
+        self.activated = False
+
+    def body_position(self, body: int) -> np.ndarray:
+        return np.array(p.getBasePositionAndOrientation(body, physicsClientId=self.client)[0])
+
+    @property
+    def held(self) -> bool:
+        return self.activated
+
+    def _maybe_drop(self) -> None:
+        """Perturb setting: break the grasp once, at a random carried step of transfer 2."""
+        if not (self.setting.drop and self.transfers_done == 1 and not self.dropped):
+            return
+        if self._grasp_cid is None:
+            return
+        self.carried_steps += 1
+        if self.carried_steps >= self._drop_after:
+            self._release_grasp()
+            # The jaws spring open (the held jaw flag follows), so the block falls.
+            self.jaw_open = True
+            self.tool.command(self.tool.target, self.tool.yaw, True)
+            self.dropped = True
+            self.drop_step = self.steps
+
+    def _placed(self) -> bool:
+        if self.activated or not self.jaw_open:
+            return False
+        goal = self.goal_position
+        d = self.block_pos - goal
+        return bool(
+            np.hypot(d[0], d[1]) < GOAL_XY_TOL
+            and abs(d[2]) < GOAL_Z_TOL
+            and np.linalg.norm(self.block_vel) < STILL_SPEED
+        )
+
+    def _new_goal(self) -> None:
+        choices = [k for k in range(6) if k != self.goal_peg]
+        self.goal_peg = int(choices[int(self.np_random.integers(len(choices)))])
+
+    @property
+    def goal_position(self) -> np.ndarray:
+        x, y = scene.PEG_XY[self.goal_peg]
+        return np.array([x, y, scene.BLOCK_REST_Z])
+
+    def grasp_target(self) -> np.ndarray:
+        """The wall grasp point nearest the tool (for phases and the oracle)."""
+        pts, _ = scene.grasp_points(self.block_pos, self.block_orn)
+        return pts[np.argmin(np.linalg.norm(pts - self.tip_pos, axis=1))]
+
+    @property
+    def phase(self) -> str:
+        return phase_label(
+            self.tip_pos,
+            self.grasp_target(),
+            self.block_pos,
+            self.goal_position,
+            self.held,
+            self.lifted_clear,
+        )
+
+    def _shaping(self, hit_limit: bool) -> float:
+        # GAS's dense terms (off by default): step cost, workspace limit, block sliding while
+        # not grasped, target outside the zoom window.
+        r = -0.001
+        if hit_limit:
+            r -= 0.01
+        if not self.held and np.linalg.norm(self.block_vel[:2]) > 0.05:
+            r -= 0.01
+        ndc, _ = self.camera.project(np.stack([self.tip_pos, self.block_pos]))
+        win = self.camera.zoom_window(ndc[0])
+        if np.any(np.abs(ndc[1] - win) > dsa.ZOOM_FRACTION):
+            r -= 0.005
+        return r
+
+    def _info(self) -> dict:
+        return {
+            "is_success": self.transfers_done >= self.setting.transfers,
+            "transfers_done": self.transfers_done,
+            "phase": self.phase,
+            "grasped": self.held,
+            "dropped": self.dropped,
+            "goal_peg": self.goal_peg,
+        }
+
+    # ----------------------------------------------------------------- observations
+    def state_vector(self) -> np.ndarray:
+        rot = np.array(p.getMatrixFromQuaternion(self.block_orn)).reshape(3, 3)
+        block_yaw = math.atan2(rot[1, 0], rot[0, 0])
+        v = np.concatenate(
+            [
+                self.tip_pos - WS_CENTER,
+                [math.sin(self.tip_yaw), math.cos(self.tip_yaw)],
+                [1.0 if self.jaw_open else -1.0, self.tool.jaw_angle() / math.radians(20)],
+                self.block_pos - WS_CENTER,
+                [math.sin(3 * block_yaw), math.cos(3 * block_yaw), rot[2, 2]],
+                self.block_pos - self.tip_pos,
+                self.goal_position - WS_CENTER,
+                [1.0 if self.held else 0.0],
+            ]
+        )
+        return v.astype(np.float32)
+
+    def _observation(self) -> np.ndarray:
+        if self.obs_mode == "state":
+            return self.state_vector()
+        if self.obs_mode == "rgb":
+            rgb, _, _ = self.camera.render()
+            return np.ascontiguousarray(rgb.transpose(2, 0, 1))
+        obs = self.dsa4()
+        if self.randomize:
+            obs = self._noise(obs, self.np_random)
+        return obs
+
+    def dsa4(self, debug: dict | None = None) -> np.ndarray:
+        """The four DSA4-depth channels; fills `debug` with intermediate images if given."""
+        cam = self.camera
+        goal_top = self.goal_position.copy()
+        goal_top[2] = scene.PEG_Z + scene.PEG_LENGTH / 2
+        ndc, depth = cam.project(np.stack([self.tip_pos, self.block_pos, goal_top]))
+        window = cam.zoom_window(ndc[0])
+        _, gdepth, _ = cam.render()
+        _, zdepth, zseg = cam.render_zoom(ndc[0])
+        ids = {
+            "tool": self.tool.body,
+            "shaft": self.tool.shaft,
+            "block": self.target,
+            "goal": self.pegs[self.goal_peg],
+        }
+        masks = dsa.mask_classes(zseg, ids)
+        px = cam.ndc_to_pixel(ndc)
+        ch0 = dsa.spotlight_channel(
+            cam.size, window, {"tip": px[0], "block": px[1], "goal": px[2]}, self.jaw_open
+        )
+        center = depth[0] + self._zoom_shift
+        zlo, zhi = center - self._zoom_width / 2, center + self._zoom_width / 2
+        ch1 = dsa.zoom_depth_channel(
+            zdepth, masks["tip"] | masks["base"] | masks["block"], zlo, zhi
+        )
+        ch2 = dsa.mask_id_channel(masks)
+        ch3 = dsa.depth_to_uint8(gdepth, *self._global_range)
+        if debug is not None:
+            debug.update(
+                tip_ndc=ndc[0],
+                window=window,
+                masks=masks,
+                zoom_depth=zdepth,
+                global_depth=gdepth,
+                zoom_range=(zlo, zhi),
+                global_range=self._global_range,
+                tip_px=px[0],
+            )
+        return np.stack([ch0, ch1, ch2, ch3])
+
+    def render(self):
+        if self.render_mode != "rgb_array":
+            return None
+        return self.camera.render(size=256)[0]

@@ -1,0 +1,116 @@
+"""Two tiny Gymnasium tasks for fast learning tests of the agents (no physics, no images).
+
+Corridor: walk to the far end of a 1-D corridor (reward 1 there, then terminate).
+KeyDoor: two stages on a 1-D corridor: first visit the key cell, then the door cell; reward 1
+at the door with the key held. info["phase"] is "key" before the key is picked up, "door"
+after, so hierarchical agents can be checked against the two stages.
+"""
+
+from __future__ import annotations
+
+import gymnasium as gym
+import numpy as np
+from gymnasium import spaces
+
+
+def _check(action, n: int) -> int:
+    if isinstance(action, bool | np.bool_) or not isinstance(action, int | np.integer):
+        if not (
+            isinstance(action, np.ndarray) and action.shape == () and action.dtype.kind in "iu"
+        ):
+            raise ValueError(f"action {action!r} is not an integer; allowed: 0..{n - 1}")
+    a = int(action)
+    if not 0 <= a < n:
+        raise ValueError(f"action {a} is outside Discrete({n}); allowed: 0..{n - 1}")
+    return a
+
+
+class Corridor(gym.Env):
+    """Cells 0..length-1, start at 0; actions 0 left, 1 stay, 2 right.
+
+    Observation: float32 one-hot of the position. Reward 1 on reaching the last cell
+    (terminated); truncated after 4 x length steps.
+    """
+
+    metadata = {"render_modes": []}
+
+    def __init__(self, length: int = 7, max_steps: int | None = None):
+        if length < 2:
+            raise ValueError(f"length {length} too small; allowed: >= 2")
+        self.length = int(length)
+        self.max_steps = int(max_steps or 4 * length)
+        self.observation_space = spaces.Box(0.0, 1.0, (self.length,), np.float32)
+        self.action_space = spaces.Discrete(3)
+        self.pos = 0
+        self.t = 0
+
+    def _obs(self) -> np.ndarray:
+        o = np.zeros(self.length, np.float32)
+        o[self.pos] = 1.0
+        return o
+
+    def reset(self, *, seed=None, options=None):
+        super().reset(seed=seed)
+        self.pos, self.t = 0, 0
+        return self._obs(), {"phase": "goal", "is_success": False}
+
+    def step(self, action):
+        a = _check(action, 3)
+        self.pos = int(np.clip(self.pos + a - 1, 0, self.length - 1))
+        self.t += 1
+        done = self.pos == self.length - 1
+        return (
+            self._obs(),
+            1.0 if done else 0.0,
+            done,
+            (not done) and self.t >= self.max_steps,
+            {"phase": "goal", "is_success": done},
+        )
+
+
+class KeyDoor(gym.Env):
+    """1-D corridor with the key at cell `key` and the door at the last cell; start at 0.
+
+    Actions 0 left, 1 right. Observation: float32 [one-hot position (length), key flag].
+    Reward 1 (terminated) on the door cell with the key; truncated after 4 x length steps.
+    The default key cell (length - 2 from the door side... i.e. cell 3 of 6) makes the agent
+    pass the key on its way, but with `key=0` and `start` in the middle it must go back first.
+    """
+
+    metadata = {"render_modes": []}
+
+    def __init__(self, length: int = 6, key: int = 0, start: int = 2, max_steps: int | None = None):
+        if length < 3 or not (0 <= key < length - 1) or not (0 <= start < length - 1):
+            raise ValueError(
+                f"bad KeyDoor layout (length={length}, key={key}, start={start}); allowed: "
+                "length >= 3, 0 <= key, start < length - 1"
+            )
+        self.length, self.key, self.start = int(length), int(key), int(start)
+        self.max_steps = int(max_steps or 4 * length)
+        self.observation_space = spaces.Box(0.0, 1.0, (self.length + 1,), np.float32)
+        self.action_space = spaces.Discrete(2)
+        self.pos, self.has_key, self.t = self.start, False, 0
+
+    def _obs(self) -> np.ndarray:
+        o = np.zeros(self.length + 1, np.float32)
+        o[self.pos] = 1.0
+        o[-1] = float(self.has_key)
+        return o
+
+    def _info(self, success: bool = False) -> dict:
+        return {"phase": "door" if self.has_key else "key", "is_success": success}
+
+    def reset(self, *, seed=None, options=None):
+        super().reset(seed=seed)
+        self.pos, self.has_key, self.t = self.start, self.start == self.key, 0
+        return self._obs(), self._info()
+
+    def step(self, action):
+        a = _check(action, 2)
+        self.pos = int(np.clip(self.pos + (1 if a == 1 else -1), 0, self.length - 1))
+        self.t += 1
+        if self.pos == self.key:
+            self.has_key = True
+        done = self.has_key and self.pos == self.length - 1
+        truncated = (not done) and self.t >= self.max_steps
+        return self._obs(), 1.0 if done else 0.0, done, truncated, self._info(done)

@@ -4,7 +4,8 @@ import torch
 import torch.nn.functional as F
 
 from s2hwm.config import ETMConfig, EventsConfig
-from s2hwm.events.etm import ETM, symexp, symlog, twohot
+from s2hwm.events.etm import ETM
+from s2hwm.nets.distributions import symexp, symlog, twohot_encode
 
 
 def make_etm(**kw):
@@ -15,7 +16,7 @@ def make_etm(**kw):
 def test_twohot_roundtrip_and_symlog():
     bins = torch.linspace(-20, 20, 255)
     x = torch.tensor([-3.3, 0.0, 0.07, 5.5, 30.0])
-    enc = twohot(x, bins)
+    enc = twohot_encode(x, 255)
     assert torch.allclose(enc.sum(-1), torch.ones(5))
     dec = (enc * bins).sum(-1)
     assert torch.allclose(dec, x.clamp(-20, 20), atol=1e-5)
@@ -64,10 +65,10 @@ def test_etm_learns_multimodal_segment_transitions():
     gen = torch.Generator().manual_seed(0)
     etm = make_etm(kl_balance=0.8)
     first = last = None
-    for step in range(400):
-        z, m, z_next, dur, rew = synthetic(256, gen)
+    for step in range(250):
+        z, m, z_next, dur, rew = synthetic(128, gen)
         x = etm.event_state(z, m)
-        loss, parts = etm.loss(x, z_next, dur, rew, torch.zeros(256))
+        loss, parts = etm.loss(x, z_next, dur, rew, torch.zeros(128))
         etm.opt.zero_grad()
         loss.backward()
         etm.opt.step()

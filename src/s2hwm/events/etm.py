@@ -19,26 +19,15 @@ from torch import Tensor, nn
 
 from s2hwm.events.acceptance import accept_etm
 from s2hwm.events.segments import etm_segments, gather_time
-
-
-def symlog(x: Tensor) -> Tensor:
-    return torch.sign(x) * torch.log1p(x.abs())
-
-
-def symexp(x: Tensor) -> Tensor:
-    return torch.sign(x) * torch.expm1(x.abs())
-
-
-def twohot(x: Tensor, bins: Tensor) -> Tensor:
-    """Twohot encoding of x [...] over sorted bins [K] -> [..., K] (weights sum to 1)."""
-    x = x.clamp(bins[0], bins[-1])
-    hi = torch.searchsorted(bins, x.contiguous(), right=False).clamp(1, len(bins) - 1)
-    lo = hi - 1
-    w_hi = (x - bins[lo]) / (bins[hi] - bins[lo])
-    out = torch.zeros(*x.shape, len(bins), device=x.device, dtype=x.dtype)
-    out.scatter_(-1, lo.unsqueeze(-1), (1 - w_hi).unsqueeze(-1))
-    out.scatter_add_(-1, hi.unsqueeze(-1), w_hi.unsqueeze(-1))
-    return out
+from s2hwm.nets.distributions import (
+    categorical_kl,
+    onehot_mode,
+    symexp,
+    symlog,
+    twohot_expectation,
+    twohot_nll,
+    unimix_logp,
+)
 
 
 def mlp(inp: int, units: int, layers: int) -> nn.Sequential:
@@ -46,18 +35,6 @@ def mlp(inp: int, units: int, layers: int) -> nn.Sequential:
     for i in range(layers):
         mods += [nn.Linear(inp if i == 0 else units, units), nn.LayerNorm(units), nn.SiLU()]
     return nn.Sequential(*mods)
-
-
-def _unimix_logits(logits: Tensor, unimix: float) -> Tensor:
-    probs = F.softmax(logits, -1)
-    probs = (1 - unimix) * probs + unimix / probs.shape[-1]
-    return torch.log(probs)
-
-
-def categorical_kl(logits_p: Tensor, logits_q: Tensor) -> Tensor:
-    """KL(p || q) for log-probability tensors [..., K] -> [...]."""
-    p = logits_p.exp()
-    return (p * (logits_p - logits_q)).sum(-1)
 
 
 class ETM(nn.Module):
@@ -88,9 +65,8 @@ class ETM(nn.Module):
         self.body = mlp(xdim + cfg.modes, cfg.units, cfg.layers)
         self.z_head = nn.Linear(cfg.units, zdim)
         # Durations are integers in [0, max_len]: twohot on integer bins is a categorical.
-        self.register_buffer("dur_bins", torch.arange(max_len + 1, dtype=torch.float32))
+        self.max_len = max_len
         self.dur_head = nn.Linear(cfg.units, max_len + 1)
-        self.register_buffer("rew_bins", torch.linspace(-20.0, 20.0, reward_bins))
         self.rew_head = nn.Linear(cfg.units, reward_bins)
         self.cont_head = nn.Linear(cfg.units, 1)
         for head in (self.rew_head,):  # zero-init twohot reward output (DreamerV3)
@@ -105,17 +81,17 @@ class ETM(nn.Module):
         return torch.cat(parts, -1)
 
     def prior_logits(self, x: Tensor) -> Tensor:
-        return _unimix_logits(self.prior_net(x), self.unimix)
+        return unimix_logp(self.prior_net(x), self.unimix)
 
     def post_logits(self, x: Tensor, z_next: Tensor) -> Tensor:
-        return _unimix_logits(self.post_net(torch.cat([x, z_next], -1)), self.unimix)
+        return unimix_logp(self.post_net(torch.cat([x, z_next], -1)), self.unimix)
 
     def heads(self, x: Tensor, u: Tensor) -> dict[str, Tensor]:
         """Eq. (etm-transition): logits of z^, duration and reward, and continuation logit."""
         feat = self.body(torch.cat([x, u], -1))
         z_logits = self.z_head(feat).reshape(*feat.shape[:-1], self.stoch, self.classes)
         return {
-            "z": _unimix_logits(z_logits, self.unimix),
+            "z": unimix_logp(z_logits, self.unimix),
             "duration": self.dur_head(feat),
             "reward": self.rew_head(feat),
             "cont": self.cont_head(feat).squeeze(-1),
@@ -131,9 +107,9 @@ class ETM(nn.Module):
         mode = self.prior_logits(x).argmax(-1)
         u = F.one_hot(mode, self.modes).float()
         out = self.heads(x, u)
-        z = F.one_hot(out["z"].argmax(-1), self.classes).float().flatten(-2)
-        dur = (F.softmax(out["duration"], -1) * self.dur_bins).sum(-1).clamp(min=1.0)
-        rew = symexp((F.softmax(out["reward"], -1) * self.rew_bins).sum(-1))
+        z = onehot_mode(out["z"]).flatten(-2)
+        dur = twohot_expectation(out["duration"], 0.0, float(self.max_len)).clamp(min=1.0)
+        rew = symexp(twohot_expectation(out["reward"]))
         return {"z": z, "duration": dur, "reward": rew, "cont": torch.sigmoid(out["cont"])}
 
     @torch.no_grad()
@@ -174,10 +150,8 @@ class ETM(nn.Module):
         u = sample + probs - probs.detach()
         out = self.heads(x, u)
         loss_state = -(z_next_probs * out["z"]).sum((-2, -1))
-        dur_target = twohot(duration.clamp(max=float(self.dur_bins[-1])), self.dur_bins)
-        loss_duration = -(dur_target * F.log_softmax(out["duration"], -1)).sum(-1)
-        rew_target = twohot(symlog(reward), self.rew_bins)
-        loss_reward = -(rew_target * F.log_softmax(out["reward"], -1)).sum(-1)
+        loss_duration = twohot_nll(out["duration"], duration, 0.0, float(self.max_len))
+        loss_reward = twohot_nll(out["reward"], symlog(reward))
         loss_cont = F.binary_cross_entropy_with_logits(
             out["cont"], 1.0 - terminal, reduction="none"
         )

@@ -1,0 +1,532 @@
+"""Hierarchical S²-HWM agent: codebook, manager, worker, event-extended bootstrap (DESIGN.md 7).
+
+Eq. (hierarchical-policy): at accepted update points tau_i the manager samples a code
+c_i ~ pi_M(. | F_i), F_i = f_{tau_i}, whose decoded goal eta_i = E(c_i) conditions the worker
+a_t ~ pi_W(. | f_t, eta_i) until the next update. Update points come from the manager's
+acceptance rule applied to the world model's event evidence g_t, in the environment and in
+imagination alike (events/acceptance.py).
+
+Learning, per replayed batch:
+1. world model (its own loss), 2. ETM on accepted ETM segments (events/etm.py), 3. goal
+autoencoder on h at accepted manager boundaries, 4. imagination from every posterior state
+with the hierarchical policy; worker lambda-returns cut at goal switches, manager semi-MDP
+returns with the terminal bootstrap B_M = (1 - omega) B_short + omega B_event
+(agents/manager_returns.py).
+
+The manager keeps one critic per reward (extrinsic, exploration), each with its own return
+normaliser, and sums their normalised advantages with the hierarchy weights (Director). Only
+the extrinsic critic gets the event-extended bootstrap: the ETM predicts extrinsic segment
+rewards, not exploration bonuses.
+"""
+
+from __future__ import annotations
+
+import copy
+import math
+
+import gymnasium as gym
+import numpy as np
+import torch
+import torch.nn.functional as F
+from torch import Tensor, nn
+
+from s2hwm.agents.manager_returns import (
+    event_bootstrap,
+    manager_bootstrap,
+    manager_returns,
+    maxcos,
+    worker_returns,
+)
+from s2hwm.agents.returns import ReturnNormalizer, discount_weights
+from s2hwm.config import ActorCriticConfig, Config, WorldModelConfig
+from s2hwm.events.acceptance import ManagerSchedule
+from s2hwm.events.etm import ETM
+from s2hwm.events.segments import next_boundary_index
+from s2hwm.nets.distributions import (
+    BoundedNormal,
+    OneHotCategorical,
+    exp_noise,
+    race_sample,
+    straight_through,
+)
+from s2hwm.nets.layers import MLP
+from s2hwm.world_model.heads import ScalarHead
+from s2hwm.world_model.world_model import WorldModel
+
+State = dict[str, Tensor]
+
+
+class Critic(nn.Module):
+    """Twohot critic (the flat agent's ScalarHead) with its slow EMA copy as a regulariser."""
+
+    def __init__(self, in_size: int, ac: ActorCriticConfig, wm_cfg: WorldModelConfig):
+        super().__init__()
+        self.ac = ac
+        self.net = ScalarHead(in_size, wm_cfg)
+        self.slow = copy.deepcopy(self.net).requires_grad_(False)
+
+    def value(self, x: Tensor) -> Tensor:
+        return self.net(x).mean
+
+    def loss(self, x: Tensor, target: Tensor, weight: Tensor) -> Tensor:
+        """Weighted twohot NLL of the return plus -log p(sg(v_slow)) (DreamerV3). x [H, N, F]."""
+        x = x.detach()
+        dist = self.net(x)
+        with torch.no_grad():
+            slow = self.slow(x).mean
+        nll = -dist.log_prob(target.detach()) - self.ac.slow_critic_reg * dist.log_prob(slow)
+        return (weight.detach() * nll).mean()
+
+    @torch.no_grad()
+    def update_slow(self) -> None:
+        torch._foreach_lerp_(
+            list(self.slow.parameters()), list(self.net.parameters()), self.ac.slow_critic_rate
+        )
+
+
+def _normalizer(ac: ActorCriticConfig) -> ReturnNormalizer:
+    return ReturnNormalizer(ac.retnorm_decay, ac.retnorm_low, ac.retnorm_high, ac.retnorm_limit)
+
+
+class GoalAutoencoder(nn.Module):
+    """Codebook E: h -> one categorical over `codes` (straight-through) -> goal in h-space.
+
+    Loss = ||dec(enc(h)) - h||^2 + beta KL(enc(h) || uniform), beta adapted so that the KL
+    stays near its target (Director).
+    """
+
+    def __init__(
+        self, deter: int, codes: int, units: int, layers: int, kl_target: float, act, norm
+    ):
+        super().__init__()
+        self.codes = codes
+        self.enc = MLP([deter], units, layers, out=codes, act=act, norm=norm)
+        self.dec = MLP([codes], units, layers, out=deter, act=act, norm=norm)
+        # KL(q || uniform) <= log(codes): a target above that could never be met (the debug
+        # preset's 16 codes give at most 2.77 nats), so it is capped at 90% of the maximum.
+        self.kl_target = min(kl_target, 0.9 * math.log(codes))
+        self.register_buffer("beta", torch.tensor(1.0))
+
+    def encode(self, h: Tensor) -> Tensor:
+        """h [..., D] -> log-probabilities over codes [..., C]."""
+        return F.log_softmax(self.enc(h).float(), -1)
+
+    def decode(self, code: Tensor) -> Tensor:
+        """One-hot code [..., C] -> goal eta [..., D]: eta_i = E(c_i)."""
+        return self.dec(code)
+
+    def loss(self, h: Tensor) -> tuple[Tensor, dict[str, Tensor]]:
+        """h [M, D] (no gradient into h)."""
+        h = h.detach()
+        logp = self.encode(h)
+        probs = logp.exp()
+        code = straight_through(race_sample(probs, exp_noise(probs.shape, h.device)), probs)
+        recon = ((self.decode(code) - h) ** 2).sum(-1)
+        kl = (probs * (logp + math.log(self.codes))).sum(-1)
+        loss = (recon + self.beta * kl).mean()
+        return loss, {"goal/recon": recon.mean().detach(), "goal/kl": kl.mean().detach()}
+
+    @torch.no_grad()
+    def adapt(self, kl: float, rate: float = 0.02) -> None:
+        # Multiplicative controller holding KL within 10% of the target (Director-style).
+        if kl > 1.1 * self.kl_target:
+            self.beta.mul_(1 + rate)
+        elif kl < 0.9 * self.kl_target:
+            self.beta.div_(1 + rate)
+        self.beta.clamp_(1e-4, 1e4)
+
+    @torch.no_grad()
+    def novelty(self, h: Tensor) -> Tensor:
+        """Exploration reward: reconstruction error of h through its most likely code. [..., D]"""
+        code = F.one_hot(self.encode(h).argmax(-1), self.codes).float()
+        return ((self.decode(code) - h) ** 2).sum(-1)
+
+
+class HierarchicalAgent(nn.Module):
+    """Manager-worker agent on the context world model; the Agent interface of agents/flat.py."""
+
+    def __init__(self, cfg: Config, obs_space: gym.Space, act_space: gym.Space):
+        super().__init__()
+        self.cfg = cfg
+        wm_cfg, ac, hc = cfg.world_model, cfg.actor_critic, cfg.hierarchy
+        self.wm = WorldModel(wm_cfg, obs_space, act_space)
+        self.discrete = isinstance(act_space, gym.spaces.Discrete)
+        self.action_size = self.wm.action_size
+        if not self.discrete:
+            low = torch.as_tensor(act_space.low, dtype=torch.float32)
+            high = torch.as_tensor(act_space.high, dtype=torch.float32)
+            if not (torch.isfinite(low).all() and torch.isfinite(high).all()):
+                low, high = -torch.ones_like(low), torch.ones_like(high)
+            self.register_buffer("act_low", low)
+            self.register_buffer("act_high", high)
+        fs, D = self.wm.feat_size, wm_cfg.deter
+        units, layers, act, norm = wm_cfg.units, wm_cfg.mlp_layers, wm_cfg.act, wm_cfg.norm
+        self.codes = hc.codes
+        self.goal_ae = GoalAutoencoder(
+            D, hc.codes, hc.goal_units, max(1, layers), hc.goal_kl_target, act, norm
+        )
+        self.manager = MLP([fs], units, layers, out=hc.codes, act=act, norm=norm)
+        worker_out = self.action_size if self.discrete else 2 * self.action_size
+        self.worker = MLP([fs, D], units, layers, out=worker_out, act=act, norm=norm)
+        self.worker_critic = Critic(fs + D, ac, wm_cfg)
+        self.manager_critic = Critic(fs, ac, wm_cfg)  # extrinsic reward
+        self.expl_critic = Critic(fs, ac, wm_cfg)  # exploration reward
+        self.worker_norm = _normalizer(ac)
+        self.manager_norm = _normalizer(ac)
+        self.expl_norm = _normalizer(ac)
+        self.schedule = ManagerSchedule(cfg.events)
+        self.use_etm = cfg.etm.enabled and wm_cfg.context
+        if self.use_etm:
+            self.etm = ETM(
+                cfg.etm,
+                stoch=wm_cfg.stoch,
+                classes=wm_cfg.classes,
+                context_size=wm_cfg.context_size,
+                max_len=cfg.events.etm_max_len,
+                reward_bins=wm_cfg.bins,
+                unimix=wm_cfg.unimix,
+            )
+        self.wm_opt = torch.optim.Adam(self.wm.parameters(), lr=wm_cfg.lr, eps=wm_cfg.eps)
+        self.goal_opt = torch.optim.Adam(self.goal_ae.parameters(), lr=wm_cfg.lr, eps=wm_cfg.eps)
+        actor_params = list(self.manager.parameters()) + list(self.worker.parameters())
+        self.actor_opt = torch.optim.Adam(actor_params, lr=ac.actor_lr, eps=ac.eps)
+        critic_params = [
+            p
+            for c in (self.worker_critic, self.manager_critic, self.expl_critic)
+            for p in c.net.parameters()
+        ]
+        self.critic_opt = torch.optim.Adam(critic_params, lr=ac.critic_lr, eps=ac.eps)
+        self.device = torch.device(cfg.train.device)
+        self.to(self.device)
+
+    # ------------------------------------------------------------------------- policies
+    def manager_dist(self, feat: Tensor) -> OneHotCategorical:
+        return OneHotCategorical(self.manager(feat), self.cfg.actor_critic.unimix)
+
+    def worker_dist(self, feat: Tensor, goal: Tensor):
+        out = self.worker(feat, goal)
+        if self.discrete:
+            return OneHotCategorical(out, self.cfg.actor_critic.unimix)
+        mean, std = out.chunk(2, -1)
+        return BoundedNormal(mean, std)
+
+    def _decode(self, code: Tensor) -> Tensor:
+        """Code indices [N] -> goals [N, D]."""
+        return self.goal_ae.decode(F.one_hot(code, self.codes).float())
+
+    def _gate(self, state: State) -> Tensor:
+        gate = state.get("gate")
+        if gate is None:  # no context: no event evidence, only max_gap / fixed_k updates
+            return torch.zeros(state["deter"].shape[0], 1, device=state["deter"].device)
+        return gate
+
+    # ------------------------------------------------------------------------- acting
+    def initial_state(self, batch_size: int) -> dict[str, Tensor]:
+        dev = self.device
+        return {
+            "latent": self.wm.initial(batch_size),
+            "action": torch.zeros(batch_size, self.action_size, device=dev),
+            "code": torch.zeros(batch_size, dtype=torch.long, device=dev),
+            "goal": torch.zeros(batch_size, self.cfg.world_model.deter, device=dev),
+            "since": torch.zeros(batch_size, dtype=torch.long, device=dev),
+        }
+
+    @torch.no_grad()
+    def policy(self, obs, is_first, state, mode: str = "train"):
+        """One acting step: posterior update, manager rule on the observed gates, worker action.
+
+        obs [B, ...], is_first [B] -> action [B] (or [B, A]), state, extras with
+        gate [B, d], boundary [B] (manager accepted) and code [B].
+        """
+        if state is None:
+            state = self.initial_state(len(is_first))
+        obs_t = torch.as_tensor(np.asarray(obs), device=self.device)
+        first = torch.as_tensor(np.asarray(is_first), device=self.device).bool()
+        explore = mode == "train"
+        rssm = self.wm.rssm
+        was_training = rssm.training
+        rssm.train(False)  # gate noise is a training regulariser of the model, not of acting
+        try:
+            latent = self.wm.obs_step(
+                state["latent"], state["action"], self.wm.embed(obs_t), first, sample=explore
+            )
+        finally:
+            rssm.train(was_training)
+        gate = self._gate(latent)
+        since = torch.where(first, torch.zeros_like(state["since"]), state["since"])
+        accept, since = self.schedule(gate, since, first)
+        feat = self.wm.feat(latent)
+        mdist = self.manager_dist(feat)
+        new_code = (mdist.sample() if explore else mdist.mode).argmax(-1)
+        code = torch.where(accept, new_code, state["code"])
+        goal = torch.where(accept.unsqueeze(-1), self._decode(new_code), state["goal"])
+        wdist = self.worker_dist(feat, goal)
+        action = wdist.sample() if explore else wdist.mode
+        if self.discrete:
+            env_action = action.argmax(-1)
+            action_in = F.one_hot(env_action, self.action_size).float()
+        else:
+            action_in = action.clamp(-1, 1)
+            env_action = self.act_low + (action_in + 1) / 2 * (self.act_high - self.act_low)
+        new_state = {
+            "latent": latent,
+            "action": action_in,
+            "code": code,
+            "goal": goal,
+            "since": since,
+        }
+        extras = {
+            "gate": gate.detach().cpu().numpy(),
+            "boundary": accept.cpu().numpy(),
+            "code": code.cpu().numpy(),
+        }
+        return env_action.cpu().numpy(), new_state, extras
+
+    # ------------------------------------------------------------------------- imagination
+    @torch.no_grad()
+    def imagine(self, start: State, horizon: int) -> dict[str, Tensor]:
+        """Hierarchical rollout in the world model (DESIGN.md 7, Imagination).
+
+        start: posterior states [N] -> time-major dict: feat [H+1, N, F], deter, stoch,
+        context, gate [H+1, N, ...], goal [H+1, N, D], code [H+1, N] long, update [H+1, N] bool
+        (update[0] = True), action [H, N, A] (network input form).
+        """
+        state = {k: v.detach() for k, v in start.items()}
+        N = state["deter"].shape[0]
+        feat = self.wm.feat(state)
+        code = self.manager_dist(feat).sample().argmax(-1)
+        goal = self._decode(code)
+        since = torch.ones(N, dtype=torch.long, device=self.device)  # update at t = 0
+        keys = [k for k in ("deter", "stoch", "context") if k in state]
+        traj = {k: [state[k]] for k in keys}
+        traj.update(feat=[feat], goal=[goal], code=[code], action=[], gate=[self._gate(state)])
+        traj["update"] = [torch.ones(N, dtype=torch.bool, device=self.device)]
+        for _ in range(horizon):
+            dist = self.worker_dist(feat, goal)
+            action = dist.sample()
+            if self.discrete:
+                action = action.detach()
+            else:
+                action = action.clamp(-1, 1)
+            state = self.wm.img_step(state, action)
+            feat = self.wm.feat(state)
+            gate = self._gate(state)
+            accept, since = self.schedule(gate, since)
+            new_code = self.manager_dist(feat).sample().argmax(-1)
+            code = torch.where(accept, new_code, code)
+            goal = torch.where(accept.unsqueeze(-1), self._decode(new_code), goal)
+            for k in keys:
+                traj[k].append(state[k])
+            traj["feat"].append(feat)
+            traj["goal"].append(goal)
+            traj["code"].append(code)
+            traj["update"].append(accept)
+            traj["gate"].append(gate)
+            traj["action"].append(action)
+        return {k: torch.stack(v) for k, v in traj.items()}
+
+    def bootstrap(self, traj: dict[str, Tensor]) -> tuple[Tensor, Tensor, Tensor | None]:
+        """Eq. (manager-bootstrap): (B_M, B_short, B_event) at the imagination horizon [N]."""
+        cfg = self.cfg
+        b_short = self.manager_critic.value(traj["feat"][-1])
+        b_event = None
+        if self.use_etm and cfg.etm.omega > 0:
+            z_H, h_H = traj["stoch"][-1], traj["deter"][-1]
+            m_H = traj.get("context")
+            m_H = m_H[-1] if m_H is not None else None
+            chain = self.etm.chain(z_H, m_H, cfg.etm.chain)
+            end = {"stoch": chain["z"][-1], "deter": h_H}
+            if m_H is not None:
+                end["context"] = m_H
+            v_end = self.manager_critic.value(self.wm.feat(end))
+            b_event = event_bootstrap(
+                chain["reward"], chain["duration"], v_end, cfg.actor_critic.gamma, chain["cont"]
+            )
+        return manager_bootstrap(b_short, b_event, cfg.etm.omega), b_short, b_event
+
+    # ------------------------------------------------------------------------- learning
+    def _train_wm(self, batch) -> tuple[State, dict]:
+        post, _, metrics, loss = self.wm.loss(batch)
+        self.wm_opt.zero_grad(set_to_none=True)
+        loss.backward()
+        nn.utils.clip_grad_norm_(self.wm.parameters(), self.cfg.world_model.grad_clip)
+        self.wm_opt.step()
+        post = {k: v.detach() for k, v in post.items()}
+        return post, {k: float(v) for k, v in metrics.items()}
+
+    def _train_goal(self, post: State, batch) -> tuple[dict, Tensor]:
+        """Goal autoencoder on h at accepted manager boundaries (what each segment reaches)."""
+        is_first = batch["is_first"].bool()
+        boundary = self.schedule.sequence(self._seq_gate(post), is_first)
+        reach = boundary & ~is_first
+        metrics = {"events/manager_seg_len": _mean_gap(boundary)}
+        h = post["deter"][reach]
+        if h.shape[0] == 0:  # no boundary in this batch: fall back to every state (Director)
+            h = post["deter"].flatten(0, 1)
+        loss, parts = self.goal_ae.loss(h)
+        self.goal_opt.zero_grad(set_to_none=True)
+        loss.backward()
+        nn.utils.clip_grad_norm_(self.goal_ae.parameters(), self.cfg.world_model.grad_clip)
+        self.goal_opt.step()
+        self.goal_ae.adapt(float(parts["goal/kl"]))
+        metrics.update({k: float(v) for k, v in parts.items()})
+        metrics["goal/beta"] = float(self.goal_ae.beta)
+        metrics["goal/samples"] = float(h.shape[0])
+        return metrics, boundary
+
+    def _seq_gate(self, post: State) -> Tensor:
+        gate = post.get("gate")
+        if gate is None:
+            return torch.zeros(*post["deter"].shape[:2], 1, device=post["deter"].device)
+        return gate
+
+    def _train_policy(self, post: State, batch) -> dict:
+        ac, hc = self.cfg.actor_critic, self.cfg.hierarchy
+        start = {k: v.flatten(0, 1) for k, v in post.items() if k != "logits"}
+        traj = self.imagine(start, hc.horizon)
+        feat, deter, goal, update = traj["feat"], traj["deter"], traj["goal"], traj["update"]
+        with torch.no_grad():
+            reward = self.wm.heads["reward"](feat[1:]).mean  # [H, N]
+            cont = self.wm.heads["cont"](feat[1:]).mean
+            start_cont = 1.0 - batch["is_terminal"].float().flatten(0, 1)
+            cont_all = torch.cat([start_cont[None], cont], 0)
+            weight = discount_weights(cont_all, ac.gamma)[:-1]  # [H, N] for states 0..H-1
+            # Worker: goal-reaching reward under the goal active during the transition.
+            r_w = hc.worker_goal_weight * maxcos(goal[:-1], deter[1:])
+            r_w = r_w + hc.worker_extr_weight * reward
+            v_w_next = self.worker_critic.value(torch.cat([feat[1:], goal[:-1]], -1))
+            ret_w = worker_returns(r_w, cont, v_w_next, update[1:], ac.gamma, ac.lam)
+            v_w = self.worker_critic.value(torch.cat([feat[:-1], goal[:-1]], -1))
+            # Manager: extrinsic (with B_M) and exploration returns over its segments.
+            v_m = self.manager_critic.value(feat)
+            b_m, b_short, b_event = self.bootstrap(traj)
+            ret_m = manager_returns(reward, cont, v_m, update, b_m, ac.gamma, ac.lam)
+            r_x = self.goal_ae.novelty(deter[1:])
+            v_x = self.expl_critic.value(feat)
+            ret_x = manager_returns(r_x, cont, v_x, update, v_x[-1], ac.gamma, ac.lam)
+            adv_w = (ret_w - v_w) / self.worker_norm.update(ret_w)
+            adv_m = hc.manager_extr_weight * (ret_m - v_m[:-1]) / self.manager_norm.update(ret_m)
+            adv_m = adv_m + hc.manager_expl_weight * (ret_x - v_x[:-1]) / self.expl_norm.update(
+                ret_x
+            )
+
+        # Worker: REINFORCE on every step (discrete), entropy regulariser (DreamerV3).
+        wdist = self.worker_dist(feat[:-1], goal[:-1])
+        logp_a = wdist.log_prob(traj["action"])
+        ent_w = wdist.entropy()
+        loss_w = -(weight * (logp_a * adv_w + ac.entropy * ent_w)).mean()
+        # Manager: REINFORCE at its decision points t_j < H only.
+        decide = update[:-1].float() * weight
+        mdist = self.manager_dist(feat[:-1])
+        code_in = F.one_hot(traj["code"][:-1], self.codes).float()
+        logp_c = mdist.log_prob(code_in)
+        ent_m = mdist.entropy()
+        loss_m = -(decide * (logp_c * adv_m + hc.manager_entropy * ent_m)).sum()
+        loss_m = loss_m / decide.sum().clamp(min=1.0)
+        self.actor_opt.zero_grad(set_to_none=True)
+        (loss_w + loss_m).backward()
+        params = [p for g in self.actor_opt.param_groups for p in g["params"]]
+        nn.utils.clip_grad_norm_(params, ac.grad_clip)
+        self.actor_opt.step()
+
+        loss_c = (
+            self.worker_critic.loss(torch.cat([feat[:-1], goal[:-1]], -1), ret_w, weight)
+            + self.manager_critic.loss(feat[:-1], ret_m, weight)
+            + self.expl_critic.loss(feat[:-1], ret_x, weight)
+        )
+        self.critic_opt.zero_grad(set_to_none=True)
+        loss_c.backward()
+        params = [p for g in self.critic_opt.param_groups for p in g["params"]]
+        nn.utils.clip_grad_norm_(params, ac.grad_clip)
+        self.critic_opt.step()
+        for critic in (self.worker_critic, self.manager_critic, self.expl_critic):
+            critic.update_slow()
+
+        with torch.no_grad():
+            codes = traj["code"][:-1][update[:-1]]
+            hist = torch.bincount(codes, minlength=self.codes).float()
+            p = hist / hist.sum().clamp(min=1.0)
+            perplexity = torch.exp(-(p * torch.log(p.clamp(min=1e-12))).sum())
+            n_updates = update[:-1].float().sum(0)  # per imagined trajectory, >= 1
+            metrics = {
+                "manager/update_interval": float((hc.horizon / n_updates).mean()),
+                "manager/code_perplexity": float(perplexity),
+                "manager/B_short": float(b_short.mean()),
+                "manager/B_event": float(b_event.mean()) if b_event is not None else 0.0,
+                "manager/B_M": float(b_m.mean()),
+                "manager/return": float(ret_m[0].mean()),
+                "manager/expl_reward": float(r_x.mean()),
+                "manager/entropy": float(ent_m.mean()),
+                "manager/actor_loss": float(loss_m),
+                "worker/goal_reward": float(maxcos(goal[:-1], deter[1:]).mean()),
+                "worker/return": float(ret_w[0].mean()),
+                "worker/entropy": float(ent_w.mean()),
+                "worker/actor_loss": float(loss_w),
+                "critic/loss": float(loss_c),
+                "imag/reward": float(reward.mean()),
+                "imag/cont": float(cont.mean()),
+            }
+            for i in range(self.codes):
+                metrics[f"manager/code_hist/{i:02d}"] = float(p[i])
+        return metrics
+
+    def train_step(self, batch: dict[str, Tensor]) -> dict[str, float]:
+        self.train()
+        batch = {k: torch.as_tensor(v, device=self.device) for k, v in batch.items()}
+        if not self.discrete:  # env bounds -> [-1, 1] network space (as the flat agent)
+            a = batch["action"].float()
+            span = self.act_high - self.act_low
+            batch["action"] = (2 * (a - self.act_low) / span - 1).clamp(-1, 1)
+        post, metrics = self._train_wm(batch)
+        if "gate" in post:
+            metrics["events/gate_open"] = float((post["gate"] > 0).float().mean())
+        else:
+            metrics["events/gate_open"] = 0.0
+        if self.use_etm:
+            etm_metrics = self.etm.train_step(post, batch, self.cfg.events)
+            metrics.update({k: float(v) for k, v in etm_metrics.items()})
+        goal_metrics, _ = self._train_goal(post, batch)
+        metrics.update(goal_metrics)
+        metrics.update(self._train_policy(post, batch))
+        return metrics
+
+    # ------------------------------------------------------------------------- state
+    def save_state(self) -> dict:
+        out = {
+            "module": self.state_dict(),
+            "wm_opt": self.wm_opt.state_dict(),
+            "goal_opt": self.goal_opt.state_dict(),
+            "actor_opt": self.actor_opt.state_dict(),
+            "critic_opt": self.critic_opt.state_dict(),
+        }
+        if self.use_etm:
+            out["etm_opt"] = self.etm.opt.state_dict()
+        return out
+
+    def load_state(self, data: dict) -> None:
+        self.load_state_dict(data["module"])
+        self.wm_opt.load_state_dict(data["wm_opt"])
+        self.goal_opt.load_state_dict(data["goal_opt"])
+        self.actor_opt.load_state_dict(data["actor_opt"])
+        self.critic_opt.load_state_dict(data["critic_opt"])
+        if self.use_etm:
+            self.etm.opt.load_state_dict(data["etm_opt"])
+
+
+def _mean_gap(boundary: Tensor) -> float:
+    """Mean number of steps between consecutive accepted boundaries (0 if there are none)."""
+    B, T = boundary.shape
+    end = next_boundary_index(boundary)
+    t = torch.arange(T, device=boundary.device).expand(B, T)
+    valid = boundary & (end < T)
+    if not valid.any():
+        return 0.0
+    return float((end - t)[valid].float().mean())
+
+
+def make_hierarchical_agent(cfg: Config, obs_space: gym.Space, act_space: gym.Space):
+    """Entry point used by agents.agent.make_agent when hierarchy.enabled is set."""
+    return HierarchicalAgent(cfg, obs_space, act_space)
+
+
+__all__ = ["Critic", "GoalAutoencoder", "HierarchicalAgent", "make_hierarchical_agent"]

@@ -1,0 +1,142 @@
+"""Seconds per agent update (world model + actor-critic) on synthetic data.
+
+    python bench/train_throughput.py [--method gas_dreamerv3] [--precision fp32|bf16]
+        [--threads 2] [--updates 5] [--device cpu] [--profile]
+
+Default sizes (bench/README.md): batch 16 x 64, 3 x 64 x 64 uint8 images, 9 discrete actions,
+deter 256, hidden 256, units 256, stoch 32 x 32, CNN depth 16, horizon 15. Prints the load
+average, the measured 2048^3 matmul peak, seconds per update, the FLOPs of one update
+(torch.utils.flop_counter) and the fraction of the matmul peak reached.
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import statistics
+import time
+
+import gymnasium as gym
+import torch
+from torch.utils.flop_counter import FlopCounterMode
+
+from s2hwm.agents import make_agent
+from s2hwm.config import make_config
+
+
+def load() -> str:
+    one, five, fifteen = os.getloadavg()
+    return f"load {one:.2f} {five:.2f} {fifteen:.2f}"
+
+
+def matmul_peak(dtype: torch.dtype, device: str, n: int = 2048, reps: int = 5) -> float:
+    """Best-of-reps GFLOP/s of an n^3 matmul."""
+    a = torch.randn(n, n, device=device, dtype=dtype)
+    b = torch.randn(n, n, device=device, dtype=dtype)
+    for _ in range(2):
+        a @ b
+    best = float("inf")
+    for _ in range(reps):
+        _sync(device)
+        t = time.perf_counter()
+        a @ b
+        _sync(device)
+        best = min(best, time.perf_counter() - t)
+    return 2 * n**3 / best / 1e9
+
+
+def _sync(device: str) -> None:
+    if device.startswith("cuda"):
+        torch.cuda.synchronize()
+
+
+def make_batch(B: int, T: int, channels: int, actions: int, device: str) -> dict:
+    g = torch.Generator().manual_seed(0)
+    is_first = torch.zeros(B, T, dtype=torch.bool)
+    is_first[:, 0] = True
+    is_terminal = torch.rand(B, T, generator=g) < 0.01
+    batch = {
+        "obs": torch.randint(0, 256, (B, T, channels, 64, 64), dtype=torch.uint8, generator=g),
+        "action": torch.randint(0, actions, (B, T), generator=g),
+        "reward": (torch.rand(B, T, generator=g) < 0.05).float(),
+        "is_first": is_first,
+        "is_terminal": is_terminal,
+    }
+    return {k: v.to(device) for k, v in batch.items()}
+
+
+def main() -> None:
+    p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    p.add_argument("--method", default="gas_dreamerv3")
+    p.add_argument("--precision", default="fp32", choices=["fp32", "bf16"])
+    p.add_argument("--threads", type=int, default=2)
+    p.add_argument("--updates", type=int, default=5)
+    p.add_argument("--warmup", type=int, default=2)
+    p.add_argument("--device", default="cpu")
+    p.add_argument("--batch", type=int, default=16)
+    p.add_argument("--length", type=int, default=64)
+    p.add_argument("--profile", action="store_true", help="print a torch.profiler op table")
+    p.add_argument("--no-flops", action="store_true", help="skip the FLOP count")
+    args = p.parse_args()
+
+    torch.set_num_threads(args.threads)
+    torch.manual_seed(0)
+    over = {
+        "world_model": {
+            "deter": 256,
+            "hidden": 256,
+            "units": 256,
+            "stoch": 32,
+            "classes": 32,
+            "cnn_depth": 16,
+        },
+        "actor_critic": {"horizon": 15},
+        "train": {"device": args.device, "precision": args.precision},
+    }
+    cfg = make_config(args.method, "cpu", over)
+    obs_space = gym.spaces.Box(0, 255, (3, 64, 64), "uint8")
+    act_space = gym.spaces.Discrete(9)
+    agent = make_agent(cfg, obs_space, act_space)
+    batch = make_batch(args.batch, args.length, 3, 9, args.device)
+    print(f"torch {torch.__version__}, threads {torch.get_num_threads()}, device {args.device}")
+    print(f"before: {load()}")
+    peak32 = matmul_peak(torch.float32, args.device)
+    peak16 = matmul_peak(torch.bfloat16, args.device)
+    print(f"matmul 2048^3 peak: fp32 {peak32:.0f} GFLOP/s, bf16 {peak16:.0f} GFLOP/s")
+
+    for _ in range(args.warmup):
+        agent.train_step(batch)
+    times = []
+    for _ in range(args.updates):
+        _sync(args.device)
+        t = time.perf_counter()
+        agent.train_step(batch)
+        _sync(args.device)
+        times.append(time.perf_counter() - t)
+    med, best = statistics.median(times), min(times)
+    print(f"after: {load()}")
+    print(
+        f"{args.method} {args.precision}: {med:.3f} s/update median, {best:.3f} best "
+        f"({args.updates} updates: {' '.join(f'{x:.3f}' for x in times)})"
+    )
+    if not args.no_flops:
+        counter = FlopCounterMode(display=False)
+        with counter:
+            agent.train_step(batch)
+        flops = counter.get_total_flops()
+        peak = peak16 if args.precision == "bf16" else peak32
+        rate = flops / best / 1e9
+        print(
+            f"FLOPs per update: {flops / 1e9:.1f} GFLOP -> {rate:.0f} GFLOP/s at the best time "
+            f"= {rate / peak:.0%} of the {args.precision} matmul peak"
+        )
+    if args.profile:
+        from torch.profiler import ProfilerActivity, profile
+
+        with profile(activities=[ProfilerActivity.CPU]) as prof:
+            agent.train_step(batch)
+        print(prof.key_averages().table(sort_by="self_cpu_time_total", row_limit=25))
+
+
+if __name__ == "__main__":
+    main()

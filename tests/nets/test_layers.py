@@ -1,0 +1,40 @@
+import torch
+
+from s2hwm.nets.layers import MLP, BlockGRU, ConvDecoder, ConvEncoder, SplitLinear
+
+
+def test_split_linear_equals_linear_on_concatenation():
+    torch.manual_seed(0)
+    layer = SplitLinear([3, 0, 5], 4)
+    a, b, c = torch.randn(2, 3), torch.randn(2, 0), torch.randn(2, 5)
+    w = torch.cat([layer.weights[0], layer.weights[2]], 1)
+    expected = torch.cat([a, c], -1) @ w.T + layer.bias
+    assert torch.allclose(layer(a, b, c), expected, atol=1e-6)
+
+
+def test_block_gru_is_block_diagonal_in_h():
+    torch.manual_seed(0)
+    gru = BlockGRU([6], 8, blocks=4, norm="none")
+    x, h = torch.randn(3, 6), torch.randn(3, 8)
+    rec = gru.recurrent(h)
+    h2 = h.clone()
+    h2[:, 0:2] += 1.0  # change block 0 only
+    diff = (gru.recurrent(h2) - rec).abs().view(3, 4, 6).sum((0, 2))
+    assert diff[0] > 0 and (diff[1:] == 0).all()
+    out = gru([x], h)
+    assert out.shape == (3, 8) and torch.isfinite(out).all()
+
+
+def test_cnn_encoder_decoder_shapes_any_channels():
+    for c in (1, 4):
+        enc = ConvEncoder(c, 4)
+        obs = torch.randint(0, 256, (2, c, 64, 64), dtype=torch.uint8)
+        e = enc(obs)
+        assert e.shape == (2, 8 * 4 * 16)
+        dec = ConvDecoder(10, c, 4)
+        assert dec(torch.randn(2, 10)).shape == (2, c, 64, 64)
+
+
+def test_mlp_zero_output():
+    mlp = MLP([5], 8, 2, out=3, zero_out=True)
+    assert (mlp(torch.randn(4, 5)) == 0).all()

@@ -1,0 +1,125 @@
+import gymnasium as gym
+import pytest
+import torch
+
+from s2hwm.config import make_config
+from s2hwm.nets.distributions import exp_noise
+from s2hwm.world_model import WorldModel
+
+IMG = gym.spaces.Box(0, 255, (3, 64, 64), "uint8")
+VEC = gym.spaces.Box(-10, 10, (5,), "float32")
+ACT = gym.spaces.Discrete(4)
+
+
+def model(context=True, obs=VEC, **over):
+    torch.manual_seed(0)
+    cfg = make_config("s2hwm_flat", "debug", {"world_model": {"context": context, **over}})
+    return WorldModel(cfg.world_model, obs, ACT)
+
+
+def inputs(wm, T=6, B=3):
+    g = torch.Generator().manual_seed(1)
+    embed = torch.randn(T, B, wm.encoder.out_size, generator=g)
+    is_first = torch.zeros(T, B, dtype=torch.bool)
+    is_first[0] = True
+    is_first[3, 1] = True
+    action = torch.randint(0, 4, (T, B), generator=g)
+    return embed, wm.prev_actions(action, is_first), is_first
+
+
+@pytest.mark.parametrize("context", [False, True])
+def test_observe_shapes(context):
+    wm = model(context)
+    embed, prev_action, is_first = inputs(wm)
+    post, prior = wm.rssm.observe(embed, prev_action, is_first)
+    c = wm.cfg
+    assert post["deter"].shape == (6, 3, c.deter)
+    assert post["stoch"].shape == (6, 3, c.stoch * c.classes)
+    assert post["logits"].shape == prior["logits"].shape == (6, 3, c.stoch, c.classes)
+    assert torch.allclose(post["logits"].exp().sum(-1), torch.ones(6, 3, c.stoch), atol=1e-5)
+    onehot = post["stoch"].view(6, 3, c.stoch, c.classes)
+    assert torch.allclose(onehot.sum(-1), torch.ones(6, 3, c.stoch))
+    assert wm.feat(post).shape == (6, 3, wm.feat_size)
+    if context:
+        for key in ("context", "rho", "gate"):
+            assert post[key].shape == (6, 3, c.context_size)
+        assert "coarse_logits" in prior
+    else:
+        assert "gate" not in post and wm.feat_size == c.deter + c.stoch * c.classes
+
+
+def test_gate_is_binary_with_straight_through_gradient_to_rho():
+    wm = model(True)
+    embed, prev_action, is_first = inputs(wm)
+    post, _ = wm.rssm.observe(embed, prev_action, is_first)
+    gate, rho = post["gate"], post["rho"]
+    assert set(gate.detach().unique().tolist()) <= {0.0, 1.0}
+    assert torch.equal(gate.detach() > 0, rho.detach() > 0)
+    assert (rho >= 0).all() and (rho <= 1).all()
+    gw = torch.autograd.grad(gate.mean(), wm.rssm.ctx.weights[0])[0]
+    assert gw.abs().sum() > 0  # the sparsity loss reaches the gate network
+
+
+def test_context_update_equation():
+    wm = model(True).eval()
+    r = wm.rssm
+    x, m_prev = torch.randn(4, r.img_in.out), torch.randn(4, r.msize).tanh()
+    m, rho, gate = r._context(x, m_prev, None)
+    y = r.ctx(x, m_prev)
+    cand = torch.tanh(y[:, : r.msize])
+    expected_rho = torch.relu(torch.tanh(y[:, r.msize :]))
+    assert torch.allclose(rho, expected_rho)
+    assert torch.allclose(m, expected_rho * cand + (1 - expected_rho) * m_prev, atol=1e-6)
+    assert torch.equal(gate, (rho > 0).float())
+    weights = torch.randn_like(gate)
+    grad_rho = torch.autograd.grad((gate * weights).sum(), rho)[0]
+    assert torch.allclose(grad_rho, weights)  # straight-through: d g / d rho = 1
+
+
+@pytest.mark.parametrize("context", [False, True])
+def test_observe_matches_repeated_obs_step(context):
+    wm = model(context).eval()  # eval: no gate noise
+    embed, prev_action, is_first = inputs(wm)
+    c = wm.cfg
+    noise = exp_noise((6, 3, c.stoch, c.classes))
+    post, _ = wm.rssm.observe(embed, prev_action, is_first, noise=noise)
+    state = wm.initial(3)
+    for t in range(6):
+        state = wm.rssm.obs_step(state, prev_action[t], embed[t], is_first[t], noise=noise[t])
+        for key in post:
+            assert torch.allclose(state[key], post[key][t], atol=1e-5), (key, t)
+
+
+def test_is_first_resets_the_state():
+    wm = model(True).eval()
+    embed, prev_action, is_first = inputs(wm)
+    c = wm.cfg
+    noise = exp_noise((6, 3, c.stoch, c.classes))
+    post, _ = wm.rssm.observe(embed, prev_action, is_first, noise=noise)
+    fresh, _ = wm.rssm.observe(
+        embed[3:, 1:2], prev_action[3:, 1:2], is_first[3:, 1:2], noise=noise[3:, 1:2]
+    )
+    assert torch.allclose(post["deter"][3:, 1:2], fresh["deter"], atol=1e-5)
+    assert not torch.allclose(post["deter"][3:, 0:1], fresh["deter"], atol=1e-3)
+
+
+@pytest.mark.parametrize("context", [False, True])
+def test_imagine_fast_path_matches_autograd_path(context):
+    wm = model(context).eval()
+    embed, prev_action, is_first = inputs(wm)
+    post, _ = wm.rssm.observe(embed, prev_action, is_first)
+    start = {k: v[-1] for k, v in post.items()}
+
+    def policy(feat, t):  # deterministic, depends on the features
+        return torch.nn.functional.one_hot(feat[:, :4].argmax(-1), 4).float()
+
+    torch.manual_seed(5)
+    fast = wm.imagine(start, policy, 5)
+    torch.manual_seed(5)
+    slow = wm.imagine(start, policy, 5, grad=True)
+    assert fast["feat"].shape == (6, 3, wm.feat_size) and fast["action"].shape == (5, 3, 4)
+    for key in fast:
+        assert torch.allclose(fast[key], slow[key].detach(), atol=1e-5), key
+    assert torch.equal(fast["feat"][0], wm.feat(start).detach())
+    step = wm.img_step(start, fast["action"][0])
+    assert step["deter"].shape == start["deter"].shape

@@ -1,0 +1,58 @@
+import math
+
+import pytest
+import torch
+
+from s2hwm.world_model.losses import kl_balanced, kl_dyn_rep, sparsity_loss
+
+P = [0.5, 0.5]
+Q = [0.25, 0.75]
+KL1 = 0.5 * math.log(2.0) + 0.5 * math.log(0.5 / 0.75)  # KL(P || Q), one latent
+
+
+def logp(rows, requires_grad=True):
+    return torch.log(torch.tensor(rows)).requires_grad_(requires_grad)
+
+
+def test_free_bits_clip_below_one_nat():
+    post, prior = logp([P]), logp([Q])
+    loss, dyn, rep = kl_dyn_rep(post, prior, free_bits=1.0, dyn_scale=0.5, rep_scale=0.1)
+    assert dyn.item() == pytest.approx(KL1) and rep.item() == pytest.approx(KL1)
+    assert loss.item() == pytest.approx(0.6)  # both terms clipped to 1 nat
+    loss.backward()
+    assert post.grad.abs().max() == 0 and prior.grad.abs().max() == 0
+
+
+def test_no_free_bits_gives_scaled_kl():
+    loss, _, _ = kl_dyn_rep(logp([P]), logp([Q]), free_bits=0.0, dyn_scale=0.5, rep_scale=0.1)
+    assert loss.item() == pytest.approx(0.6 * KL1)
+
+
+def test_free_bits_apply_after_summing_over_latents():
+    # 8 latents of KL1 each: the sum (1.15 nats) exceeds 1, although each latent is below.
+    post, prior = logp([P] * 8), logp([Q] * 8)
+    loss, dyn, _ = kl_dyn_rep(post, prior, free_bits=1.0, dyn_scale=0.5, rep_scale=0.1)
+    assert dyn.item() == pytest.approx(8 * KL1)
+    assert loss.item() == pytest.approx(0.6 * 8 * KL1)
+    loss.backward()
+    assert post.grad.abs().sum() > 0
+
+
+def test_dyn_trains_prior_and_rep_trains_posterior():
+    post, prior = logp([P]), logp([Q])
+    loss, _, _ = kl_dyn_rep(post, prior, free_bits=0.0, dyn_scale=1.0, rep_scale=0.0)
+    loss.backward()
+    assert post.grad.abs().max() == 0 and prior.grad.abs().max() > 0
+    post, prior = logp([P]), logp([Q])
+    loss, _, _ = kl_dyn_rep(post, prior, free_bits=0.0, dyn_scale=0.0, rep_scale=1.0)
+    loss.backward()
+    assert post.grad.abs().max() > 0 and prior.grad.abs().max() == 0
+
+
+def test_dreamerv2_balancing_value():
+    loss, _, _ = kl_balanced(logp([P]), logp([Q]), alpha=0.8, scale=2.0, free_bits=0.0)
+    assert loss.item() == pytest.approx(2.0 * KL1)
+
+
+def test_sparsity_is_mean_gate():
+    assert sparsity_loss(torch.tensor([[1.0, 0.0], [1.0, 1.0]])).item() == 0.75

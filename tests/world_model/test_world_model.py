@@ -1,0 +1,102 @@
+import gymnasium as gym
+import pytest
+import torch
+
+from s2hwm.config import make_config
+from s2hwm.nets.distributions import MSE, TwoHot
+from s2hwm.world_model import WorldModel
+
+IMG = gym.spaces.Box(0, 255, (2, 64, 64), "uint8")
+VEC = gym.spaces.Box(-10, 10, (5,), "float32")
+ACT = gym.spaces.Discrete(4)
+
+
+def make(method="gas_dreamerv3", obs=VEC, **over):
+    torch.manual_seed(0)
+    cfg = make_config(method, "debug", {"world_model": over} if over else None)
+    return WorldModel(cfg.world_model, obs, ACT)
+
+
+def batch(obs_space, B=3, T=5):
+    g = torch.Generator().manual_seed(0)
+    if obs_space is IMG:
+        obs = torch.randint(0, 256, (B, T, 2, 64, 64), dtype=torch.uint8, generator=g)
+    else:
+        obs = torch.randn(B, T, 5, generator=g) * 3
+    is_first = torch.zeros(B, T, dtype=torch.bool)
+    is_first[:, 0] = True
+    return {
+        "obs": obs,
+        "action": torch.randint(0, 4, (B, T), generator=g),
+        "reward": torch.randn(B, T, generator=g),
+        "is_first": is_first,
+        "is_terminal": torch.zeros(B, T, dtype=torch.bool),
+    }
+
+
+@pytest.mark.parametrize("obs", [IMG, VEC], ids=["image", "vector"])
+@pytest.mark.parametrize("method", ["gas_dreamerv3", "s2hwm_flat", "dreamerv2"])
+def test_loss_runs_and_is_differentiable(method, obs):
+    wm = make(method, obs)
+    post, prior, metrics, loss = wm.loss(batch(obs))
+    assert post["deter"].shape[:2] == (3, 5) and prior["logits"].shape[:2] == (3, 5)
+    assert torch.isfinite(loss)
+    loss.backward()
+    assert wm.encoder.parameters().__next__().grad is not None
+    recon = "wm/image_loss" if obs is IMG else "wm/vector_loss"
+    for key in ("wm/loss", "wm/kl", "wm/reward_loss", "wm/cont_loss", recon):
+        assert key in metrics
+    if method == "s2hwm_flat":
+        for key in ("wm/gate_open", "wm/coarse_kl_loss", "wm/coarse_reward_loss"):
+            assert key in metrics
+        assert ("coarse_decoder" in wm.heads) == (obs is VEC)
+
+
+def test_dreamerv2_config_switches_behaviour():
+    v3, v2 = make("gas_dreamerv3"), make("dreamerv2")
+    feat = torch.randn(2, v3.feat_size)
+    assert isinstance(v3.heads["reward"](feat), TwoHot)
+    assert isinstance(v2.heads["reward"](feat), MSE)
+    assert v3.encoder.symlog and not v2.encoder.symlog
+    assert v2.rssm.act is torch.nn.functional.elu and v2.rssm.unimix == 0.0
+    # KL balancing changes the KL term: same model, two KL configs.
+    b = batch(VEC)
+    wm = make("gas_dreamerv3", free_bits=0.0)
+    torch.manual_seed(1)
+    kl3 = wm.loss(b)[2]["wm/kl_loss"]
+    wm.cfg.kl_balance, wm.cfg.kl_scale = 0.8, 1.0
+    torch.manual_seed(1)
+    m2 = wm.loss(b)[2]
+    assert m2["wm/kl_loss"] == pytest.approx(m2["wm/kl"].item(), rel=1e-5)
+    assert kl3 == pytest.approx(0.6 * m2["wm/kl"].item(), rel=1e-5)
+
+
+def test_context_flag_changes_the_model():
+    assert not hasattr(make("gas_dreamerv3").rssm, "ctx")
+    assert hasattr(make("s2hwm_flat").rssm, "ctx")
+
+
+def test_bf16_autocast_close_to_fp32():
+    wm = make("s2hwm_flat", IMG)
+    b = batch(IMG)
+    torch.manual_seed(3)
+    loss32 = wm.loss(b)[3]
+    torch.manual_seed(3)
+    with torch.autocast("cpu", dtype=torch.bfloat16):
+        _, _, metrics, loss16 = wm.loss(b)
+    assert loss16.dtype == torch.float32
+    assert loss16.item() == pytest.approx(loss32.item(), rel=0.03)
+
+
+def test_training_reduces_the_loss():
+    wm = make("s2hwm_flat", VEC)
+    b = batch(VEC)
+    opt = torch.optim.Adam(wm.parameters(), lr=1e-3)
+    losses = []
+    for _ in range(30):
+        loss = wm.loss(b)[3]
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+        losses.append(loss.item())
+    assert losses[-1] < 0.7 * losses[0]

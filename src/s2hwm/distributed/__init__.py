@@ -1,0 +1,1 @@
+"""Running many training runs: the Ray sweep runner (`s2hwm sweep`)."""

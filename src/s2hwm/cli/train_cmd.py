@@ -46,8 +46,6 @@ def run(args: argparse.Namespace) -> int:
     from s2hwm.training.loop import TrainingDiverged, train
 
     cfg = make_config(args.method, args.preset, overrides_from_args(args))
-    if cfg.method == "ppo":
-        from s2hwm.agents.ppo import train  # sb3 PPO keeps its own loop
     try:
         result = train(cfg, args.run_dir, progress=not args.quiet)
     except TrainingDiverged as err:

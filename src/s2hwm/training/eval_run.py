@@ -32,6 +32,10 @@ def evaluate(
     records beside it (episodes_<setting>_<step>.npz).
     """
     paths = RunPaths(Path(run_dir))
+    if paths.config.exists() and config_lib.load_yaml(paths.config).method == "ppo":
+        from s2hwm.agents import ppo  # sb3 checkpoints (.zip), its own evaluator
+
+        return ppo.evaluate(run_dir, setting=setting, episodes=episodes, checkpoint=checkpoint)
     if checkpoint is not None:
         path = Path(checkpoint)
         data = load_checkpoint(path)

@@ -334,6 +334,10 @@ def train(
     progress: bool = True,
 ) -> dict[str, Any]:
     """Train (or resume) a run; returns the final counters and the run directory."""
+    if config.method == "ppo":
+        from s2hwm.agents import ppo  # stable-baselines3 keeps its own loop
+
+        return ppo.train(config, run_dir, progress=progress)
     return Trainer(config, run_dir, agent_factory, progress).run()
 
 

@@ -30,9 +30,10 @@ class CodeActionTable:
 
 
 def code_action_table(
-    episodes: list[dict[str, np.ndarray]], num_actions: int = len(ACTIONS)
+    episodes: list[dict[str, np.ndarray]], num_actions: int | None = len(ACTIONS)
 ) -> CodeActionTable | None:
-    """None when the episodes lack codes, phases or discrete actions."""
+    """None when the episodes lack codes, phases or discrete actions. `num_actions`: size of
+    the discrete action space (None: the largest action seen + 1)."""
     codes, phases, actions = [], [], []
     for ep in episodes:
         c, a, p = field(ep, "code"), field(ep, "action"), phase_labels(ep)
@@ -45,6 +46,8 @@ def code_action_table(
     if not codes:
         return None
     codes, actions = np.concatenate(codes), np.concatenate(actions)
+    if num_actions is None:
+        num_actions = int(actions.max()) + 1
     order = phase_order(phases)
     phase_ids = np.array([order.index(p) for p in phases])
     groups: dict[str, list[int]] = {p: [] for p in order}
@@ -61,8 +64,15 @@ def code_action_table(
     return CodeActionTable(order, groups, ratios, counts, int(len(codes)))
 
 
+def action_names(num_actions: int) -> tuple[str, ...]:
+    """PegTransfer's names for the 9-way interface, numbers for other discrete tasks."""
+    if num_actions == len(ACTIONS):
+        return ACTIONS
+    return tuple(f"a{i}" for i in range(num_actions))
+
+
 def to_markdown(table: CodeActionTable, title: str = "") -> str:
-    names = ACTIONS[: table.ratios.shape[1]]
+    names = action_names(table.ratios.shape[1])
     lines = []
     if title:
         lines += [f"**{title}**", ""]
@@ -90,7 +100,7 @@ def _codes(n: int) -> str:
 
 def plot_heatmap(table: CodeActionTable, path: str | Path, title: str = "") -> Path:
     """Phases x actions heatmap of occurrence ratios (%), annotated."""
-    names = ACTIONS[: table.ratios.shape[1]]
+    names = action_names(table.ratios.shape[1])
     fig, ax = plt.subplots(figsize=(8.5, 1.2 + 0.55 * len(table.phases)))
     im = ax.imshow(table.ratios * 100, cmap="viridis", vmin=0, vmax=100, aspect="auto")
     for i in range(len(table.phases)):

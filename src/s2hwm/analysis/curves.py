@@ -77,10 +77,18 @@ def band(curves: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     return mean, std
 
 
+def _env_title(runs: list[Run]) -> str:
+    names = {str(r.config.get("env", {}).get("name", "?")) for r in runs}
+    if names <= {"peg_transfer"}:
+        return "PegTransfer"
+    return ", ".join(sorted(names))
+
+
 def plot_learning_curves(
     runs: list[Run], out_stem: str | Path, methods: list[str] | None = None, bins: int = 40
 ) -> list[Path]:
-    """Two panels (success %, return) vs env steps; writes `<out_stem>.png` and `.pdf`."""
+    """Two panels (success %, return) vs env steps; writes `<out_stem>.png` and `.pdf`.
+    Fewer bins are used when a seed has few episodes (about 5 episodes per bin at least)."""
     by_method: dict[str, list[Run]] = {}
     for run in runs:
         by_method.setdefault(run.method, []).append(run)
@@ -94,6 +102,12 @@ def plot_learning_curves(
             steps, _ = metric_series(read_metrics(run.path), PANELS[0][2])
             max_step = max(max_step, int(steps.max()) if steps.size else 0)
     max_step = max(max_step, 1)
+    episodes = min(
+        len(metric_series(read_metrics(r.path), "episode/return")[0])
+        for m in methods
+        for r in by_method[m]
+    )
+    bins = int(np.clip(episodes // 5, 5, bins))
     edges = np.linspace(0, max_step, bins + 1)
     centres = edges[1:]
     prefill = max((r.prefill for m in methods for r in by_method[m]), default=0)
@@ -112,7 +126,8 @@ def plot_learning_curves(
             ax.plot(centres, mean, color=color, label=label, lw=1.8)
             ax.fill_between(centres, mean - std, mean + std, color=color, alpha=0.2, lw=0)
         if prefill > 0:
-            ax.axvspan(0, prefill, color="0.6", alpha=0.35, lw=0, label="prefill")
+            label = "prefill" + (" (none for PPO)" if "ppo" in methods else "")
+            ax.axvspan(0, prefill, color="0.6", alpha=0.35, lw=0, label=label)
         ax.set_title(f"{title} ({' / '.join(sorted(sources)) or 'no data'})")
         ax.set_xlabel("environment steps")
         ax.set_ylabel(ylabel)
@@ -121,7 +136,11 @@ def plot_learning_curves(
             ax.set_ylim(-2, 102)
         ax.grid(alpha=0.3)
         ax.legend(fontsize=8, loc="upper left")
-    fig.suptitle("PegTransfer learning curves: mean over seeds, band = sample std", fontsize=11)
+    shown = [r for m in methods for r in by_method[m]]
+    fig.suptitle(
+        f"{_env_title(shown)} learning curves: mean over seeds, band = sample std (ddof=1)",
+        fontsize=11,
+    )
     fig.tight_layout()
     out_stem = Path(out_stem)
     out_stem.parent.mkdir(parents=True, exist_ok=True)

@@ -38,6 +38,11 @@ class ReportContent:
     runs: list[tuple[str, str, int, str]] = field(default_factory=list)  # name, method, seed, info
 
 
+_CURVE_TITLES = {
+    "main": "Baselines vs S²-HWM",
+    "ablations": "S²-HWM ablations",
+    "other": "Other methods",
+}
 _CSS = """
 body { font-family: sans-serif; max-width: 1200px; margin: 2em auto; color: #222; }
 table { border-collapse: collapse; margin: 0.5em 0 1em; }
@@ -105,12 +110,17 @@ def write_index(content: ReportContent, out_dir: str | Path) -> Path:
         parts += [f"<li class='note'>{esc(n)}</li>" for n in content.notes]
         parts.append("</ul>")
     parts.append("<h2>Learning curves</h2>")
+    parts.append(
+        "<p>Training episodes binned by env steps; line = mean over seeds, band = sample std, "
+        "grey = prefill (random/oracle steps of the world-model methods).</p>"
+    )
     if not content.curves:
         parts.append("<p class='note'>No metrics to plot.</p>")
     for name, paths in content.curves.items():
         png = [p for p in paths if p.suffix == ".png"]
         if png:
-            parts.append(f"<h3>{esc(name)}</h3><img src='{_rel(png[0], out_dir)}' alt='{name}'>")
+            head = esc(_CURVE_TITLES.get(name, name))
+            parts.append(f"<h3>{head}</h3><img src='{_rel(png[0], out_dir)}' alt='{head}'>")
             parts.append(f"<p>{_links(paths, out_dir)}</p>")
     parts.append("<h2>Multi-event prediction error</h2>")
     if content.event_prediction is not None:

@@ -129,7 +129,8 @@ def build_report(
         path = out_dir / f"table1.{ext}"
         path.write_text(render(table))
         table_files.append(path)
-    content = ReportContent(str(roots), step, episodes, table, table_files, notes)
+    roots_text = " ".join(map(str, roots)) if isinstance(roots, list | tuple) else str(roots)
+    content = ReportContent(roots_text, step, episodes, table, table_files, notes)
     content.runs = [
         (r.name, r.method, r.seed, f"last step {last_step(r.path)} of {r.steps}") for r in runs
     ]
@@ -142,6 +143,11 @@ def build_report(
     write_index(content, out_dir)
     log(f"report written to {out_dir / 'index.html'}")
     return content
+
+
+def _is_peg(run: Run) -> bool:
+    name = str(run.config.get("env", {}).get("name", ""))
+    return name == "peg_transfer" or "PegTransfer" in name
 
 
 def _timelines(content, runs, records, folder: Path, max_timelines: int | None) -> None:
@@ -157,7 +163,8 @@ def _timelines(content, runs, records, folder: Path, max_timelines: int | None) 
                     f"step {content.step}, episode {i}{ret}"
                 )
                 path = folder / f"{run.name}_{setting}_ep{i:03d}.png"
-                timeline.plot_timeline(ep, path, title)
+                names = ACTIONS if _is_peg(run) else None
+                timeline.plot_timeline(ep, path, title, action_names=names)
                 content.timelines.append((f"{run.name} {setting} ep {i}", path))
     if max_timelines == 0:
         content.timeline_message = "Event timelines not drawn (--timelines 0)."
@@ -175,7 +182,8 @@ def _code_action(content, runs, records, out_dir: Path) -> None:
             continue
         eps = [ep for setting, batch in records[run.name] if setting == "single" for ep in batch]
         eps = eps or [ep for _, batch in records[run.name] for ep in batch]
-        result = code_action.code_action_table(eps)
+        num_actions = len(ACTIONS) if _is_peg(run) else None
+        result = code_action.code_action_table(eps, num_actions)
         if result is None:
             continue
         done.add(run.method)
@@ -192,7 +200,8 @@ def _code_action(content, runs, records, out_dir: Path) -> None:
             )
             for i, p in enumerate(result.phases)
         ]
-        content.code_action.append(CodeActionSection(title, md, png, rows, ACTIONS))
+        names = code_action.action_names(result.ratios.shape[1])
+        content.code_action.append(CodeActionSection(title, md, png, rows, names))
     if not done:
         content.code_action_message = (
             "No run has episode records with manager codes, phases and discrete actions at the "

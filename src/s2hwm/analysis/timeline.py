@@ -25,8 +25,14 @@ from s2hwm.analysis.episodes import (  # noqa: E402
 )
 
 
-def plot_timeline(episode: dict[str, np.ndarray], path: str | Path, title: str = "") -> Path:
-    """Write one PNG timeline for `episode` (per-step arrays) to `path`."""
+def plot_timeline(
+    episode: dict[str, np.ndarray],
+    path: str | Path,
+    title: str = "",
+    action_names: tuple[str, ...] | None = ACTIONS,
+) -> Path:
+    """Write one PNG timeline for `episode` (per-step arrays) to `path`. `action_names`: labels
+    of the discrete actions (PegTransfer's 9 by default; None: numbered)."""
     phases = phase_labels(episode)
     gate = field(episode, "gate")
     code = field(episode, "code")
@@ -114,8 +120,9 @@ def plot_timeline(episode: dict[str, np.ndarray], path: str | Path, title: str =
             a = action.reshape(len(action), -1)
             if a.shape[1] == 1:
                 ax.scatter(np.arange(len(a)), a[:, 0], s=6, color="tab:blue", label="action")
-                ax.set_yticks(range(len(ACTIONS)), ACTIONS, fontsize=7)
-                ax.set_ylim(-0.7, len(ACTIONS) - 0.3)
+                names = action_names or tuple(str(i) for i in range(int(a.max()) + 1))
+                ax.set_yticks(range(len(names)), names, fontsize=7)
+                ax.set_ylim(-0.7, len(names) - 0.3)
             else:
                 for j in range(a.shape[1]):
                     ax.plot(a[:, j], lw=0.8, label=f"a[{j}]")
@@ -124,7 +131,7 @@ def plot_timeline(episode: dict[str, np.ndarray], path: str | Path, title: str =
                 for h in hits:
                     ax.axvline(h, color="tab:green", lw=2, alpha=0.6)
                 ax.plot([], [], color="tab:green", lw=2, label="reward > 0")
-            ax.set_ylabel("worker\naction")
+            ax.set_ylabel("worker\naction" if code is not None else "action")
             ax.legend(fontsize=7, loc="upper right")
         else:
             ax.text(
@@ -142,10 +149,12 @@ def plot_timeline(episode: dict[str, np.ndarray], path: str | Path, title: str =
         axes[-1].legend(fontsize=7, loc="upper right")
     axes[-1].set_xlabel("time step t (env steps)")
     axes[-1].set_xlim(-0.5, max(steps, 1) - 0.5)
-    n_bounds = 0 if bounds is None else len(bounds)
     fig.suptitle(title or "Event timeline", fontsize=11)
+    info = f"{steps} steps" + (
+        "" if bounds is None else f", {len(bounds)} accepted manager updates"
+    )
     axes[0].set_title(
-        f"{steps} steps, {n_bounds} accepted manager updates",
+        info,
         fontsize=9,
         loc="right",
         pad=14 if phases is not None else 4,

@@ -37,8 +37,8 @@ ZOOM_DEPTH_WIDTH = 0.2  # world units (40 mm unscaled)
 # SurRoL's camera direction (looking along -x, 30 deg down, FOV 45 deg), moved back so that
 # the whole board and workspace fit a square image (SurRoL's frame is 4:3 and closer).
 PITCH = math.radians(30.0)
-TARGET = np.array([2.70, 0.0, 3.50])
-CAMERA_DISTANCE = 1.1
+TARGET = np.array([2.72, 0.0, 3.55])
+CAMERA_DISTANCE = 1.0  # the whole workspace box fits the 45 deg square view
 EYE = TARGET + CAMERA_DISTANCE * np.array([math.cos(PITCH), 0.0, math.sin(PITCH)])
 FOV = 45.0
 NEAR, FAR = 0.1, 4.0

@@ -50,8 +50,8 @@ SETTINGS = {
 OBS_MODES = ("dsa4", "rgb", "state")
 STATE_DIM = 20
 
-STEP_SECONDS = 0.2  # one env step = 48 substeps of 1/240 s (SurRoL)
-SUBSTEPS = 48
+SUBSTEP_SECONDS = 1 / 240
+SUBSTEPS = 48  # one env step = 48 substeps of 1/240 s = 0.2 s (SurRoL)
 SOLVER_ITERATIONS = 50
 SETTLE_SECONDS = 0.25
 GOAL_XY_TOL = 0.025  # SurRoL's success tolerances (world units)
@@ -122,22 +122,29 @@ class PegTransferEnv(gym.Env):
             self.observation_space = spaces.Box(0, 255, (3, 64, 64), np.uint8)
         else:
             self.observation_space = spaces.Box(-np.inf, np.inf, (STATE_DIM,), np.float32)
-        self._build_world()
-        self._needs_reset = True
         self._noise = dsa.ImageNoise()
+        self._build_world()
+        # A throw-away first reset: the solver warm-starts from the previous step, so the very
+        # first episode of a fresh world would differ (~1e-8) from the same seed played later.
+        self.reset(seed=0)
+        self._np_random = None  # the next unseeded reset draws fresh entropy again
+        self._needs_reset = True
 
     # ----------------------------------------------------------------- world construction
     def _build_world(self) -> None:
         self.client = c = p.connect(p.DIRECT)
         p.setGravity(0, 0, -9.81, physicsClientId=c)
         p.setPhysicsEngineParameter(
-            fixedTimeStep=STEP_SECONDS,
-            numSubSteps=SUBSTEPS,
+            # One physics call per substep: PyBullet's own numSubSteps keeps a left-over time
+            # accumulator between calls that makes episodes depend on their history.
+            fixedTimeStep=SUBSTEP_SECONDS,
+            numSubSteps=0,
             numSolverIterations=SOLVER_ITERATIONS,
             deterministicOverlappingPairs=1,
+            solverResidualThreshold=0.0,
             physicsClientId=c,
         )
-        _, self.board, self.pegs = scene.create_board_and_pegs(c)
+        self.board, self.pegs = scene.create_board_and_pegs(c)
         self.blocks = [scene.create_block(c, scene.TARGET_RGBA)]
         self.blocks += [scene.create_block(c, scene.DISTRACTOR_RGBA) for _ in range(3)]
         self.target = self.blocks[0]
@@ -149,7 +156,6 @@ class PegTransferEnv(gym.Env):
             [[x, y, z] for x in (0, 1) for y in (0, 1) for z in (0, 1)], dtype=np.float64
         )
         self._ws_corners = WORKSPACE_LOW + corners * (WORKSPACE_HIGH - WORKSPACE_LOW)
-        self._big_camera = None
         self._grasp_cid: int | None = None
 
     def close(self) -> None:
@@ -165,6 +171,15 @@ class PegTransferEnv(gym.Env):
         rng = self.np_random
         c = self.client
         self._release_grasp()
+        # Park the moving bodies apart and refresh collision detection so that no contact
+        # manifold (and its warm-start impulses) survives from the previous episode. Sleeping
+        # bodies keep stale broadphase boxes, so wake them first.
+        for k, body in enumerate([*self.blocks, self.tool.body]):
+            p.changeDynamics(
+                body, -1, activationState=p.ACTIVATION_STATE_WAKE_UP, physicsClientId=c
+            )
+            p.resetBasePositionAndOrientation(body, (0, 0, 20 + k), (0, 0, 0, 1), physicsClientId=c)
+        p.performCollisionDetection(physicsClientId=c)
         # SurRoL's randomisation: goal on pegs 0-5, the four blocks on pegs 6-11, yaw +-30 deg.
         self.goal_peg = int(rng.integers(6))
         sources = rng.permutation(np.arange(6, 12))[:4]
@@ -183,15 +198,7 @@ class PegTransferEnv(gym.Env):
                 block, -1, activationState=p.ACTIVATION_STATE_WAKE_UP, physicsClientId=c
             )
         self.tool.reset(INITIAL_TIP, 0.0, jaw_open=True)
-        p.setPhysicsEngineParameter(
-            fixedTimeStep=SETTLE_SECONDS,
-            numSubSteps=int(round(SETTLE_SECONDS * 240)),
-            physicsClientId=c,
-        )
-        p.stepSimulation(physicsClientId=c)
-        p.setPhysicsEngineParameter(
-            fixedTimeStep=STEP_SECONDS, numSubSteps=SUBSTEPS, physicsClientId=c
-        )
+        self._simulate(int(round(SETTLE_SECONDS / SUBSTEP_SECONDS)))
         for block in self.blocks:  # resting blocks sleep until the tool touches them
             p.changeDynamics(block, -1, activationState=p.ACTIVATION_STATE_SLEEP, physicsClientId=c)
         # Camera and depth windows (jittered per episode only with randomize=True).
@@ -252,7 +259,7 @@ class PegTransferEnv(gym.Env):
         if self.jaw_open:
             self._release_grasp()
         self.tool.command(tip, yaw, self.jaw_open)
-        p.stepSimulation(physicsClientId=self.client)
+        self._simulate(SUBSTEPS)
         self._read_state()
         self._update_grasp()
         self._maybe_drop()
@@ -277,6 +284,11 @@ class PegTransferEnv(gym.Env):
         truncated = not terminated and self.steps >= self.max_steps
         self._needs_reset = terminated or truncated
         return self._observation(), reward, terminated, truncated, self._info()
+
+    def _simulate(self, substeps: int) -> None:
+        c = self.client
+        for _ in range(substeps):
+            p.stepSimulation(physicsClientId=c)
 
     # ----------------------------------------------------------------- task logic
     def _read_state(self) -> None:

@@ -1,4 +1,4 @@
-"""PegTransfer scene geometry: table, peg board, pegs and triangular blocks, built in code.
+"""PegTransfer scene geometry: peg board, pegs and triangular blocks, built in code.
 
 All lengths are world units, i.e. SurRoL's metres x S (S = 5). Facts taken from SurRoL (peg
 positions, block size, masses, friction) are in `shared/reference/surrol.md`; the shapes are our
@@ -138,6 +138,20 @@ def _piece_files() -> list[str]:
     return _PIECE_FILES
 
 
+def regular_polygon(radius: float, sides: int) -> np.ndarray:
+    a = np.arange(sides) * 2 * math.pi / sides
+    return radius * np.stack([np.cos(a), np.sin(a)], axis=1)
+
+
+def prism_visual(client: int, poly: np.ndarray, half_h: float, rgba) -> int:
+    """A low-poly visual prism (TinyRenderer's cost grows with the triangle count, and its
+    own cylinders are finely tessellated)."""
+    v, i, n = prism_mesh(poly, half_h)
+    return p.createVisualShape(
+        p.GEOM_MESH, vertices=v, indices=i, normals=n, rgbaColor=rgba, physicsClientId=client
+    )
+
+
 def create_block(client: int, rgba: tuple[float, ...]) -> int:
     """One block: a rigid body whose collision shape is the compound of the six convex pieces
     (maximal coordinates, so that a resting block can sleep cheaply)."""
@@ -178,53 +192,34 @@ def create_block(client: int, rgba: tuple[float, ...]) -> int:
     return body
 
 
-def create_static_box(client: int, center, half, rgba, collide: bool = True) -> int:
-    col = p.createCollisionShape(p.GEOM_BOX, halfExtents=half, physicsClientId=client)
-    vis = p.createVisualShape(p.GEOM_BOX, halfExtents=half, rgbaColor=rgba, physicsClientId=client)
-    body = p.createMultiBody(
-        0,
-        col if collide else -1,
-        vis,
-        basePosition=center,
-        physicsClientId=client,
-    )
-    p.changeDynamics(body, -1, lateralFriction=1.0, physicsClientId=client)
-    return body
-
-
-def create_board_and_pegs(client: int) -> tuple[int, int, list[int]]:
-    """Table and board (drawn), the board's collision plane and the 12 pegs; returns
-    (table, board plane, pegs)."""
-    table_half = (0.6, 0.7, 0.02)
-    table = create_static_box(
-        client,
-        (2.70, 0.0, BOARD_CENTER[2] - BOARD_HALF[2] - table_half[2]),
-        table_half,
-        (0.78, 0.76, 0.72, 1),
-        collide=False,
-    )
+def create_board_and_pegs(client: int) -> tuple[int, list[int]]:
+    """The board (drawn as a box, no table under it: TinyRenderer's cost grows with the
+    pixels drawn), its collision plane and the 12 pegs; returns (board plane, pegs)."""
     # The board is drawn as a box but collides as a plane at its top face: convex-plane contacts
     # are several times cheaper than convex-box ones (blocks cannot fall off it either).
-    create_static_box(client, BOARD_CENTER, BOARD_HALF, (0.30, 0.55, 0.35, 1), collide=False)
+    # (A body without a visual shape would be drawn from its collision shape: a huge plane.)
     plane = p.createCollisionShape(p.GEOM_PLANE, physicsClientId=client)
-    board = p.createMultiBody(0, plane, -1, (0, 0, BOARD_TOP), physicsClientId=client)
+    box = p.createVisualShape(
+        p.GEOM_BOX,
+        halfExtents=BOARD_HALF,
+        visualFramePosition=(BOARD_CENTER[0], BOARD_CENTER[1], -BOARD_HALF[2]),
+        rgbaColor=(0.30, 0.55, 0.35, 1),
+        physicsClientId=client,
+    )
+    board = p.createMultiBody(0, plane, box, (0, 0, BOARD_TOP), physicsClientId=client)
     p.changeDynamics(board, -1, lateralFriction=1.0, physicsClientId=client)
     col = p.createCollisionShape(
         p.GEOM_CYLINDER, radius=PEG_RADIUS, height=PEG_LENGTH, physicsClientId=client
     )
-    vis = p.createVisualShape(
-        p.GEOM_CYLINDER,
-        radius=PEG_RADIUS,
-        length=PEG_LENGTH,
-        rgbaColor=(0.92, 0.92, 0.88, 1),
-        physicsClientId=client,
+    vis = prism_visual(
+        client, regular_polygon(PEG_RADIUS, 8), PEG_LENGTH / 2, (0.92, 0.92, 0.88, 1)
     )
     pegs = []
     for x, y in PEG_XY:
         peg = p.createMultiBody(0, col, vis, basePosition=(x, y, PEG_Z), physicsClientId=client)
         p.changeDynamics(peg, -1, lateralFriction=1.0, physicsClientId=client)
         pegs.append(peg)
-    return table, board, pegs
+    return board, pegs
 
 
 def grasp_points(pos: np.ndarray, orn: tuple[float, ...]) -> tuple[np.ndarray, np.ndarray]:

@@ -15,7 +15,7 @@ import math
 import numpy as np
 import pybullet as p
 
-from s2hwm.envs.scene import SCALE
+from s2hwm.envs.scene import SCALE, prism_visual, regular_polygon
 
 # Workspace of the tool tip (world units), as SurRoL's effective PSM workspace.
 WORKSPACE_LOW = np.array([2.5, -0.25, 3.426])
@@ -109,13 +109,7 @@ class Tool:
             self.body, -1, activationState=p.ACTIVATION_STATE_DISABLE_SLEEPING, physicsClientId=c
         )
         self.jaw_links = (0, 1)
-        shaft_vis = p.createVisualShape(
-            p.GEOM_CYLINDER,
-            radius=SHAFT_RADIUS,
-            length=SHAFT_LENGTH,
-            rgbaColor=GREY,
-            physicsClientId=c,
-        )
+        shaft_vis = prism_visual(c, regular_polygon(SHAFT_RADIUS, 8), SHAFT_LENGTH / 2, GREY)
         self.shaft = p.createMultiBody(0, -1, shaft_vis, physicsClientId=c)
         self.drive = p.createConstraint(
             self.body,

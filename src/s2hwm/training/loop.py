@@ -193,18 +193,23 @@ class Trainer:
         self.counters["train_acc"] += num_new * t.train_ratio / (t.batch_size * t.batch_length)
         while self.counters["train_acc"] >= 1.0:
             batch = _to_torch(self.replay.sample(t.batch_size, t.batch_length), t.device)
-            metrics = self.agent.train_step(batch)
-            self.counters["updates"] += 1
-            self.counters["train_acc"] -= 1.0
+            try:
+                metrics = self.agent.train_step(batch)
+            except FloatingPointError as err:  # the agent's own non-finite check
+                self._diverged(str(err))
             for key, value in metrics.items():
                 if not math.isfinite(float(value)):
-                    last = self.ckpts.latest_path()
-                    raise TrainingDiverged(
-                        f"training metric {key} = {value} at env step "
-                        f"{self.counters['env_steps']} (update {self.counters['updates']}); "
-                        f"stopped. Last good checkpoint: {last or 'none'}"
-                    )
+                    self._diverged(f"training metric {key} = {value}")
+            self.counters["updates"] += 1
+            self.counters["train_acc"] -= 1.0
             means.add(metrics)
+
+    def _diverged(self, what: str) -> None:
+        last = self.ckpts.latest_path()
+        raise TrainingDiverged(
+            f"{what} at env step {self.counters['env_steps']} (update "
+            f"{self.counters['updates'] + 1}); stopped. Last good checkpoint: {last or 'none'}"
+        )
 
     def _evaluate(self, step: int) -> dict[str, Any]:
         cfg = self.cfg

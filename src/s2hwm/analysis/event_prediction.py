@@ -10,12 +10,14 @@ from __future__ import annotations
 
 import warnings
 from pathlib import Path
+from typing import Any
 
 import matplotlib
 
 matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
+import torch  # noqa: E402
 
 from s2hwm.analysis.episodes import field  # noqa: E402
 
@@ -102,3 +104,93 @@ def stack_rows(rows: list[np.ndarray]) -> np.ndarray:
         for r in rows
     ]
     return np.concatenate(padded)
+
+
+# ---- extraction from a trained agent ---------------------------------------------------------
+def _episode_posteriors(agent, env, seed: int) -> dict[str, Any]:
+    """Run one deterministic episode; keep the posterior latent of every step ([T] lists)."""
+    obs, _ = env.reset(seed=seed)
+    state, latents, first, done = None, [], True, False
+    while not done:
+        action, state, _ = agent.policy(obs[None], np.array([first]), state, mode="eval")
+        latents.append({k: v[0].detach() for k, v in state["latent"].items()})
+        obs, _, term, trunc, _ = env.step(action[0])
+        first, done = False, term or trunc
+    return {k: torch.stack([lat[k] for lat in latents]) for k in latents[0]}
+
+
+@torch.no_grad()
+def errors_from_agent(agent, make_env, episodes: int, seed: int, events_cfg, max_events: int = 5):
+    """ETM and policy-conditioned RSSM errors [N, K] from evaluated episodes (paper Fig.
+    multievent_prediction): from the posterior z at ETM boundary tau_i, the ETM chains k event
+    steps and the world model imagines (with the agent's own manager and worker) up to
+    tau_{i+k}; both are compared with the posterior z at tau_{i+k}. Rows: starting boundaries.
+    """
+    from s2hwm.events.acceptance import accept_etm
+
+    if getattr(agent, "etm", None) is None or not hasattr(agent, "imagine"):
+        raise NotAvailable("the agent has no ETM or no hierarchical imagination")
+    etm_rows, rssm_rows = [], []
+    env = make_env(0)
+    try:
+        for ep in range(episodes):
+            post = _episode_posteriors(agent, env, seed + ep)
+            T = post["stoch"].shape[0]
+            is_first = torch.zeros(1, T, dtype=torch.bool)
+            is_first[0, 0] = True
+            bounds = accept_etm(
+                post["gate"][None], is_first, events_cfg.etm_threshold, events_cfg.etm_max_len
+            )[0]
+            b = torch.nonzero(bounds).flatten().tolist()
+            for i in range(len(b) - 1):
+                k_max = min(max_events, len(b) - 1 - i)
+                targets = post["stoch"][b[i + 1 : i + 1 + k_max]]  # [K, Z]
+                m = post.get("context")
+                chain = agent.etm.chain(
+                    post["stoch"][b[i]][None], None if m is None else m[b[i]][None], k_max
+                )
+                etm_err = ((chain["z"][:, 0] - targets) ** 2).mean(-1)
+                start = {k: v[b[i]][None] for k, v in post.items()}
+                traj = agent.imagine(start, b[i + k_max] - b[i])
+                offsets = [b[i + k] - b[i] for k in range(1, k_max + 1)]
+                rssm_err = ((traj["stoch"][offsets, 0] - targets) ** 2).mean(-1)
+                pad = [np.nan] * (max_events - k_max)
+                etm_rows.append(list(etm_err.cpu().numpy()) + pad)
+                rssm_rows.append(list(rssm_err.cpu().numpy()) + pad)
+    finally:
+        env.close()
+    if not etm_rows:
+        raise NotAvailable(f"fewer than two ETM boundaries in each of {episodes} episodes")
+    return np.array(etm_rows, dtype=np.float64), np.array(rssm_rows, dtype=np.float64)
+
+
+def errors_from_checkpoint(
+    run_dir: str | Path, checkpoint: str | Path, episodes: int = 5, setting: str | None = None
+) -> tuple[np.ndarray, np.ndarray]:
+    """Load a run's checkpoint, compute `errors_from_agent` on `episodes` eval episodes and save
+    them to RUN_DIR/eval/event_prediction_<step>.npz (read back by `errors_from_archives`)."""
+    from s2hwm import config as config_lib
+    from s2hwm.agents.agent import make_agent
+    from s2hwm.training.checkpoint import load_checkpoint
+    from s2hwm.training.envs import make_env
+    from s2hwm.training.evaluate import eval_seed
+
+    data = load_checkpoint(checkpoint)
+    cfg = config_lib.from_dict(data["config"])
+    env_cfg = config_lib.to_dict(cfg)["env"]
+    seed = eval_seed(cfg.seed)
+
+    def make(i: int):
+        return make_env(env_cfg, seed + i, randomize=False, setting=setting)
+
+    probe = make(0)
+    agent = make_agent(cfg, probe.observation_space, probe.action_space)
+    probe.close()
+    agent.load_state(data["agent"])
+    agent.eval()
+    etm, rssm = errors_from_agent(agent, make, episodes, seed, cfg.events, cfg.etm.chain + 2)
+    step = int(data["counters"]["env_steps"])
+    np.savez(
+        Path(run_dir) / "eval" / f"event_prediction_{step}.npz", etm_error=etm, rssm_error=rssm
+    )
+    return etm, rssm

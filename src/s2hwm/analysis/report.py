@@ -105,6 +105,7 @@ def build_report(
     settings: list[str] | None = None,
     evaluator: Evaluator | None = default_evaluator,
     max_timelines: int | None = 5,
+    event_episodes: int = 5,
     log: Callable[[str], None] = print,
 ) -> ReportContent:
     """Write the report into `out_dir`; returns what was written (also shown in index.html)."""
@@ -139,7 +140,7 @@ def build_report(
     records = {r.name: _episodes_at(r, step) for r in runs}
     _timelines(content, runs, records, out_dir / "timelines", max_timelines)
     _code_action(content, runs, records, out_dir)
-    _event_prediction(content, runs, out_dir)
+    _event_prediction(content, runs, out_dir, evaluator is not None, event_episodes)
     write_index(content, out_dir)
     log(f"report written to {out_dir / 'index.html'}")
     return content
@@ -209,19 +210,31 @@ def _code_action(content, runs, records, out_dir: Path) -> None:
         )
 
 
-def _event_prediction(content, runs, out_dir: Path) -> None:
+def _event_prediction(content, runs, out_dir: Path, compute: bool, episodes: int) -> None:
+    """Pool ETM/RSSM errors of every ETM run at the matched step: from saved arrays, else
+    (when evaluation is allowed and a checkpoint exists) computed from the checkpoint."""
     etm_runs = [r for r in runs if r.config.get("etm", {}).get("enabled")]
     if not etm_runs:
         content.event_prediction_message = "No run has an ETM (etm.enabled): figure skipped."
         return
     etm, rssm, missing = [], [], []
     for run in etm_runs:
-        files = episode_files(run.path, content.step) if content.step is not None else []
+        step = content.step
+        cached = run.path / "eval" / f"event_prediction_{step}.npz"
+        files = [cached] if cached.exists() else episode_files(run.path, step)
         try:
             e, r = event_prediction.errors_from_archives(files)
         except event_prediction.NotAvailable as err:
-            missing.append(f"{run.name}: {err}")
-            continue
+            ckpt = checkpoint_path(run.path, step) if step is not None else None
+            if not compute or ckpt is None:
+                why = "evaluation disabled" if not compute else f"no checkpoint at step {step}"
+                missing.append(f"{run.name}: {err}; not computed ({why})")
+                continue
+            try:
+                e, r = event_prediction.errors_from_checkpoint(run.path, ckpt, episodes)
+            except Exception as err:  # WIP agents: report, never invent numbers
+                missing.append(f"{run.name}: computing from {ckpt.name} failed: {err}")
+                continue
         etm.append(e)
         rssm.append(r)
     if etm:

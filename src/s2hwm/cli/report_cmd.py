@@ -25,6 +25,7 @@ def run(args: argparse.Namespace) -> int:
         settings=settings,
         evaluator=None if args.no_eval else default_evaluator,
         max_timelines=timelines,
+        event_episodes=args.event_episodes,
     )
     for note in content.notes:
         print(f"[report] note: {note}")
@@ -50,5 +51,11 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         "--timelines",
         default="5",
         help="event timelines per run and setting: a number or 'all' (default 5)",
+    )
+    p.add_argument(
+        "--event-episodes",
+        type=int,
+        default=5,
+        help="episodes per ETM run for the multi-event prediction error (default 5)",
     )
     p.set_defaults(func=run)

@@ -20,12 +20,6 @@ from s2hwm.training.replay import Replay
 
 ROOT = Path(__file__).resolve().parents[2]
 BOOT = "import sys; from s2hwm.cli import main; sys.exit(main())"
-if os.environ.get("S2HWM_TEST_FAKE_AGENT"):  # development only, before the real agent exists
-    BOOT = (
-        "import sys; sys.path.insert(0, 'tests'); import s2hwm.training.loop as L; "
-        "from training.fakes import FakeAgent; L.default_agent_factory = FakeAgent; "
-        "from s2hwm.cli import main; sys.exit(main())"
-    )
 CORRIDOR = "s2hwm.envs.toy:Corridor"
 TRAIN_SETS = [
     "train.prefill_random=200",

@@ -21,7 +21,8 @@ POS_TOL = 0.0051  # half a discrete step: a closer waypoint cannot be reached
 YAW_TOL = math.radians(2.01)
 SAFE_Z = 3.62  # tip height that clears the blocks with open jaws
 CARRY_Z = scene.BLOCK_REST_Z + 0.16  # carried block centre height that clears the pegs
-RELEASE_DZ = 0.004  # open the jaws this high above the resting height
+RELEASE_DZ = 0.004
+LOWERING_TOL = 0.01  # open the jaws this high above the resting height
 OUTER_JAW_R = 0.045  # distance of the outer jaw from the block centre
 CLEARANCE = 0.065  # keep the outer jaw this far from other blocks' centres
 
@@ -40,9 +41,11 @@ class Oracle:
 
     def __init__(self, env):
         self.env = env.unwrapped
+        self.reset()
 
     def reset(self) -> None:
         self._failed_closes = 0
+        self._lowering = False
 
     def grasp_plan(self) -> tuple[np.ndarray, float]:
         """Grasp point (world) and tool yaw for the best wall of the target block."""
@@ -68,19 +71,24 @@ class Oracle:
         tip = e.tool.target
         if e.held:
             self._failed_closes = 0
-            offset = e.block_pos[:2] - e.tip_pos[:2]
-            err = e.goal_position[:2] - offset - tip[:2]
-            if np.max(np.abs(err)) > POS_TOL:
+            err = np.max(np.abs(e.goal_position[:2] - e.block_pos[:2]))
+            # Once lowering over the peg the block may shift a little in the jaws: accept that
+            # (the hole leaves ~0.014 of clearance) instead of climbing back up.
+            if err > (LOWERING_TOL if self._lowering else POS_TOL):
+                self._lowering = False
                 if e.block_pos[2] < CARRY_Z:
                     return 5
-                axis = int(np.argmax(np.abs(err)))
-                return _move(axis, err[axis])
+                d = e.goal_position[:2] - e.block_pos[:2]
+                axis = int(np.argmax(np.abs(d)))
+                return _move(axis, d[axis])
             if e.block_pos[2] > scene.BLOCK_REST_Z + RELEASE_DZ:
+                self._lowering = True
                 return 4
             return TOGGLE
+        self._lowering = False
         if not e.jaw_open:
             # Closed without a grasp: open again (and go a little deeper next time).
-            self._failed_closes = getattr(self, "_failed_closes", 0) + 1
+            self._failed_closes = self._failed_closes + 1
             return TOGGLE
         if np.hypot(*(e.block_pos[:2] - e.goal_position[:2])) < 0.025:
             return 5  # released on the goal peg: back off upwards while it settles
@@ -97,7 +105,7 @@ class Oracle:
         dyaw = yaw - e.tool.yaw
         if abs(dyaw) > YAW_TOL:
             return 7 if dyaw > 0 else 6
-        depth = 0.005 * min(getattr(self, "_failed_closes", 0), 2)
+        depth = 0.005 * min(self._failed_closes, 2)
         if err[2] < -POS_TOL - depth:
             return 4
         return TOGGLE

@@ -73,8 +73,8 @@ class KeyDoor(gym.Env):
 
     Actions 0 left, 1 right. Observation: float32 [one-hot position (length), key flag].
     Reward 1 (terminated) on the door cell with the key; truncated after 4 x length steps.
-    The default key cell (length - 2 from the door side... i.e. cell 3 of 6) makes the agent
-    pass the key on its way, but with `key=0` and `start` in the middle it must go back first.
+    By default the key is at cell 0 and the start at cell 2, so the agent must first walk away
+    from the door.
     """
 
     metadata = {"render_modes": []}

@@ -1,0 +1,52 @@
+"""The toy tasks used by other parts' learning tests."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from s2hwm.envs.toy import Corridor, KeyDoor
+
+
+def test_corridor_reward_only_at_far_end():
+    env = Corridor(length=6)
+    obs, _ = env.reset(seed=0)
+    assert obs.dtype == np.float32 and obs.argmax() == 0
+    total = 0.0
+    for t in range(5):
+        obs, r, term, trunc, _ = env.step(2)
+        total += r
+        assert term == (t == 4)
+    assert total == 1.0 and obs.argmax() == 5
+
+
+def test_corridor_time_limit():
+    env = Corridor(length=6)
+    env.reset(seed=0)
+    for _ in range(env.max_steps - 1):
+        assert not env.step(0)[3]
+    obs, r, term, trunc, _ = env.step(0)
+    assert trunc and not term and r == 0.0
+    assert env.max_steps == 24
+
+
+def test_keydoor_needs_key_first():
+    env = KeyDoor(length=6, key=0, start=2)
+    obs, info = env.reset(seed=0)
+    assert info["phase"] == "key" and obs[-1] == 0
+    # Straight to the door without the key: no reward, no termination.
+    for _ in range(3):
+        obs, r, term, _, info = env.step(1)
+    assert obs[5] == 1 and r == 0 and not term and info["phase"] == "key"
+    for _ in range(5):
+        obs, r, term, _, info = env.step(0)
+    assert obs[-1] == 1 and info["phase"] == "door"
+    rewards = [env.step(1)[1] for _ in range(5)]
+    assert rewards == [0, 0, 0, 0, 1.0]
+
+
+def test_toy_bad_actions():
+    with pytest.raises(ValueError, match="outside Discrete"):
+        Corridor().step(3)
+    with pytest.raises(ValueError, match="not an integer"):
+        KeyDoor().step(0.5)

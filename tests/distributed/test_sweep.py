@@ -55,6 +55,8 @@ def test_plan_names_runs_like_train_and_status(tmp_path):
     assert run_status(run) == "done"
     (run.run_dir / DONE).write_text(json.dumps({"step": 300}))
     assert run_status(run) == "done"
+    (run.run_dir / "eval" / "single_300.json").unlink()
+    assert run_status(run) == "partial"  # trained, but asked for an eval it does not have
     longer = _plan(tmp_path, methods=("ppo",), steps=500)[0]
     assert run_status(longer) == "partial"  # more budget: the marker of 300 steps is stale
 

@@ -37,6 +37,7 @@ def run(args: argparse.Namespace) -> int:
         overrides=parse_set(args.set or []),
         eval_settings=settings,
         eval_episodes=args.eval_episodes,
+        gpus=args.gpus_per_run,
     )
     print(f"[sweep] {len(runs)} runs ({len(methods)} methods x {len(seeds)} seeds) in {args.out}")
     result = run_sweep(
@@ -71,6 +72,12 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--out", required=True, help="folder holding the run directories")
     p.add_argument("--address", default=None, help="Ray cluster address (default: local Ray)")
     p.add_argument("--max-concurrent", type=int, default=None, help="runs at once (default: all)")
+    p.add_argument(
+        "--gpus-per-run",
+        type=float,
+        default=0.0,
+        help="GPUs Ray reserves per run (use with --set train.device=cuda; default 0)",
+    )
     p.add_argument("--num-cpus", type=int, default=None, help="CPUs of the local Ray instance")
     p.add_argument(
         "--eval-episodes",

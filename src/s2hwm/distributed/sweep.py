@@ -39,6 +39,7 @@ class SweepRun:
     eval_settings: tuple[str, ...] = ()
     eval_episodes: int = 0
     threads: int = 1
+    gpus: float = 0.0  # GPUs Ray reserves for the run (with --set train.device=cuda)
 
     @property
     def name(self) -> str:
@@ -65,6 +66,7 @@ def plan(
     overrides: dict[str, Any] | None = None,
     eval_settings: tuple[str, ...] = (),
     eval_episodes: int = 0,
+    gpus: float = 0.0,
 ) -> list[SweepRun]:
     """One SweepRun per (method, seed); configs are validated here, before anything starts."""
     from s2hwm.training.run_dir import default_run_dir
@@ -90,6 +92,7 @@ def plan(
                     cfg.train.steps,
                     tuple(eval_settings),
                     eval_episodes,
+                    gpus=gpus,
                 )
             )
     return runs
@@ -100,17 +103,18 @@ def trained_step(run_dir: Path) -> int:
     return steps[-1] if steps else 0
 
 
+def _marker_step(run: SweepRun) -> int:
+    try:
+        return int(json.loads((run.run_dir / DONE).read_text()).get("step", -1))
+    except (OSError, json.JSONDecodeError, ValueError, AttributeError):
+        return -1
+
+
 def run_status(run: SweepRun) -> str:
-    """'done' (marker for this budget, or final checkpoint and evals present), 'partial'
-    (a checkpoint below the budget, or trained but evals missing) or 'new'."""
-    marker = run.run_dir / DONE
-    if marker.is_file():
-        try:
-            if int(json.loads(marker.read_text()).get("step", -1)) >= run.steps:
-                return "done"
-        except (json.JSONDecodeError, ValueError, AttributeError):
-            pass
-    step = trained_step(run.run_dir)
+    """'done' (trained to the budget, by the `done` marker or the final checkpoint, and the
+    requested evals exist), 'partial' (a checkpoint below the budget, or evals missing) or
+    'new'."""
+    step = max(trained_step(run.run_dir), _marker_step(run))
     if step >= run.steps and _evals_missing(run, step) == []:
         return "done"
     return "partial" if step > 0 else "new"
@@ -207,7 +211,7 @@ def run_sweep(
         init["num_cpus"] = num_cpus or os.cpu_count()
     ray.init(address=address, **init)
     try:
-        task = ray.remote(num_cpus=1, max_retries=0)(train_one)
+        remote = ray.remote(train_one)
         limit = max_concurrent or len(todo)
         queue, running = list(todo), {}
         total, done = len(todo), 0
@@ -215,7 +219,8 @@ def run_sweep(
         while queue or running:
             while queue and len(running) < limit:
                 run = queue.pop(0)
-                running[task.remote(run)] = run
+                opts = {"num_cpus": run.threads, "num_gpus": run.gpus, "max_retries": 0}
+                running[remote.options(**opts).remote(run)] = run
                 log(f"[sweep] start {run.name}")
             ready, _ = ray.wait(list(running), num_returns=1, timeout=min(progress_every, 5.0))
             for ref in ready:

@@ -96,7 +96,8 @@ def test_training_eval_json_counts_for_its_setting(tmp_path, fake_run):
     summary = {"step": 500, "setting": "repeat", "episodes": 4, "success_rate": 0.25}
     (run / "eval" / "step_500.json").write_text(json.dumps(summary))
     runs = find_runs(tmp_path)
-    assert matched_step(runs) == 500
+    assert matched_step(runs, settings=["repeat"]) == 500
+    assert matched_step(runs) is None  # no checkpoint, and no results for single/perturb
     table = success_table(runs, 500, ["single", "repeat"])
     assert table[("s2hwm", "repeat")].rates == {0: 0.25}
     assert table[("s2hwm", "single")].n == 0

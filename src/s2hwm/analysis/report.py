@@ -115,7 +115,7 @@ def build_report(
     runs = find_runs(roots)
     if not runs:
         raise FileNotFoundError(f"no run directories (with config.yaml) under {roots}")
-    step = matched_step(runs, step)
+    step = matched_step(runs, step, settings)
     notes = [] if step is not None else ["no run has a checkpoint or eval result yet"]
     if step is not None:
         notes += ensure_evaluated(runs, step, settings, episodes, evaluator, log)

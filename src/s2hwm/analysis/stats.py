@@ -69,26 +69,33 @@ def mean_std(values: Iterable[float]) -> tuple[float, float]:
     return float(np.mean(x)), std
 
 
-def available_steps(run: Run) -> set[int]:
-    """Steps a run can be reported at: a checkpoint, or eval results already on disk."""
+def available_steps(run: Run, settings: Iterable[str] = SETTINGS) -> set[int]:
+    """Steps at which a run can fill its Table 1 row: a checkpoint (missing evals can be run
+    there), or eval results on disk for every requested setting."""
     steps = set(checkpoint_steps(run.path))
-    for setting_steps in eval_steps(run.path).values():
-        steps.update(setting_steps)
+    by_setting = eval_steps(run.path)
+    evaluated = [set(by_setting.get(s, [])) for s in settings]
+    if evaluated:
+        steps |= set.intersection(*evaluated)
     return steps
 
 
-def matched_step(runs: list[Run], step: int | None = None) -> int | None:
+def matched_step(
+    runs: list[Run], step: int | None = None, settings: Iterable[str] = SETTINGS
+) -> int | None:
     """The checkpoint step Table 1 reports at.
 
     With `step` given, that step. Otherwise the largest step that every run (every seed of every
-    method) has; when no step is shared by all, the largest step shared by the most runs, so
-    the runs that lack it show up as missing instead of the table silently mixing steps.
+    method) has (`available_steps`); when no step is shared by all, the largest step shared by
+    the most runs, so the runs that lack it show up as missing instead of the table silently
+    mixing steps.
     """
     if step is not None:
         return int(step)
+    settings = list(settings)
     counts: dict[int, int] = {}
     for run in runs:
-        for s in available_steps(run):
+        for s in available_steps(run, settings):
             counts[s] = counts.get(s, 0) + 1
     if not counts:
         return None
@@ -155,7 +162,8 @@ def success_table(
                     continue
                 result = read_eval(run.path, setting, step)
                 if result is None:
-                    why = "no checkpoint" if step not in available_steps(run) else "not evaluated"
+                    has_ckpt = step in checkpoint_steps(run.path)
+                    why = "not evaluated" if has_ckpt else "no checkpoint"
                     cell.missing[seed] = f"{why} at step {step}"
                     continue
                 cell.rates[seed] = eval_success_rate(result)

@@ -71,6 +71,8 @@ def plan(
     """One SweepRun per (method, seed); configs are validated here, before anything starts."""
     from s2hwm.training.run_dir import default_run_dir
 
+    if "seed" in (overrides or {}):
+        raise ValueError("give seeds with --seeds, not --set seed=...")
     flags: dict[str, Any] = {}
     if env is not None:
         flags["env"] = {"name": env}

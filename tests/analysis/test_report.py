@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 import re
+from html.parser import HTMLParser
 
 import numpy as np
 import pytest
@@ -14,6 +15,24 @@ from s2hwm.analysis.report import build_report
 from s2hwm.analysis.rundirs import eval_path, load_episodes
 
 SETTINGS = ("single", "repeat", "perturb")
+
+
+class _TagBalance(HTMLParser):
+    """Fails on a closing tag that does not match the innermost open element."""
+
+    VOID = {"img", "meta", "br", "link", "hr", "input"}
+
+    def __init__(self):
+        super().__init__()
+        self.stack: list[str] = []
+
+    def handle_starttag(self, tag, attrs):
+        if tag not in self.VOID:
+            self.stack.append(tag)
+
+    def handle_endtag(self, tag):
+        assert self.stack and self.stack[-1] == tag, (tag, self.stack[-3:])
+        self.stack.pop()
 
 
 def _make_runs(root, fake_run, etm_errors=True):
@@ -61,6 +80,9 @@ def test_report_writes_all_outputs(tmp_path, fake_run):
     for src in images:
         assert (out / src).is_file(), src
     assert "Table 1" in page and "92.0 ± 4.0" in page
+    checker = _TagBalance()
+    checker.feed(page)
+    assert checker.stack == []
 
 
 def test_report_notes_unavailable_event_prediction(tmp_path, fake_run):

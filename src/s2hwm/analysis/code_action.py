@@ -101,7 +101,7 @@ def _codes(n: int) -> str:
 def plot_heatmap(table: CodeActionTable, path: str | Path, title: str = "") -> Path:
     """Phases x actions heatmap of occurrence ratios (%), annotated."""
     names = action_names(table.ratios.shape[1])
-    fig, ax = plt.subplots(figsize=(8.5, 1.2 + 0.55 * len(table.phases)))
+    fig, ax = plt.subplots(figsize=(8.5, max(3.0, 1.2 + 0.55 * len(table.phases))))
     im = ax.imshow(table.ratios * 100, cmap="viridis", vmin=0, vmax=100, aspect="auto")
     for i in range(len(table.phases)):
         for j in range(len(names)):

@@ -208,10 +208,10 @@ def run_sweep(
 
     for run in todo:
         run.run_dir.mkdir(parents=True, exist_ok=True)
-    init: dict[str, Any] = {"include_dashboard": False, "log_to_driver": True}
     if address is None:
-        init["num_cpus"] = num_cpus or os.cpu_count()
-    ray.init(address=address, **init)
+        ray.init(num_cpus=num_cpus or os.cpu_count(), include_dashboard=False)
+    else:  # an existing cluster (or a ray:// client): its own resources and dashboard
+        ray.init(address=address)
     try:
         remote = ray.remote(train_one)
         limit = max_concurrent or len(todo)

@@ -7,7 +7,12 @@ and `s2hwm sweep` treat it alike: `config.yaml`, `metrics.jsonl` (+ `tb/`), `eva
 and `eval/episodes_step_<N>.npz` from periodic evaluation, `eval/<setting>_<N>.json` from
 `evaluate`, and `checkpoints/ckpt_<N>.zip` (sb3's own format, written atomically; the newest
 `train.keep_checkpoints` are kept). Calling `train` again on the directory resumes from the
-newest checkpoint; the partial rollout in flight at that moment is collected anew.
+newest checkpoint; the partial rollout in flight at that moment is collected anew, and RNG
+streams are reseeded (sb3 checkpoints hold no RNG state), so a resumed run is a valid but not
+bit-identical continuation.
+
+Budget: `train.steps` counts environment transitions (sb3's `num_timesteps`); the replay-based
+runs count replay rows, one more per episode (its reset row), i.e. under 1% on PegTransfer.
 
 PPO keeps its own training loop (sb3's), so this module uses the env factory, evaluation and
 logging of `s2hwm.training` rather than the other way round.

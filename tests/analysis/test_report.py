@@ -170,3 +170,16 @@ def test_episode_records_split_by_lengths(tmp_path):
     eps = load_episodes(tmp_path / "e.npz")
     assert [list(e["action"]) for e in eps] == [[0, 1], [2, 3, 4]]
     assert list(eps[1]["phase"]) == ["b", "b", "b"]
+
+
+def test_report_cli(tmp_path, fake_run, capsys):
+    from s2hwm.cli import main
+
+    for seed in (0, 1):
+        fake_run(tmp_path / "runs", "s2hwm", seed, {s: {3000: 40 + seed} for s in SETTINGS})
+    out = tmp_path / "rep"
+    argv = ["report", str(tmp_path / "runs"), "--out", str(out), "--no-eval", "--timelines", "0"]
+    assert main(argv) == 0
+    assert "| S²-HWM | **81.0 ± 1.4** |" in (out / "table1.md").read_text()
+    assert main([*argv, "--settings", "single,bogus"]) == 2
+    assert "unknown setting(s) bogus" in capsys.readouterr().err

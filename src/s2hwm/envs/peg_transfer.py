@@ -60,7 +60,7 @@ STILL_SPEED = 0.02  # block speed (world units / s) counted as still
 STILL_STEPS = 3  # consecutive still steps for a placement to count
 LIFT_FOR_GRASP = 0.01  # friction lift (above the height at activation) that fixes the grasp
 GRASP_FORCE = 20.0  # SurRoL's grasp constraint max force
-DROP_WINDOW = (2, 30)  # perturb: grasp broken after this many carried steps (uniform)
+DROP_WINDOW = (1, 12)  # perturb: the grasp breaks at this (uniform) step of the lift
 WS_CENTER = (WORKSPACE_LOW + WORKSPACE_HIGH) / 2
 
 
@@ -360,19 +360,29 @@ class PegTransferEnv(gym.Env):
         return self.activated
 
     def _maybe_drop(self) -> None:
-        """Perturb setting: break the grasp once, at a random carried step of transfer 2."""
+        """Perturb setting: once per episode, in the second transfer, break the grasp at a
+        random step of the lift (DROP_WINDOW) while the block still rides up its source
+        peg, so that it falls back down the peg and must be grasped again. (Dropped higher,
+        over the board, the light block tumbles onto its side and cannot be re-grasped from
+        above.)"""
         if not (self.setting.drop and self.transfers_done == 1 and not self.dropped):
             return
-        if self._grasp_cid is None:
+        if self._grasp_cid is None or not self._threaded_on_source():
             return
         self.carried_steps += 1
         if self.carried_steps >= self._drop_after:
             self._release_grasp()
-            # The jaws spring open (the held jaw flag follows), so the block falls.
+            # The jaws spring open (and the held jaw flag with them), so the block falls.
             self.jaw_open = True
-            self.tool.command(self.tool.target, self.tool.yaw, True)
+            self.tool.spring_open()
             self.dropped = True
             self.drop_step = self.steps
+
+    def _threaded_on_source(self) -> bool:
+        d = np.linalg.norm(scene.PEG_XY - self.block_pos[:2], axis=1)
+        d[self.goal_peg] = np.inf
+        peg_top = scene.PEG_Z + scene.PEG_LENGTH / 2
+        return bool(d.min() < 0.012 and self.block_pos[2] - scene.BLOCK_HALF_H < peg_top)
 
     def _placed(self) -> bool:
         if self.activated or not self.jaw_open:

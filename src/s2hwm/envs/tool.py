@@ -164,6 +164,12 @@ class Tool:
         )
         self._aim_shaft(tip)
 
+    def spring_open(self) -> None:
+        """Open the jaws at once (the perturbation that breaks a grasp)."""
+        for joint, sign in ((0, 1.0), (1, -1.0)):
+            p.resetJointState(self.body, joint, sign * JAW_OPEN, 0.0, physicsClientId=self.client)
+        self.command(self.target, self.yaw, True)
+
     def _aim_shaft(self, tip: np.ndarray) -> None:
         # The shaft leaves the wrist top towards the RCM (and beyond it).
         top = tip + np.array([0.0, 0.0, PIVOT_ABOVE_TIP + 2 * WRIST_HALF[2]])

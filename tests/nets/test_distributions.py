@@ -6,6 +6,7 @@ import torch
 from s2hwm.nets.distributions import (
     TwoHot,
     categorical_kl,
+    cdf_sample,
     exp_noise,
     race_sample,
     straight_through,
@@ -74,6 +75,16 @@ def test_race_sample_is_one_hot_with_the_right_frequencies():
     s = race_sample(probs, exp_noise(probs.shape))
     assert (s.sum(-1) == 1).all()
     assert torch.allclose(s.mean(0), probs[0], atol=0.01)
+
+
+def test_cdf_sample_is_one_hot_with_the_right_frequencies():
+    torch.manual_seed(0)
+    probs = torch.tensor([0.1, 0.2, 0.3, 0.4]).expand(40000, 4)
+    s = cdf_sample(probs, torch.rand(40000))
+    assert (s.sum(-1) == 1).all()
+    assert torch.allclose(s.mean(0), probs[0], atol=0.01)
+    edge = cdf_sample(torch.tensor([[0.5, 0.5]]), torch.tensor([0.9999999]))
+    assert edge.tolist() == [[0.0, 1.0]]  # u above a rounded-down total still picks a class
 
 
 def test_straight_through_gradient_is_identity():

@@ -3,7 +3,6 @@ import pytest
 import torch
 
 from s2hwm.config import make_config
-from s2hwm.nets.distributions import exp_noise
 from s2hwm.world_model import WorldModel
 
 IMG = gym.spaces.Box(0, 255, (3, 64, 64), "uint8")
@@ -81,7 +80,7 @@ def test_observe_matches_repeated_obs_step(context):
     wm = model(context).eval()  # eval: no gate noise
     embed, prev_action, is_first = inputs(wm)
     c = wm.cfg
-    noise = exp_noise((6, 3, c.stoch, c.classes))
+    noise = torch.rand(6, 3, c.stoch)
     post, _ = wm.rssm.observe(embed, prev_action, is_first, noise=noise)
     state = wm.initial(3)
     for t in range(6):
@@ -94,7 +93,7 @@ def test_is_first_resets_the_state():
     wm = model(True).eval()
     embed, prev_action, is_first = inputs(wm)
     c = wm.cfg
-    noise = exp_noise((6, 3, c.stoch, c.classes))
+    noise = torch.rand(6, 3, c.stoch)
     post, _ = wm.rssm.observe(embed, prev_action, is_first, noise=noise)
     fresh, _ = wm.rssm.observe(
         embed[3:, 1:2], prev_action[3:, 1:2], is_first[3:, 1:2], noise=noise[3:, 1:2]

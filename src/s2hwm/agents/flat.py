@@ -21,12 +21,11 @@ from s2hwm.config import ActorCriticConfig, WorldModelConfig
 from s2hwm.nets.distributions import (
     BoundedNormal,
     OneHotCategorical,
-    exp_noise,
+    cdf_sample,
     onehot_mode,
-    race_sample,
     unimix_probs,
 )
-from s2hwm.nets.layers import MLP
+from s2hwm.nets.layers import MLP, autocast_input
 from s2hwm.world_model.heads import ScalarHead
 from s2hwm.world_model.world_model import WorldModel
 
@@ -56,7 +55,7 @@ class Actor(nn.Module):
             probs = unimix_probs(self.net(feat), self.unimix)
             if not sample:
                 return onehot_mode(probs)
-            return race_sample(probs, exp_noise(probs.shape, probs.device))
+            return cdf_sample(probs, torch.rand(probs.shape[:-1], device=probs.device))
         dist = self(feat)
         return (dist.sample() if sample else dist.mode).clamp(-1, 1)
 
@@ -92,9 +91,23 @@ class FlatActorCritic(nn.Module):
         torch._foreach_lerp_(dst, src, self.cfg.slow_critic_rate)
 
     def imagine(self, wm: WorldModel, start: dict[str, Tensor]) -> dict[str, Tensor]:
-        """Imagined trajectory [H+1, N, ...] from start states [N] under the current actor."""
+        """Imagined trajectory [H+1, N, ...] from start states [N] under the current actor.
+
+        REINFORCE: the actor's raw outputs of the rollout are kept with gradients in
+        `policy_out` [H, N, A], so the actor loss needs no second forward pass.
+        """
         if self.reinforce:
-            return wm.imagine(start, lambda feat, t: self.actor.act(feat), self.cfg.horizon)
+            outs = []
+
+            def policy(feat: Tensor, t: int) -> Tensor:
+                out = self.actor.net(feat)
+                outs.append(out)
+                probs = unimix_probs(out.detach(), self.actor.unimix)
+                return cdf_sample(probs, torch.rand(probs.shape[:-1], device=probs.device))
+
+            traj = wm.imagine(start, policy, self.cfg.horizon, policy_grad=True)
+            traj["policy_out"] = torch.stack(outs)
+            return traj
 
         def policy(feat: Tensor, t: int) -> Tensor:
             return self.actor(feat).sample().clamp(-1, 1)
@@ -113,16 +126,18 @@ class FlatActorCritic(nn.Module):
         traj = self.imagine(wm, start)
         feat = traj["feat"]  # [H+1, N, F]
         H = feat.shape[0] - 1
+        sfeat = autocast_input(feat.detach())  # one cast for the heads reading fixed features
         with torch.set_grad_enabled(not self.reinforce):
-            reward = wm.heads["reward"](feat[1:]).mean  # [H, N]
-            cont = wm.heads["cont"](feat[1:]).mean
+            head_in = sfeat[1:] if self.reinforce else feat[1:]
+            reward = wm.heads["reward"](head_in).mean  # [H, N]
+            cont = wm.heads["cont"](head_in).mean
         cont_all = torch.cat([start_cont.float().unsqueeze(0), cont], 0)  # [H+1, N]
         weight = discount_weights(cont_all.detach(), cfg.gamma)[:H]
 
-        critic_dist = self.critic(feat[:H].detach())  # trained on s_0..s_{H-1}
+        critic_dist = self.critic(sfeat[:H])  # trained on s_0..s_{H-1}
         if self.reinforce:
             with torch.no_grad():
-                last = self.critic(feat[H:]).mean
+                last = self.critic(sfeat[H:]).mean
             value = torch.cat([critic_dist.mean.detach(), last], 0)  # [H+1, N]
         else:
             value = self.critic(feat).mean  # gradients reach the actor through feat
@@ -130,7 +145,10 @@ class FlatActorCritic(nn.Module):
         scale = self.retnorm.update(returns)
         adv = (returns - value[:H].detach()) / scale
 
-        policy = self.actor(feat[:H].detach() if self.reinforce else feat[:H])
+        if self.reinforce:
+            policy = OneHotCategorical(traj["policy_out"], self.actor.unimix)
+        else:
+            policy = self.actor(feat[:H])
         entropy = policy.entropy()
         if self.reinforce:
             logp = policy.log_prob(traj["action"])
@@ -141,7 +159,7 @@ class FlatActorCritic(nn.Module):
 
         target = returns.detach()
         with torch.no_grad():
-            slow = self.slow_critic(feat[:H].detach()).mean
+            slow = self.slow_critic(sfeat[:H]).mean
         critic_nll = -critic_dist.log_prob(target) - cfg.slow_critic_reg * critic_dist.log_prob(
             slow
         )

@@ -122,7 +122,7 @@ class MSE:
 
     def log_prob(self, x: Tensor) -> Tensor:
         y = symlog(x) if self.transform else x
-        err = (self.pred - y) ** 2
+        err = torch.square(self.pred - y)
         return -err.sum(tuple(range(-self.dims, 0))) if self.dims else -err
 
 
@@ -175,6 +175,19 @@ def race_sample(probs: Tensor, noise: Tensor) -> Tensor:
     """
     score = probs / noise
     return (score == score.amax(-1, keepdim=True)).to(probs.dtype)
+
+
+def cdf_sample(probs: Tensor, u: Tensor) -> Tensor:
+    """One-hot inverse-CDF sample: k = #{j : F_j <= u}, F = cumsum(p), u ~ U[0, 1).
+
+    P(k) = P(F_{k-1} <= u < F_k) = p_k. Needs one uniform per categorical instead of one per
+    class (32x fewer random numbers than Gumbel-max for 32 classes).
+    probs: [..., K]; u: [...] -> one-hot [..., K] (no gradient)
+    """
+    K = probs.shape[-1]
+    idx = (probs.cumsum(-1) <= u.unsqueeze(-1)).sum(-1).clamp_(max=K - 1)
+    classes = torch.arange(K, device=probs.device)
+    return (idx.unsqueeze(-1) == classes).to(probs.dtype)
 
 
 def straight_through(sample: Tensor, probs: Tensor) -> Tensor:

@@ -119,7 +119,12 @@ class MLP(nn.Module):
 
 
 class ChannelNorm(nn.Module):
-    """LayerNorm over the channels of [N, C, H, W] (per pixel), in fp32."""
+    """LayerNorm over the channels of [N, C, H, W] (per pixel).
+
+    Unlike `Norm`, it keeps the input dtype: under bf16 autocast the conv feature maps stay
+    bf16 (the kernel accumulates its statistics in fp32), which halves the memory traffic of
+    the elementwise work that dominates the conv stacks and avoids a cast per layer.
+    """
 
     def __init__(self, channels: int, kind: str = "layer"):
         super().__init__()
@@ -128,7 +133,18 @@ class ChannelNorm(nn.Module):
     def forward(self, x: Tensor) -> Tensor:
         if self.norm.kind == "none":
             return x
-        return self.norm(x.permute(0, 2, 3, 1)).permute(0, 3, 1, 2)
+        n = self.norm
+        y = F.layer_norm(x.permute(0, 2, 3, 1), (x.shape[1],), n.weight, n.bias, n.eps)
+        return y.permute(0, 3, 1, 2)
+
+
+def autocast_input(x: Tensor) -> Tensor:
+    """Cast x once to the autocast dtype (if autocast is on), so that several layers reading
+    the same input (heads on one feature tensor) do not each cast it."""
+    dev = x.device.type
+    if torch.is_autocast_enabled(dev):
+        return x.to(torch.get_autocast_dtype(dev))
+    return x
 
 
 class ConvEncoder(nn.Module):
@@ -151,12 +167,26 @@ class ConvEncoder(nn.Module):
         self.out_size = chans[-1] * 4 * 4
 
     def forward(self, obs: Tensor) -> Tensor:
-        if obs.shape[-2:] != (64, 64):
-            raise ValueError(f"ConvEncoder expects 64x64 images, got {tuple(obs.shape)}")
-        x = obs.to(memory_format=torch.channels_last).float() / 255.0 - 0.5
+        """uint8 [N, C, 64, 64] -> [N, E]"""
+        return self.encode_pixels(pixels(obs))
+
+    def encode_pixels(self, x: Tensor) -> Tensor:
+        """Preprocessed pixels (`pixels(obs)`) [N, C, 64, 64] -> [N, E]"""
+        if x.shape[-2:] != (64, 64):
+            raise ValueError(f"ConvEncoder expects 64x64 images, got {tuple(x.shape)}")
         for conv, norm in zip(self.convs, self.norms):
             x = self.act(norm(conv(x)))
         return x.permute(0, 2, 3, 1).reshape(x.shape[0], -1)  # NHWC flatten: no copy
+
+
+def pixels(obs: Tensor) -> Tensor:
+    """uint8 [N, C, H, W] -> float in [-0.5, 0.5], channels-last (encoder input, decoder target).
+
+    Channels-last on both sides keeps the conv stack and the pixel MSE on one memory layout
+    (mixed layouts make elementwise ops several times slower on CPU).
+    """
+    x = obs.contiguous(memory_format=torch.channels_last).float()
+    return x.mul_(1.0 / 255.0).sub_(0.5)
 
 
 class ConvDecoder(nn.Module):

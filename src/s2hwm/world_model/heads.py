@@ -9,7 +9,7 @@ from torch import Tensor, nn
 
 from s2hwm.config import WorldModelConfig
 from s2hwm.nets.distributions import MSE, Bernoulli, TwoHot, symlog
-from s2hwm.nets.layers import MLP, ConvDecoder, ConvEncoder
+from s2hwm.nets.layers import MLP, ConvDecoder, ConvEncoder, pixels
 
 
 class VectorEncoder(nn.Module):
@@ -46,8 +46,8 @@ class ImageHead(nn.Module):
 
 
 def image_target(obs: Tensor) -> Tensor:
-    """uint8 pixels -> float targets in [-0.5, 0.5]. [..., C, H, W] -> same shape"""
-    return obs.float() / 255.0 - 0.5
+    """uint8 pixels -> float targets in [-0.5, 0.5], channels-last. [N, C, H, W] -> same"""
+    return pixels(obs)
 
 
 class VectorHead(nn.Module):

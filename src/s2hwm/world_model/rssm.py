@@ -28,8 +28,7 @@ from torch import Tensor, nn
 
 from s2hwm.config import WorldModelConfig
 from s2hwm.nets.distributions import (
-    exp_noise,
-    race_sample,
+    cdf_sample,
     straight_through,
     unimix_logp,
     unimix_probs,
@@ -100,13 +99,13 @@ class RSSM(nn.Module):
         return torch.cat(parts, -1)
 
     def _sample(self, raw: Tensor, noise: Tensor | None, sample: bool) -> Tensor:
-        """Straight-through one-hot z from raw logits. raw: [N, Z] -> [N, Z]"""
+        """Straight-through one-hot z; noise: uniforms [N, S]. raw logits [N, Z] -> [N, Z]"""
         n = raw.shape[0]
         probs = unimix_probs(raw.view(n, self.stoch, self.classes), self.unimix)
         if sample:
             if noise is None:
-                noise = exp_noise(probs.shape, probs.device)
-            hard = race_sample(probs, noise)
+                noise = torch.rand(n, self.stoch, device=raw.device)
+            hard = cdf_sample(probs, noise)
         else:
             hard = (probs == probs.amax(-1, keepdim=True)).to(probs.dtype)
         return straight_through(hard, probs).view(n, self.zsize)
@@ -179,7 +178,7 @@ class RSSM(nn.Module):
     ) -> State:
         """Prior step p(z_t | h_t, m_t), with the context update. [N] states -> state [N]
 
-        prev_action: [N, A] (one-hot for discrete). noise: optional Exp(1) [N, S, K].
+        prev_action: [N, A] (one-hot for discrete). noise: optional uniforms [N, S].
         """
         m = prev.get("context")
         h, m, rho, gate = self._core(
@@ -233,7 +232,7 @@ class RSSM(nn.Module):
 
         embed [T, B, E]; prev_action [T, B, A] (a_{t-1}, zero where is_first); is_first [T, B]
         -> post, prior: states [T, B] (prior has `logits` only, plus the coarse prior
-        `coarse_logits` with context). noise: optional Exp(1) [T, B, S, K].
+        `coarse_logits` with context). noise: optional sampling uniforms [T, B, S].
         """
         T, B = embed.shape[:2]
         if start is None:
@@ -242,7 +241,7 @@ class RSSM(nn.Module):
         e_proj = self._proj_embed(embed)  # [T, B, H], all steps at once
         a_proj = self._proj_action(prev_action)
         if sample and noise is None:
-            noise = exp_noise((T, B, self.stoch, self.classes), embed.device)
+            noise = torch.rand(T, B, self.stoch, device=embed.device)
         gnoise = self._gate_noise((T, B, self.msize), embed.device)
         h, z = start["deter"], start["stoch"]
         m = start.get("context")
@@ -287,19 +286,22 @@ class RSSM(nn.Module):
         policy: Callable[[Tensor, int], Tensor],
         horizon: int,
         grad: bool = False,
+        policy_grad: bool = False,
     ) -> dict[str, Tensor]:
         """Roll the prior forward under `policy(feat_t [N, F], t) -> action [N, A]`.
 
         start: state [N] -> dict with `feat` [H+1, N, F], `action` [H, N, A], `deter`,
         `stoch` [H+1, N, ...] and with context `context`, `rho`, `gate` [H+1, N, M]
-        (index 0 is the start state). Prior logits are not kept. With grad=False (REINFORCE)
-        the whole rollout, policy included, runs without autograd into one preallocated
-        buffer: compute policy log-probs afterwards from `feat` in one batched call. With
-        grad=True gradients flow through the dynamics and the policy.
+        (index 0 is the start state). Prior logits are not kept.
+        grad=False (REINFORCE): the world model runs without autograd and writes into one
+        preallocated buffer; the policy runs without autograd too unless policy_grad=True,
+        in which case it gets its own copy of feat_t and may keep outputs with gradients
+        (e.g. its logits, so no second actor pass is needed). grad=True: gradients flow
+        through dynamics and policy (dynamics backprop).
         """
         N = start["deter"].shape[0]
         M, dev = self.msize, start["deter"].device
-        noise = exp_noise((horizon, N, self.stoch, self.classes), dev)
+        noise = torch.rand(horizon, N, self.stoch, device=dev)
         gnoise = self._gate_noise((horizon, N, M), dev)
         h, z = start["deter"].detach(), start["stoch"].detach()
         m = start["context"].detach() if self.context else None
@@ -307,7 +309,9 @@ class RSSM(nn.Module):
             (start["rho"].detach(), start["gate"].detach()) if self.context else (None, None)
         )
         if not grad:
-            return self._imagine_fast(h, z, m, rho, gate, policy, horizon, noise, gnoise)
+            return self._imagine_fast(
+                h, z, m, rho, gate, policy, horizon, noise, gnoise, policy_grad
+            )
         feats, actions, keep = [self._cat(z, h, m)], [], {"deter": [h], "stoch": [z]}
         if self.context:
             keep.update(context=[m], rho=[rho], gate=[gate])
@@ -335,7 +339,7 @@ class RSSM(nn.Module):
     def _cat(self, z: Tensor, h: Tensor, m: Tensor | None) -> Tensor:
         return torch.cat([z, h, m] if m is not None else [z, h], -1)
 
-    def _imagine_fast(self, h, z, m, rho, gate, policy, horizon, noise, gnoise):
+    def _imagine_fast(self, h, z, m, rho, gate, policy, horizon, noise, gnoise, policy_grad):
         N, Z, D, M = h.shape[0], self.zsize, self.deter, self.msize
         feat = torch.empty(horizon + 1, N, Z + D + M, device=h.device)
         rhos = torch.empty(horizon + 1, N, M, device=h.device) if self.context else None
@@ -351,7 +355,11 @@ class RSSM(nn.Module):
         with torch.no_grad():
             write(0, z, h, m, rho)
             for t in range(horizon):
-                a = policy(feat[t], t)
+                if policy_grad:  # a fresh input: later writes into `feat` must not touch it
+                    with torch.enable_grad():
+                        a = policy(feat[t].clone(), t).detach()
+                else:
+                    a = policy(feat[t], t)
                 if actions is None:
                     actions = torch.empty(horizon, *a.shape, device=a.device, dtype=a.dtype)
                 actions[t].copy_(a)

@@ -23,6 +23,7 @@ import torch.nn.functional as F
 from torch import Tensor, nn
 
 from s2hwm.config import WorldModelConfig
+from s2hwm.nets.layers import autocast_input
 from s2hwm.world_model.heads import (
     ContHead,
     ImageHead,
@@ -115,10 +116,15 @@ class WorldModel(nn.Module):
         return self.rssm.img_step(prev, prev_action, sample)
 
     def imagine(
-        self, start: State, policy: Callable[[Tensor, int], Tensor], horizon: int, grad=False
+        self,
+        start: State,
+        policy: Callable[[Tensor, int], Tensor],
+        horizon: int,
+        grad: bool = False,
+        policy_grad: bool = False,
     ) -> dict[str, Tensor]:
         """See RSSM.imagine: start [N] -> time-major trajectory [H+1, N, ...]."""
-        return self.rssm.imagine(start, policy, horizon, grad)
+        return self.rssm.imagine(start, policy, horizon, grad, policy_grad)
 
     # ------------------------------------------------------------ training
 
@@ -145,19 +151,23 @@ class WorldModel(nn.Module):
         prev_action = self.prev_actions(batch["action"].transpose(0, 1), is_first)
         T, B = is_first.shape
 
-        embed = self.embed(obs)
+        if self.image:  # one preprocessing pass serves as encoder input and decoder target
+            target = image_target(obs.reshape(T * B, *self.obs_shape))
+            embed = self.encoder.encode_pixels(target).view(T, B, -1)
+        else:
+            target = obs.float().reshape(T * B, *self.obs_shape)
+            embed = self.embed(obs)
         post, prior = self.rssm.observe(embed, prev_action, is_first, start)
         feat = self.rssm.feat(post)  # [T, B, F]
-        flat = feat.reshape(T * B, -1)
-
-        target = image_target(obs) if self.image else obs.float()
-        target = target.reshape(T * B, *self.obs_shape)
+        flat = autocast_input(feat.reshape(T * B, -1))  # cast once for the three heads
         terms: dict[str, Tensor] = {}
         recon = "image" if self.image else "vector"
         scale = cfg.image_scale if self.image else cfg.vector_scale
         terms[recon] = (-self.heads["decoder"](flat).log_prob(target).view(T, B), scale)
-        terms["reward"] = (-self.heads["reward"](feat).log_prob(reward), cfg.reward_scale)
-        terms["cont"] = (-self.heads["cont"](feat).log_prob(cont), cfg.cont_scale)
+        rew = -self.heads["reward"](flat).log_prob(reward.reshape(T * B)).view(T, B)
+        terms["reward"] = (rew, cfg.reward_scale)
+        con = -self.heads["cont"](flat).log_prob(cont.reshape(T * B)).view(T, B)
+        terms["cont"] = (con, cfg.cont_scale)
         kl, dyn, rep = kl_loss(post["logits"], prior["logits"], cfg)
         terms["kl"] = (kl, 1.0)
 

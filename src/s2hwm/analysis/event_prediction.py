@@ -50,18 +50,21 @@ def summarise(err: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     return mean, std, count
 
 
-def plot_event_prediction(etm_err: np.ndarray, rssm_err: np.ndarray, path: str | Path) -> Path:
+def plot_event_prediction(
+    etm_err: np.ndarray, rssm_err: np.ndarray, path: str | Path, subtitle: str = ""
+) -> Path:
     """Both models' normalised error vs number of future events, mean line and std band."""
     fig, ax = plt.subplots(figsize=(5.5, 3.8))
     for name, err, color in (("ETM", etm_err, "tab:red"), ("RSSM rollout", rssm_err, "tab:blue")):
         mean, std, count = summarise(normalise(err))
         k = np.arange(1, len(mean) + 1)
-        ax.plot(k, mean, marker="o", color=color, label=f"{name} (N={int(count[0])})")
+        ax.plot(k, mean, marker="o", color=color, label=f"{name} ({int(count[0])} trajectories)")
         ax.fill_between(k, mean - std, mean + std, color=color, alpha=0.2, lw=0)
     ax.axhline(1.0, color="0.5", lw=0.8, ls=":")
     ax.set_xlabel("number of future events k")
     ax.set_ylabel("MSE / own one-event MSE")
-    ax.set_title("Multi-event stochastic-state prediction error\n(lower is better)", fontsize=10)
+    title = "Multi-event stochastic-state prediction error (lower is better)"
+    ax.set_title(title + (f"\n{subtitle}" if subtitle else ""), fontsize=10)
     ax.xaxis.get_major_locator().set_params(integer=True)
     ax.grid(alpha=0.3)
     ax.legend(fontsize=8)

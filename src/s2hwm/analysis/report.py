@@ -217,6 +217,10 @@ def _event_prediction(content, runs, out_dir: Path, compute: bool, episodes: int
     if not etm_runs:
         content.event_prediction_message = "No run has an ETM (etm.enabled): figure skipped."
         return
+    # The paper's figure is S²-HWM's (seeds pooled); without it, the first ETM method's.
+    methods = {r.method for r in etm_runs}
+    method = "s2hwm" if "s2hwm" in methods else sorted(methods)[0]
+    etm_runs = [r for r in etm_runs if r.method == method]
     etm, rssm, missing = [], [], []
     for run in etm_runs:
         step = content.step
@@ -242,6 +246,7 @@ def _event_prediction(content, runs, out_dir: Path, compute: bool, episodes: int
             event_prediction.stack_rows(etm),
             event_prediction.stack_rows(rssm),
             out_dir / "event_prediction.png",
+            f"{method_label(method)}, {len(etm)} seed(s), step {content.step}",
         )
     if missing:
         content.event_prediction_message = "Not available for: " + "; ".join(missing)

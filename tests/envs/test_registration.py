@@ -79,3 +79,14 @@ def test_make_env_user_envs():
 def test_make_env_bad_names(name, match):
     with pytest.raises(ValueError, match=match):
         make_env(name)
+
+
+def test_gymnasium_env_checker():
+    from gymnasium.utils.env_checker import check_env
+
+    from s2hwm.envs.peg_transfer import PegTransferEnv
+    from s2hwm.envs.toy import KeyDoor
+
+    for env in (PegTransferEnv(obs="dsa4", action_mode="continuous"), Corridor(), KeyDoor()):
+        check_env(env, skip_render_check=True)
+        env.close()

@@ -150,8 +150,9 @@ class Bernoulli:
 def unimix_probs(logits: Tensor, unimix: float) -> Tensor:
     """p = (1 - u) softmax(logits) + u / K  (DreamerV3 unimix). [..., K] -> [..., K]"""
     probs = torch.softmax(logits.float(), -1)
-    if unimix > 0:
-        probs = probs * (1 - unimix) + unimix / logits.shape[-1]
+    if unimix > 0:  # one fused pass: u / K + (1 - u) p
+        floor = torch.tensor(unimix / logits.shape[-1], device=probs.device)
+        probs = torch.add(floor, probs, alpha=1 - unimix)
     return probs
 
 
@@ -192,6 +193,8 @@ def cdf_sample(probs: Tensor, u: Tensor) -> Tensor:
 
 def straight_through(sample: Tensor, probs: Tensor) -> Tensor:
     """sample in the forward pass, d/dprobs = identity in the backward pass. [..., K]"""
+    if not (probs.requires_grad and torch.is_grad_enabled()):
+        return sample  # no graph: skip two elementwise passes
     return sample + (probs - probs.detach())
 
 

@@ -60,11 +60,17 @@ class SplitLinear(nn.Module):
         for i, x in enumerate(xs):
             if self.in_sizes[i] == 0:
                 continue
-            p = self.part(i, x, bias=y is None)
-            y = p if y is None else y + p
+            y = self.part(i, x, bias=True) if y is None else self.accumulate(y, i, x)
         if y is None:
             raise ValueError("SplitLinear got no non-empty input")
         return y
+
+    def accumulate(self, y: Tensor, i: int, x: Tensor) -> Tensor:
+        """y + W_i x_i with the add fused into the GEMM (addmm) when shapes allow."""
+        w = self.weights[i]
+        if x.dim() == 2 and y.dim() == 2:
+            return torch.addmm(y, x, w.t())
+        return y + F.linear(x, w)
 
 
 class Norm(nn.Module):

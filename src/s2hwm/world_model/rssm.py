@@ -138,7 +138,7 @@ class RSSM(nn.Module):
 
         -> h_t [N, D], m_t, rho_t, g_t [N, M] (None without context)
         """
-        x = self.act(self.img_in_norm(self.img_in.part(0, z) + a_proj))
+        x = self.act(self.img_in_norm(self.img_in.accumulate(a_proj, 0, z)))
         rho = gate = None
         if self.context:
             m, rho, gate = self._context(x, m, gate_noise)
@@ -154,9 +154,9 @@ class RSSM(nn.Module):
 
     def _post_raw(self, h: Tensor, m: Tensor | None, e_proj: Tensor) -> Tensor:
         """Raw posterior logits; e_proj = W_e e_t (+ bias) precomputed. -> [N, Z]"""
-        pre = self.post_hid.part(0, h) + e_proj
+        pre = self.post_hid.accumulate(e_proj, 0, h)
         if self.context:
-            pre = pre + self.post_hid.part(1, m)
+            pre = self.post_hid.accumulate(pre, 1, m)
         return self.post_out(self.act(self.post_norm(pre)))
 
     def _proj_action(self, action: Tensor) -> Tensor:
@@ -246,11 +246,13 @@ class RSSM(nn.Module):
         h, z = start["deter"], start["stoch"]
         m = start.get("context")
         hs, zs, raws, ms, rhos, gates = [], [], [], [], [], []
+        resets = is_first.any(1).tolist()  # one host read; steps without resets skip the masks
         for t in range(T):
-            k = keep[t]
-            h, z = h * k, z * k
-            if m is not None:
-                m = m * k
+            if resets[t]:
+                k = keep[t]
+                h, z = h * k, z * k
+                if m is not None:
+                    m = m * k
             h, m, rho, gate = self._core(
                 h, z, m, a_proj[t], gnoise[t] if gnoise is not None else None
             )

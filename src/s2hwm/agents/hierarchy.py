@@ -84,6 +84,14 @@ class Critic(nn.Module):
         )
 
 
+def _adam(params, lr: float, eps: float) -> torch.optim.Adam:
+    params = list(params)
+    try:  # fused Adam: one kernel for all parameters (as the flat agent)
+        return torch.optim.Adam(params, lr=lr, eps=eps, fused=True)
+    except (RuntimeError, TypeError):
+        return torch.optim.Adam(params, lr=lr, eps=eps, foreach=True)
+
+
 def _normalizer(ac: ActorCriticConfig) -> ReturnNormalizer:
     return ReturnNormalizer(ac.retnorm_decay, ac.retnorm_low, ac.retnorm_high, ac.retnorm_limit)
 
@@ -186,16 +194,16 @@ class HierarchicalAgent(nn.Module):
                 reward_bins=wm_cfg.bins,
                 unimix=wm_cfg.unimix,
             )
-        self.wm_opt = torch.optim.Adam(self.wm.parameters(), lr=wm_cfg.lr, eps=wm_cfg.eps)
-        self.goal_opt = torch.optim.Adam(self.goal_ae.parameters(), lr=wm_cfg.lr, eps=wm_cfg.eps)
+        self.wm_opt = _adam(self.wm.parameters(), wm_cfg.lr, wm_cfg.eps)
+        self.goal_opt = _adam(self.goal_ae.parameters(), wm_cfg.lr, wm_cfg.eps)
         actor_params = list(self.manager.parameters()) + list(self.worker.parameters())
-        self.actor_opt = torch.optim.Adam(actor_params, lr=ac.actor_lr, eps=ac.eps)
+        self.actor_opt = _adam(actor_params, ac.actor_lr, ac.eps)
         critic_params = [
             p
             for c in (self.worker_critic, self.manager_critic, self.expl_critic)
             for p in c.net.parameters()
         ]
-        self.critic_opt = torch.optim.Adam(critic_params, lr=ac.critic_lr, eps=ac.eps)
+        self.critic_opt = _adam(critic_params, ac.critic_lr, ac.eps)
         self.device = torch.device(cfg.train.device)
         self.to(self.device)
 

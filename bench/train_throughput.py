@@ -131,11 +131,39 @@ def main() -> None:
             f"= {rate / peak:.0%} of the {args.precision} matmul peak"
         )
     if args.profile:
-        from torch.profiler import ProfilerActivity, profile
+        profile_update(agent, batch)
 
-        with profile(activities=[ProfilerActivity.CPU]) as prof:
-            agent.train_step(batch)
-        print(prof.key_averages().table(sort_by="self_cpu_time_total", row_limit=25))
+
+CATEGORIES = (  # (category, substrings of aten op names), first match wins
+    ("conv", ("conv",)),
+    ("matmul", ("aten::mm", "aten::addmm", "aten::bmm", "aten::baddbmm", "aten::linear")),
+    ("layer norm", ("layer_norm",)),
+    ("activations", ("silu", "elu", "tanh", "sigmoid", "relu")),
+    ("softmax/log/exp", ("softmax", "aten::log", "aten::exp", "cumsum")),
+    ("copies/casts", ("copy_", "aten::cat", "aten::stack", "aten::clone", "aten::to", "pad")),
+    ("random", ("uniform_", "normal_")),
+    ("optimiser", ("adam", "foreach", "norm")),
+)
+
+
+def profile_update(agent, batch) -> None:
+    """Self CPU time of one update by op category, then the top ops."""
+    from torch.profiler import ProfilerActivity, profile
+
+    with profile(activities=[ProfilerActivity.CPU]) as prof:
+        agent.train_step(batch)
+    events = [e for e in prof.key_averages() if e.key.startswith("aten::")]
+    total = sum(e.self_cpu_time_total for e in events)
+    shares: dict[str, float] = {}
+    for e in events:
+        cat = next(
+            (c for c, subs in CATEGORIES if any(s in e.key for s in subs)), "other elementwise"
+        )
+        shares[cat] = shares.get(cat, 0.0) + e.self_cpu_time_total
+    print(f"profile: {total / 1e6:.3f} s of aten self time")
+    for cat, t in sorted(shares.items(), key=lambda kv: -kv[1]):
+        print(f"  {cat:18s} {t / 1e6:7.3f} s  {t / total:5.1%}")
+    print(prof.key_averages().table(sort_by="self_cpu_time_total", row_limit=15))
 
 
 if __name__ == "__main__":

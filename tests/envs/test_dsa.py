@@ -6,6 +6,7 @@ import numpy as np
 import pytest
 
 from s2hwm.envs import dsa
+from s2hwm.envs.observations import WS_CORNERS
 from s2hwm.envs.oracle import Oracle
 from s2hwm.envs.peg_transfer import PegTransferEnv
 
@@ -90,7 +91,7 @@ def test_global_depth_channel(near_block):
     dbg = {}
     ch3 = env.dsa4(dbg)[3]
     lo, hi = dbg["global_range"]
-    corners = env._ws_corners
+    corners = WS_CORNERS
     d = env.camera.project(corners)[1]
     assert lo == pytest.approx(d.min()) and hi == pytest.approx(d.max())
     g = dbg["global_depth"]

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import inspect
 import math
 
 import numpy as np
@@ -225,3 +226,22 @@ def test_randomize_is_seeded_and_off_by_default():
     np.testing.assert_array_equal(a.step(1)[0], b.step(1)[0])
     for env in (a, b, c):
         env.close()
+
+
+def test_gas_options_are_off_by_default_and_work():
+    env = PegTransferEnv(obs="state", virtual_clutch=3, action_noise=0.04, shaping=True)
+    params = inspect.signature(PegTransferEnv).parameters
+    for name, off in (("randomize", False), ("shaping", False), ("virtual_clutch", 0)):
+        assert params[name].default == off
+    assert params["action_noise"].default == 0.0
+    env.reset(seed=0)
+    start = env.tool.target.copy()
+    for _ in range(3):  # clutched: motion and toggle ignored
+        _, r, *_ = env.step(8)
+        assert env.jaw_open
+    np.testing.assert_allclose(env.tool.target, start)
+    assert r < 0  # shaping: step cost (and the workspace-limit term)
+    env.step(1)
+    dx = env.tool.target[0] - start[0]
+    assert dx != pytest.approx(0.01, abs=1e-9) and abs(dx - 0.01) <= 0.04 * 0.05 + 1e-9
+    env.close()

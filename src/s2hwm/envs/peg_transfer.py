@@ -13,10 +13,9 @@ from dataclasses import dataclass
 import gymnasium as gym
 import numpy as np
 import pybullet as p
-from gymnasium import spaces
 from gymnasium.error import ResetNeeded
 
-from s2hwm.envs import dsa, scene
+from s2hwm.envs import dsa, observations, scene
 from s2hwm.envs.actions import (
     ACTION_MODES,
     POS_STEP,
@@ -25,6 +24,7 @@ from s2hwm.envs.actions import (
     check_action,
     discrete_to_continuous,
 )
+from s2hwm.envs.observations import OBS_MODES
 from s2hwm.envs.phases import CLEAR_Z, phase_label
 from s2hwm.envs.tool import (
     INITIAL_TIP,
@@ -47,8 +47,6 @@ SETTINGS = {
     "repeat": Setting(transfers=2, max_steps=800, drop=False),
     "perturb": Setting(transfers=2, max_steps=800, drop=True),
 }
-OBS_MODES = ("dsa4", "rgb", "state")
-STATE_DIM = 20
 
 SUBSTEP_SECONDS = 1 / 240
 SUBSTEPS = 48  # one env step = 48 substeps of 1/240 s = 0.2 s (SurRoL)
@@ -61,7 +59,6 @@ STILL_STEPS = 3  # consecutive still steps for a placement to count
 LIFT_FOR_GRASP = 0.01  # friction lift (above the height at activation) that fixes the grasp
 GRASP_FORCE = 20.0  # SurRoL's grasp constraint max force
 DROP_WINDOW = (1, 12)  # perturb: the grasp breaks at this (uniform) step of the lift
-WS_CENTER = (WORKSPACE_LOW + WORKSPACE_HIGH) / 2
 
 
 class PegTransferEnv(gym.Env):
@@ -116,13 +113,7 @@ class PegTransferEnv(gym.Env):
         self.render_mode = render_mode
         self._init_seed = seed
         self.action_space = action_space(action_mode)
-        if obs == "dsa4":
-            self.observation_space = spaces.Box(0, 255, (4, 64, 64), np.uint8)
-        elif obs == "rgb":
-            self.observation_space = spaces.Box(0, 255, (3, 64, 64), np.uint8)
-        else:
-            self.observation_space = spaces.Box(-np.inf, np.inf, (STATE_DIM,), np.float32)
-        self._noise = dsa.ImageNoise()
+        self.observation_space = observations.observation_space(obs)
         self._build_world()
         # A throw-away first reset: the solver warm-starts from the previous step, so the very
         # first episode of a fresh world would differ (~1e-8) from the same seed played later.
@@ -151,11 +142,8 @@ class PegTransferEnv(gym.Env):
         self.tool = Tool(c)
         for body in [self.board, *self.pegs]:
             self.tool.ignore_collisions_with(body)
-        self.camera = dsa.Camera(c)
-        corners = np.array(
-            [[x, y, z] for x in (0, 1) for y in (0, 1) for z in (0, 1)], dtype=np.float64
-        )
-        self._ws_corners = WORKSPACE_LOW + corners * (WORKSPACE_HIGH - WORKSPACE_LOW)
+        self.observer = observations.Observer(c, self.obs_mode, self.randomize)
+        self.camera = self.observer.camera
         self._grasp_cid: int | None = None
 
     def close(self) -> None:
@@ -171,9 +159,8 @@ class PegTransferEnv(gym.Env):
         rng = self.np_random
         c = self.client
         self._release_grasp()
-        # Park the moving bodies apart and refresh collision detection so that no contact
-        # manifold (and its warm-start impulses) survives from the previous episode. Sleeping
-        # bodies keep stale broadphase boxes, so wake them first.
+        # Park the moving bodies apart (awake, so that the move reaches the broadphase) and
+        # refresh collision detection, so that old contacts do not carry into the episode.
         for k, body in enumerate([*self.blocks, self.tool.body]):
             p.changeDynamics(
                 body, -1, activationState=p.ACTIVATION_STATE_WAKE_UP, physicsClientId=c
@@ -201,21 +188,7 @@ class PegTransferEnv(gym.Env):
         self._simulate(int(round(SETTLE_SECONDS / SUBSTEP_SECONDS)))
         for block in self.blocks:  # resting blocks sleep until the tool touches them
             p.changeDynamics(block, -1, activationState=p.ACTIVATION_STATE_SLEEP, physicsClientId=c)
-        # Camera and depth windows (jittered per episode only with randomize=True).
-        eye, target = dsa.EYE.copy(), dsa.TARGET.copy()
-        self._zoom_width, self._zoom_shift = dsa.ZOOM_DEPTH_WIDTH, 0.0
-        if self.randomize:
-            eye += rng.uniform(-0.02, 0.02, 3)
-            target += rng.uniform(-0.02, 0.02, 3)
-            self._zoom_width *= rng.uniform(0.9, 1.1)
-            self._zoom_shift = rng.uniform(-0.1, 0.1) * self._zoom_width
-        self.camera.set_pose(eye, target)
-        lo, hi = self.camera.depth_range(self._ws_corners)
-        if self.randomize:
-            w = (hi - lo) * rng.uniform(0.9, 1.1)
-            mid = (hi + lo) / 2 + rng.uniform(-0.1, 0.1) * (hi - lo)
-            lo, hi = mid - w / 2, mid + w / 2
-        self._global_range = (lo, hi)
+        self.observer.new_episode(rng)
         # Episode state.
         self.jaw_open = True
         self.steps = 0
@@ -240,16 +213,19 @@ class PegTransferEnv(gym.Env):
                 "truncated) or was never reset; call reset() first"
             )
         a = check_action(action, self.action_space)
-        if self.action_mode == "discrete":
+        clutched = self.steps < self.virtual_clutch
+        if clutched:
+            # GAS's virtual clutch: the first steps' actions are ignored (jaw unchanged).
+            vec = np.zeros(5)
+            vec[4] = 1.0 if self.jaw_open else -1.0
+        elif self.action_mode == "discrete":
             vec, self.jaw_open = discrete_to_continuous(a, self.jaw_open)
         else:
             vec = a.copy()
             self.jaw_open = bool(vec[4] >= 0)
-        if self.action_noise > 0:
+        if self.action_noise > 0 and not clutched:
             vec[:4] += self.np_random.uniform(-self.action_noise, self.action_noise, 4)
             vec[:4] = np.clip(vec[:4], -1, 1)
-        if self.steps < self.virtual_clutch:
-            vec[:4] = 0.0
         self.steps += 1
 
         raw = self.tool.target + vec[:3] * POS_STEP
@@ -446,72 +422,14 @@ class PegTransferEnv(gym.Env):
 
     # ----------------------------------------------------------------- observations
     def state_vector(self) -> np.ndarray:
-        rot = np.array(p.getMatrixFromQuaternion(self.block_orn)).reshape(3, 3)
-        block_yaw = math.atan2(rot[1, 0], rot[0, 0])
-        v = np.concatenate(
-            [
-                self.tip_pos - WS_CENTER,
-                [math.sin(self.tip_yaw), math.cos(self.tip_yaw)],
-                [1.0 if self.jaw_open else -1.0, self.tool.jaw_angle() / math.radians(20)],
-                self.block_pos - WS_CENTER,
-                [math.sin(3 * block_yaw), math.cos(3 * block_yaw), rot[2, 2]],
-                self.block_pos - self.tip_pos,
-                self.goal_position - WS_CENTER,
-                [1.0 if self.held else 0.0],
-            ]
-        )
-        return v.astype(np.float32)
-
-    def _observation(self) -> np.ndarray:
-        if self.obs_mode == "state":
-            return self.state_vector()
-        if self.obs_mode == "rgb":
-            rgb, _, _ = self.camera.render()
-            return np.ascontiguousarray(rgb.transpose(2, 0, 1))
-        obs = self.dsa4()
-        if self.randomize:
-            obs = self._noise(obs, self.np_random)
-        return obs
+        return observations.state_vector(self)
 
     def dsa4(self, debug: dict | None = None) -> np.ndarray:
         """The four DSA4-depth channels; fills `debug` with intermediate images if given."""
-        cam = self.camera
-        goal_top = self.goal_position.copy()
-        goal_top[2] = scene.PEG_Z + scene.PEG_LENGTH / 2
-        ndc, depth = cam.project(np.stack([self.tip_pos, self.block_pos, goal_top]))
-        window = cam.zoom_window(ndc[0])
-        _, gdepth, _ = cam.render()
-        _, zdepth, zseg = cam.render_zoom(ndc[0])
-        ids = {
-            "tool": self.tool.body,
-            "shaft": self.tool.shaft,
-            "block": self.target,
-            "goal": self.pegs[self.goal_peg],
-        }
-        masks = dsa.mask_classes(zseg, ids)
-        px = cam.ndc_to_pixel(ndc)
-        ch0 = dsa.spotlight_channel(
-            cam.size, window, {"tip": px[0], "block": px[1], "goal": px[2]}, self.jaw_open
-        )
-        center = depth[0] + self._zoom_shift
-        zlo, zhi = center - self._zoom_width / 2, center + self._zoom_width / 2
-        ch1 = dsa.zoom_depth_channel(
-            zdepth, masks["tip"] | masks["base"] | masks["block"], zlo, zhi
-        )
-        ch2 = dsa.mask_id_channel(masks)
-        ch3 = dsa.depth_to_uint8(gdepth, *self._global_range)
-        if debug is not None:
-            debug.update(
-                tip_ndc=ndc[0],
-                window=window,
-                masks=masks,
-                zoom_depth=zdepth,
-                global_depth=gdepth,
-                zoom_range=(zlo, zhi),
-                global_range=self._global_range,
-                tip_px=px[0],
-            )
-        return np.stack([ch0, ch1, ch2, ch3])
+        return self.observer.dsa4(self, debug)
+
+    def _observation(self) -> np.ndarray:
+        return self.observer.observe(self, self.np_random)
 
     def render(self):
         if self.render_mode != "rgb_array":

@@ -185,7 +185,11 @@ class Config:
 
 # Named overlays: nested dicts of overrides applied on top of the defaults.
 PRESETS: dict[str, dict[str, Any]] = {
-    # Seconds per run: for tests and smoke checks.
+    # Seconds per run: for tests and smoke checks. Learning rates 10x the DreamerV3 ones and one
+    # update per env step: measured, the toy Corridor is then solved in ~1k env steps
+    # (tests/training/test_learning.py); with the paper rates it was not solved in 1.5k steps
+    # at ratio 256. One torch thread: these nets are too small to gain from more, and two
+    # threads on a busy 2-core machine made each update ~10x slower.
     "debug": {
         "world_model": {
             "deter": 64,
@@ -196,13 +200,16 @@ PRESETS: dict[str, dict[str, Any]] = {
             "mlp_layers": 1,
             "cnn_depth": 4,
             "gru_blocks": 1,
+            "lr": 1e-3,
         },
+        "actor_critic": {"actor_lr": 3e-4, "critic_lr": 3e-4},
         "etm": {"units": 64, "layers": 2},
         "hierarchy": {"goal_units": 64, "codes": 16},
         "train": {
             "batch_size": 8,
             "batch_length": 16,
-            "train_ratio": 32.0,
+            "train_ratio": 128.0,
+            "threads": 1,
             "replay_capacity": 20_000,
             "prefill_random": 500,
             "prefill_oracle": 0,

@@ -14,7 +14,7 @@ import pytest
 import torch
 
 from s2hwm.cli import main
-from s2hwm.config import make_config
+from s2hwm.config import make_config, parse_set
 from s2hwm.training.logging import read_metrics
 from s2hwm.training.replay import Replay
 
@@ -29,6 +29,7 @@ TRAIN_SETS = [
     "train.eval_episodes=2",
     "train.replay_chunk=128",
     "train.threads=1",
+    "train.train_ratio=32",
 ]
 
 
@@ -94,7 +95,7 @@ def test_sigkill_then_resume_continues_exactly(tmp_path):
 
     data = torch.load(run / "checkpoints" / f"ckpt_{target:010d}.pt", weights_only=True)
     counters = data["counters"]
-    cfg = make_config("gas_dreamerv3", "debug")
+    cfg = make_config("gas_dreamerv3", "debug", parse_set(TRAIN_SETS))
     t = cfg.train
     assert counters["env_steps"] == target
     assert counters["updates"] == int(

@@ -26,6 +26,7 @@ def _cfg(env=LINE, **train_kw):
         "checkpoint_every": 200,
         "log_every": 100,
         "replay_chunk": 64,
+        "train_ratio": 32.0,
     }
     t.update(train_kw)
     return make_config("gas_dreamerv3", "debug", {"env": {"name": env, "num_envs": 2}, "train": t})
@@ -174,3 +175,26 @@ def test_parallel_vector_env(tmp_path):
     cfg.env.parallel = True
     out = train(cfg, tmp_path, agent_factory=FakeAgent, progress=False)
     assert out["env_steps"] == 200
+
+
+@pytest.mark.parametrize("env", ["CartPole-v1", "Pendulum-v1"])  # Discrete and Box actions
+def test_real_agent_trains_on_gymnasium_envs(tmp_path, env):
+    cfg = make_config(
+        "gas_dreamerv3",
+        "debug",
+        {
+            "env": {"name": env},
+            "train": {
+                "steps": 300,
+                "prefill_random": 200,
+                "eval_episodes": 1,
+                "log_every": 100,
+                "train_ratio": 32.0,
+            },
+        },
+    )
+    out = train(cfg, tmp_path, progress=False)
+    assert out["env_steps"] == 300 and out["updates"] == 100 * 32 // 128
+    lines = read_metrics(tmp_path / "metrics.jsonl")
+    assert any("train/wm/loss" in m for m in lines)
+    assert any("eval/return" in m for m in lines)

@@ -126,15 +126,12 @@ class PegTransferEnv(gym.Env):
         self.client = c = p.connect(p.DIRECT)
         p.setGravity(0, 0, -9.81, physicsClientId=c)
         p.setPhysicsEngineParameter(
-            # One physics call per substep: PyBullet's own numSubSteps keeps a left-over time
-            # accumulator between calls that makes episodes depend on their history.
             fixedTimeStep=SUBSTEP_SECONDS,
-            numSubSteps=0,
             numSolverIterations=SOLVER_ITERATIONS,
             deterministicOverlappingPairs=1,
-            solverResidualThreshold=0.0,
             physicsClientId=c,
         )
+        self._substeps = 1
         self.board, self.pegs = scene.create_board_and_pegs(c)
         self.blocks = [scene.create_block(c, scene.TARGET_RGBA)]
         self.blocks += [scene.create_block(c, scene.DISTRACTOR_RGBA) for _ in range(3)]
@@ -262,9 +259,16 @@ class PegTransferEnv(gym.Env):
         return self._observation(), reward, terminated, truncated, self._info()
 
     def _simulate(self, substeps: int) -> None:
+        """Advance `substeps` x 1/240 s in one physics call (PyBullet's numSubSteps). Its
+        left-over-time accumulator stays exactly 0 for these step sizes (0.2 / 48 and
+        0.25 / 60 divide back exactly in double precision), so every call runs them all."""
         c = self.client
-        for _ in range(substeps):
-            p.stepSimulation(physicsClientId=c)
+        if substeps != self._substeps:
+            p.setPhysicsEngineParameter(
+                fixedTimeStep=substeps * SUBSTEP_SECONDS, numSubSteps=substeps, physicsClientId=c
+            )
+            self._substeps = substeps
+        p.stepSimulation(physicsClientId=c)
 
     # ----------------------------------------------------------------- task logic
     def _read_state(self) -> None:

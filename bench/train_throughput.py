@@ -160,7 +160,8 @@ def profile_update(agent, batch) -> None:
             (c for c, subs in CATEGORIES if any(s in e.key for s in subs)), "other elementwise"
         )
         shares[cat] = shares.get(cat, 0.0) + e.self_cpu_time_total
-    print(f"profile: {total / 1e6:.3f} s of aten self time")
+    calls = sum(e.count for e in events)
+    print(f"profile: {total / 1e6:.3f} s of aten self time in {calls} aten op calls")
     for cat, t in sorted(shares.items(), key=lambda kv: -kv[1]):
         print(f"  {cat:18s} {t / 1e6:7.3f} s  {t / total:5.1%}")
     print(prof.key_averages().table(sort_by="self_cpu_time_total", row_limit=15))

@@ -191,6 +191,26 @@ def cdf_sample(probs: Tensor, u: Tensor) -> Tensor:
     return (idx.unsqueeze(-1) == classes).to(probs.dtype)
 
 
+class _SampleStraightThrough(torch.autograd.Function):
+    """cdf_sample in the forward pass, identity gradient to probs: one autograd node instead of
+    the sample plus `straight_through`'s two elementwise ops (it runs at every RSSM step)."""
+
+    @staticmethod
+    def forward(ctx, probs: Tensor, u: Tensor) -> Tensor:
+        return cdf_sample(probs, u)
+
+    @staticmethod
+    def backward(ctx, grad: Tensor):
+        return grad, None
+
+
+def cdf_sample_st(probs: Tensor, u: Tensor) -> Tensor:
+    """straight_through(cdf_sample(probs, u), probs), fused. [..., K], [...] -> [..., K]"""
+    if probs.requires_grad and torch.is_grad_enabled():
+        return _SampleStraightThrough.apply(probs, u)
+    return cdf_sample(probs, u)
+
+
 def straight_through(sample: Tensor, probs: Tensor) -> Tensor:
     """sample in the forward pass, d/dprobs = identity in the backward pass. [..., K]"""
     if not (probs.requires_grad and torch.is_grad_enabled()):

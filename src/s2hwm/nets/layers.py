@@ -74,20 +74,29 @@ class SplitLinear(nn.Module):
 
 
 class Norm(nn.Module):
-    """LayerNorm over the last axis, computed in fp32 (identity when norm='none')."""
+    """LayerNorm over the last axis (identity when norm='none').
 
-    def __init__(self, size: int, kind: str = "layer", eps: float = 1e-3):
+    The statistics are always accumulated in fp32 by the kernel. The output keeps the input
+    dtype, so under bf16 autocast hidden activations stay bf16 between matmuls (as in
+    DreamerV3's bf16 compute dtype) instead of paying a cast to fp32 and back at every layer;
+    `fp32=True` upcasts first (used for the GRU gates, which update the fp32 recurrent state).
+    """
+
+    def __init__(self, size: int, kind: str = "layer", eps: float = 1e-3, fp32: bool = False):
         super().__init__()
         self.kind = kind
         self.eps = eps  # DreamerV3 uses 1e-3
+        self.fp32 = fp32
         if kind == "layer":
             self.weight = nn.Parameter(torch.ones(size))
             self.bias = nn.Parameter(torch.zeros(size))
 
     def forward(self, x: Tensor) -> Tensor:
+        if self.fp32:
+            x = x.float()
         if self.kind == "none":
             return x
-        return F.layer_norm(x.float(), (x.shape[-1],), self.weight, self.bias, self.eps)
+        return F.layer_norm(x, (x.shape[-1],), self.weight, self.bias, self.eps)
 
 
 class MLP(nn.Module):
@@ -125,12 +134,7 @@ class MLP(nn.Module):
 
 
 class ChannelNorm(nn.Module):
-    """LayerNorm over the channels of [N, C, H, W] (per pixel).
-
-    Unlike `Norm`, it keeps the input dtype: under bf16 autocast the conv feature maps stay
-    bf16 (the kernel accumulates its statistics in fp32), which halves the memory traffic of
-    the elementwise work that dominates the conv stacks and avoids a cast per layer.
-    """
+    """LayerNorm over the channels of [N, C, H, W] (per pixel), keeping the input dtype."""
 
     def __init__(self, channels: int, kind: str = "layer"):
         super().__init__()
@@ -247,7 +251,7 @@ class BlockGRU(nn.Module):
         d = self.bsize
         self.rec = nn.Parameter(torch.empty(blocks, d, 3 * d))
         _init_(self.rec, d + sum(in_sizes), 3 * d)
-        self.norm = Norm(3 * deter, norm)
+        self.norm = Norm(3 * deter, norm, fp32=True)
 
     def recurrent(self, h: Tensor) -> Tensor:
         """blockdiag(U) h: [N, D] -> [N, 3D] (block-major gate layout)."""
@@ -255,10 +259,22 @@ class BlockGRU(nn.Module):
         hb = h.reshape(n, self.blocks, self.bsize).transpose(0, 1)  # [G, N, d]
         return torch.bmm(hb, self.rec).transpose(0, 1).reshape(n, 3 * self.deter)
 
-    def step(self, gx: Tensor, h: Tensor) -> Tensor:
-        """One update from precomputed input gates gx = W_x x. gx: [N, 3D], h: [N, D] -> [N, D]"""
+    def dense_recurrent(self) -> Tensor:
+        """blockdiag(U_1, ..., U_G) as one [D, 3D] matrix (exact zeros off the blocks).
+
+        For small batches (the posterior loop over B = 16 rows) one fused GEMM `addmm` beats the
+        batched block product and its layout copies; compute it once per sequence.
+        """
+        return torch.block_diag(*self.rec.unbind(0))
+
+    def step(self, gx: Tensor, h: Tensor, rec_dense: Tensor | None = None) -> Tensor:
+        """One update from precomputed input gates gx = W_x x. gx: [N, 3D], h: [N, D] -> [N, D]
+
+        rec_dense: optional `dense_recurrent()` (same result, different kernel).
+        """
         n = h.shape[0]
-        gates = self.norm(gx + self.recurrent(h)).view(n, self.blocks, 3, self.bsize)
+        pre = gx + self.recurrent(h) if rec_dense is None else torch.addmm(gx, h, rec_dense)
+        gates = self.norm(pre).view(n, self.blocks, 3, self.bsize)
         reset = torch.sigmoid(gates[:, :, 0])
         cand = torch.tanh(reset * gates[:, :, 1])
         update = torch.sigmoid(gates[:, :, 2] - 1.0)

@@ -28,7 +28,7 @@ from torch import Tensor, nn
 
 from s2hwm.config import WorldModelConfig
 from s2hwm.nets.distributions import (
-    cdf_sample,
+    cdf_sample_st,
     straight_through,
     unimix_logp,
     unimix_probs,
@@ -105,9 +105,8 @@ class RSSM(nn.Module):
         if sample:
             if noise is None:
                 noise = torch.rand(n, self.stoch, device=raw.device)
-            hard = cdf_sample(probs, noise)
-        else:
-            hard = (probs == probs.amax(-1, keepdim=True)).to(probs.dtype)
+            return cdf_sample_st(probs, noise).view(n, self.zsize)
+        hard = (probs == probs.amax(-1, keepdim=True)).to(probs.dtype)
         return straight_through(hard, probs).view(n, self.zsize)
 
     def _logp(self, raw: Tensor) -> Tensor:
@@ -132,9 +131,16 @@ class RSSM(nn.Module):
         return m, rho, binary_gate(rho)
 
     def _core(
-        self, h: Tensor, z: Tensor, m: Tensor | None, a_proj: Tensor, gate_noise: Tensor | None
+        self,
+        h: Tensor,
+        z: Tensor,
+        m: Tensor | None,
+        a_proj: Tensor,
+        gate_noise: Tensor | None,
+        rec: Tensor | None = None,
     ) -> tuple[Tensor, Tensor | None, Tensor | None, Tensor | None]:
-        """Deterministic part of a step. a_proj = W_a a_{t-1} (+ bias), precomputed.
+        """Deterministic part of a step. a_proj = W_a a_{t-1} (+ bias), precomputed;
+        rec: optional dense block-diagonal GRU matrix (see BlockGRU.dense_recurrent).
 
         -> h_t [N, D], m_t, rho_t, g_t [N, M] (None without context)
         """
@@ -145,7 +151,7 @@ class RSSM(nn.Module):
             gx = self.gru.inp(x, m)
         else:
             gx = self.gru.inp.part(0, x, bias=True)
-        return self.gru.step(gx, h), m, rho, gate
+        return self.gru.step(gx, h, rec), m, rho, gate
 
     def _prior_raw(self, h: Tensor, m: Tensor | None) -> Tensor:
         """Raw prior logits from [h, m]. [..., D], [..., M] -> [..., Z]"""
@@ -247,24 +253,29 @@ class RSSM(nn.Module):
         m = start.get("context")
         hs, zs, raws, ms, rhos, gates = [], [], [], [], [], []
         resets = is_first.any(1).tolist()  # one host read; steps without resets skip the masks
-        for t in range(T):
-            if resets[t]:
-                k = keep[t]
-                h, z = h * k, z * k
-                if m is not None:
-                    m = m * k
-            h, m, rho, gate = self._core(
-                h, z, m, a_proj[t], gnoise[t] if gnoise is not None else None
-            )
-            raw = self._post_raw(h, m, e_proj[t])
-            z = self._sample(raw, noise[t] if sample else None, sample)
-            hs.append(h)
-            zs.append(z)
-            raws.append(raw)
-            if self.context:
-                ms.append(m)
-                rhos.append(rho)
-                gates.append(gate)
+        # The loop's matmuls have B rows: bf16 would not speed them up but would add a cast per
+        # input, so the loop runs in fp32 even under bf16 autocast (same maths, more precise).
+        with torch.autocast(embed.device.type, enabled=False):
+            e_proj, a_proj = e_proj.float(), a_proj.float()
+            rec = self.gru.dense_recurrent()
+            for t in range(T):
+                if resets[t]:
+                    k = keep[t]
+                    h, z = h * k, z * k
+                    if m is not None:
+                        m = m * k
+                h, m, rho, gate = self._core(
+                    h, z, m, a_proj[t], gnoise[t] if gnoise is not None else None, rec
+                )
+                raw = self._post_raw(h, m, e_proj[t])
+                z = self._sample(raw, noise[t] if sample else None, sample)
+                hs.append(h)
+                zs.append(z)
+                raws.append(raw)
+                if self.context:
+                    ms.append(m)
+                    rhos.append(rho)
+                    gates.append(gate)
         h_all, z_all = torch.stack(hs), torch.stack(zs)
         m_all = torch.stack(ms) if self.context else None
         post = self._state(

@@ -57,7 +57,9 @@ class MetricsLogger:
         if tensorboard:
             from torch.utils.tensorboard import SummaryWriter
 
-            purge = None if resume_step is None else resume_step + 1
+            # A fresh start hides the events of an earlier start that died before its first
+            # checkpoint (purge 0); a resume hides those beyond the checkpoint.
+            purge = 0 if resume_step is None else resume_step + 1
             self._tb = SummaryWriter(str(Path(run_dir) / "tb"), purge_step=purge)
 
     def truncate(self, step: int) -> None:

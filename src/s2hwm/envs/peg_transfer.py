@@ -69,7 +69,8 @@ class PegTransferEnv(gym.Env):
       obs: "dsa4" (uint8 [4, 64, 64]) | "rgb" (uint8 [3, 64, 64]) | "state" (float32 [20]).
       action_mode: "discrete" (Discrete(9), GAS) | "continuous" (Box(-1, 1, (5,)), SurRoL).
       seed: used by the first reset() that is not given a seed.
-      randomize: training-time camera / depth-window jitter and GAS image noise (dsa4, rgb).
+      randomize: training-time camera jitter (dsa4, rgb), depth-window jitter and GAS image
+        noise (dsa4).
       shaping: add GAS's dense terms (step, workspace-limit, slide, out-of-window penalties).
       virtual_clutch: ignore the agent's actions for this many first steps (GAS: 6).
       action_noise: uniform noise of this amplitude on the continuous action (GAS: 0.04).

@@ -105,6 +105,8 @@ class Trainer:
         self.recent_success: deque[float] = deque(maxlen=20)
         self.last_eval_step = -1
         self.last_ckpt_step = -1
+        self.logger: MetricsLogger | None = None
+        self.envs = None
 
     # ---- setup / resume -------------------------------------------------------------------
     def _load_or_init(self) -> None:
@@ -258,11 +260,52 @@ class Trainer:
         return path
 
     # ---- main loop ------------------------------------------------------------------------
+    def _log(self, step: int, means: Mean, bar: tqdm) -> None:
+        now, c = time.perf_counter(), self.counters
+        last_time, last_step, last_updates = self._last_log
+        dt = max(now - last_time, 1e-9)
+        rates = {
+            "fps": (step - last_step) / dt,
+            "updates_per_s": (c["updates"] - last_updates) / dt,
+        }
+        self._last_log = (now, step, c["updates"])
+        train_metrics = {f"train/{k}": v for k, v in means.result().items()}
+        extra = {"replay/size": len(self.replay), "train/updates": c["updates"]}
+        self.logger.write(step, {**train_metrics, **rates, **extra, "episodes": c["episodes"]})
+        succ = np.mean(self.recent_success) if self.recent_success else float("nan")
+        bar.set_postfix(
+            fps=f"{rates['fps']:.0f}",
+            upd_s=f"{rates['updates_per_s']:.1f}",
+            success=f"{succ:.2f}",
+            refresh=False,
+        )
+
+    def _record_episodes(self, step: int, episodes: list) -> None:
+        for ep in episodes:
+            self.counters["episodes"] += 1
+            item = {"episode/return": ep.ret, "episode/length": ep.length}
+            if ep.success is not None:
+                item["episode/success"] = ep.success
+                self.recent_success.append(ep.success)
+            self.logger.write(step, item)
+
     def run(self) -> dict[str, Any]:
-        self._load_or_init()
+        try:
+            self._load_or_init()
+            self._loop()
+        finally:
+            if getattr(self, "logger", None) is not None:
+                self.logger.close()
+            if getattr(self, "envs", None) is not None:
+                self.envs.close()
+        return {"run_dir": str(self.paths.root), **self.counters}
+
+    def _loop(self) -> None:
         cfg, t, c = self.cfg, self.cfg.train, self.counters
         num_envs = cfg.env.num_envs
+        evaluate = t.eval_episodes > 0
         means = Mean()
+        self._last_log = (time.perf_counter(), c["env_steps"], c["updates"])
         bar = tqdm(
             total=t.steps,
             initial=c["env_steps"],
@@ -272,63 +315,29 @@ class Trainer:
             disable=not self.progress,
             file=sys.stderr,
         )
-        last_log = (time.perf_counter(), c["env_steps"], c["updates"])
-        rates = {"fps": 0.0, "updates_per_s": 0.0}
-        try:
+        with bar:
             while c["env_steps"] < t.steps:
                 before = c["env_steps"]
                 episodes = self.driver.step(self._policy(before))
                 c["env_steps"] = step = before + num_envs
-                for ep in episodes:
-                    c["episodes"] += 1
-                    item = {"episode/return": ep.ret, "episode/length": ep.length}
-                    if ep.success is not None:
-                        item["episode/success"] = ep.success
-                        self.recent_success.append(ep.success)
-                    self.logger.write(step, item)
+                self._record_episodes(step, episodes)
                 self._train_updates(num_envs, means)
                 bar.update(num_envs)
+                # Same step: log, then evaluate, then checkpoint (docs/run_directory.md).
                 if _crossed(before, step, t.log_every):
-                    now = time.perf_counter()
-                    dt = max(now - last_log[0], 1e-9)
-                    rates = {
-                        "fps": (step - last_log[1]) / dt,
-                        "updates_per_s": (c["updates"] - last_log[2]) / dt,
-                    }
-                    last_log = (now, step, c["updates"])
-                    train_metrics = {f"train/{k}": v for k, v in means.result().items()}
-                    self.logger.write(
-                        step,
-                        {
-                            **train_metrics,
-                            **rates,
-                            "replay/size": len(self.replay),
-                            "train/updates": c["updates"],
-                            "episodes": c["episodes"],
-                        },
-                    )
-                    succ = np.mean(self.recent_success) if self.recent_success else float("nan")
-                    bar.set_postfix(
-                        fps=f"{rates['fps']:.0f}",
-                        upd_s=f"{rates['updates_per_s']:.1f}",
-                        success=f"{succ:.2f}",
-                        refresh=False,
-                    )
-                if _crossed(before, step, t.eval_every):
+                    self._log(step, means, bar)
+                eval_now = evaluate and _crossed(before, step, t.eval_every)
+                if eval_now:
                     self._evaluate(step)
-                keep_eval = t.keep_eval_checkpoints and _crossed(before, step, t.eval_every)
-                if keep_eval or _crossed(before, step, t.checkpoint_every):
+                if (eval_now and t.keep_eval_checkpoints) or _crossed(
+                    before, step, t.checkpoint_every
+                ):
                     self._checkpoint(step)
-            step = c["env_steps"]
-            if t.eval_episodes > 0 and self.last_eval_step != step:
-                self._evaluate(step)
-            if self.last_ckpt_step != step:
-                self._checkpoint(step)
-        finally:
-            bar.close()
-            self.logger.close()
-            self.envs.close()
-        return {"run_dir": str(self.paths.root), **c}
+        step = c["env_steps"]
+        if evaluate and self.last_eval_step != step:
+            self._evaluate(step)
+        if self.last_ckpt_step != step:
+            self._checkpoint(step)
 
 
 def train(

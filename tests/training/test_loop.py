@@ -198,3 +198,18 @@ def test_real_agent_trains_on_gymnasium_envs(tmp_path, env):
     lines = read_metrics(tmp_path / "metrics.jsonl")
     assert any("train/wm/loss" in m for m in lines)
     assert any("eval/return" in m for m in lines)
+
+
+def test_eval_step_checkpoints_can_be_kept_for_reports(tmp_path):
+    cfg = _cfg(steps=500, checkpoint_every=100, keep_checkpoints=1, keep_eval_checkpoints=True)
+    train(cfg, tmp_path, agent_factory=FakeAgent, progress=False)
+    names = sorted(p.name for p in (tmp_path / "checkpoints").glob("ckpt_*.pt"))
+    assert names == ["ckpt_0000000200.pt", "ckpt_0000000400.pt", "ckpt_0000000500.pt"]
+    # Replay files cover the newest checkpoint, whatever older ones are kept.
+    out = train(
+        _cfg(steps=600, checkpoint_every=100, keep_checkpoints=1, keep_eval_checkpoints=True),
+        tmp_path,
+        agent_factory=FakeAgent,
+        progress=False,
+    )
+    assert out["env_steps"] == 600

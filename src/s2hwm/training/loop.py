@@ -255,7 +255,10 @@ class Trainer:
         if t.keep_eval_checkpoints and t.eval_every > 0:
             protect = {s for s in self.ckpts.steps() if s % t.eval_every == 0}
         path = self.ckpts.save(data, step, protect)
-        self.replay.prune(min(self.ckpts.steps()) // self.cfg.env.num_envs)
+        # Replay files only need to cover the newest checkpoints (the resume fallbacks), not
+        # the protected eval-step ones, which are kept for analyses.
+        oldest = self.ckpts.steps()[-self.ckpts.keep :][0]
+        self.replay.prune(oldest // self.cfg.env.num_envs)
         self.last_ckpt_step = step
         return path
 

@@ -5,7 +5,7 @@ Resume policy: the stream is cut back to the checkpoint. `truncate(step)` rewrit
 metrics.jsonl atomically without the lines whose `step` is beyond the checkpoint (and
 without a half-written last line from a SIGKILL), and TensorBoard is opened with
 `purge_step=step + 1` so it hides the dropped events too. Steps in the stream therefore stay
-non-decreasing and no (step, name) pair appears twice.
+non-decreasing and nothing is recorded twice.
 """
 
 from __future__ import annotations

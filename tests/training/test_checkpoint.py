@@ -77,3 +77,11 @@ def test_rng_states_round_trip_through_weights_only_load(tmp_path):
     np.testing.assert_array_equal(got[1], expected[1])
     assert got[2] == expected[2]
     np.testing.assert_array_equal(got[3], expected[3])
+
+
+def test_damaged_latest_pointer_falls_back_to_newest_file(tmp_path):
+    ckpts = Checkpoints(tmp_path)
+    ckpts.save(_data(10), 10)
+    ckpts.save(_data(20), 20)
+    (tmp_path / "latest").write_bytes(b"\xff\xfe garbage")
+    assert ckpts.latest_path() == ckpts.path(20)

@@ -147,7 +147,7 @@ class Checkpoints:
     def latest_path(self) -> Path | None:
         pointer = self.dir / "latest"
         if pointer.is_file():
-            name = pointer.read_text().strip()
+            name = pointer.read_bytes().decode("utf-8", errors="replace").strip()
             if _CKPT_RE.match(name) and (self.dir / name).is_file():
                 return self.dir / name
         steps = self.steps()

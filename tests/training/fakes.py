@@ -97,3 +97,15 @@ class MultiDiscreteLine(Line):
     def __init__(self):
         super().__init__()
         self.action_space = spaces.MultiDiscrete([2, 2])
+
+
+class ShiftedLine(Line):
+    """Line with actions Discrete(2, start=5): 6 moves right."""
+
+    def __init__(self):
+        super().__init__()
+        self.action_space = spaces.Discrete(2, start=5)
+
+    def step(self, action):
+        assert int(action) in (5, 6)
+        return super().step(int(action) - 5)

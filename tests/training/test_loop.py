@@ -170,6 +170,21 @@ def test_unsupported_spaces_are_rejected_clearly():
         make_env({**base, "name": "training.fakes:MultiDiscreteLine"}, seed=0)
 
 
+def test_discrete_actions_with_an_offset_are_seen_zero_based():
+    env_cfg = {
+        "name": "training.fakes:ShiftedLine",
+        "setting": "single",
+        "obs": "state",
+        "action_mode": "discrete",
+        "randomize": False,
+        "kwargs": {},
+    }
+    env = make_env(env_cfg, seed=0)
+    assert env.action_space.n == 2 and env.action_space.start == 0
+    env.reset(seed=0)
+    assert env.step(1)[0][0] > 0  # agent action 1 -> env action 6 -> right
+
+
 def test_parallel_vector_env(tmp_path):
     cfg = _cfg(steps=200)
     cfg.env.parallel = True

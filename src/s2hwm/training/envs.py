@@ -79,6 +79,18 @@ class ToAgentObs(gym.ObservationWrapper):
         return obs.astype(np.float32, copy=False)
 
 
+class ZeroBasedDiscrete(gym.ActionWrapper):
+    """Discrete(n, start=s) seen as Discrete(n): agents emit 0..n-1."""
+
+    def __init__(self, env: gym.Env):
+        super().__init__(env)
+        self._start = int(env.action_space.start)
+        self.action_space = spaces.Discrete(int(env.action_space.n))
+
+    def action(self, action):
+        return int(action) + self._start
+
+
 def check_action_space(space: gym.Space) -> None:
     if isinstance(space, spaces.Discrete):
         return
@@ -103,6 +115,8 @@ def make_env(
         **dict(env_cfg.get("kwargs") or {}),
     )
     check_action_space(env.action_space)
+    if isinstance(env.action_space, spaces.Discrete) and env.action_space.start != 0:
+        env = ZeroBasedDiscrete(env)
     if type(env.unwrapped).__name__ == "PegTransferEnv" and isinstance(
         env.action_space, spaces.Discrete
     ):

@@ -106,19 +106,23 @@ def main() -> None:
 
     for _ in range(args.warmup):
         agent.train_step(batch)
-    times = []
+    times, cpu = [], []
     for _ in range(args.updates):
         _sync(args.device)
-        t = time.perf_counter()
+        t, c = time.perf_counter(), time.process_time()
         agent.train_step(batch)
         _sync(args.device)
         times.append(time.perf_counter() - t)
+        cpu.append(time.process_time() - c)
     med, best = statistics.median(times), min(times)
     print(f"after: {load()}")
     print(
         f"{args.method} {args.precision}: {med:.3f} s/update median, {best:.3f} best "
         f"({args.updates} updates: {' '.join(f'{x:.3f}' for x in times)})"
     )
+    # CPU seconds of this process per update: with --threads 1 it is the compute time even
+    # when other jobs share the cores (wall time then also counts waiting for a core).
+    print(f"process CPU time: {statistics.median(cpu):.3f} s/update median, {min(cpu):.3f} best")
     if not args.no_flops:
         counter = FlopCounterMode(display=False)
         with counter:
@@ -130,8 +134,30 @@ def main() -> None:
             f"FLOPs per update: {flops / 1e9:.1f} GFLOP -> {rate:.0f} GFLOP/s at the best time "
             f"= {rate / peak:.0%} of the {args.precision} matmul peak"
         )
+        wm_flops, ac_flops = phase_flops(agent, batch)
+        print(
+            f"  world model (loss + backward) {wm_flops / 1e9:.1f} GFLOP, "
+            f"actor-critic (imagination + losses + backward) {ac_flops / 1e9:.1f} GFLOP"
+        )
     if args.profile:
         profile_update(agent, batch)
+
+
+def phase_flops(agent, batch) -> tuple[int, int]:
+    """FLOPs of the two halves of an update, run as train_step runs them (no optimiser step)."""
+    B, T = batch["is_first"].shape
+    with FlopCounterMode(display=False) as wm_counter:
+        with agent._autocast():
+            post, _, _, loss = agent.wm.loss(batch)
+        loss.backward()
+    start = {k: v.detach().reshape(B * T, *v.shape[2:]) for k, v in post.items()}
+    cont = 1.0 - batch["is_terminal"].reshape(B * T).float()
+    with FlopCounterMode(display=False) as ac_counter:
+        with agent._autocast():
+            actor_loss, critic_loss, _, _ = agent.ac.loss(agent.wm, start, cont)
+        (actor_loss + critic_loss).backward()
+    agent.zero_grad(set_to_none=True)
+    return wm_counter.get_total_flops(), ac_counter.get_total_flops()
 
 
 CATEGORIES = (  # (category, substrings of aten op names), first match wins

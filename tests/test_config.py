@@ -130,3 +130,11 @@ def test_diff_names_changed_keys_with_both_values():
         "etm.enabled",
         "hierarchy.enabled",
     }
+
+
+def test_exponent_without_dot_is_a_float():
+    # YAML 1.1 parses "1e-3" as a string; --set world_model.lr=1e-3 must still work.
+    cfg = make_config("gas_dreamerv3", "cpu", parse_set(["world_model.lr=1e-3"]))
+    assert cfg.world_model.lr == 1e-3
+    with pytest.raises(ConfigError, match="world_model.lr"):
+        make_config("gas_dreamerv3", "cpu", parse_set(["world_model.lr=fast"]))

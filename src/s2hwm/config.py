@@ -129,6 +129,9 @@ class HierarchyConfig:
     manager_extr_weight: float = 1.0
     manager_expl_weight: float = 0.1
     manager_entropy: float = 1e-3
+    # Goal and exploration returns ignore episode ends (ours: with a dense positive bonus cut
+    # at termination, the worker learned to avoid finishing KeyDoor; see docs/paper_to_code.md).
+    intrinsic_through_terminals: bool = True
 
 
 @dataclass

@@ -176,10 +176,18 @@ class HierarchicalAgent(nn.Module):
         self.manager = MLP([fs], units, layers, out=hc.codes, act=act, norm=norm)
         worker_out = self.action_size if self.discrete else 2 * self.action_size
         self.worker = MLP([fs, D], units, layers, out=worker_out, act=act, norm=norm)
-        self.worker_critic = Critic(fs + D, ac, wm_cfg)
-        self.manager_critic = Critic(fs, ac, wm_cfg)  # extrinsic reward
+        self.worker_critic = Critic(fs + D, ac, wm_cfg)  # goal reward
+        self.worker_extr_critic = Critic(fs + D, ac, wm_cfg)  # extrinsic reward (if weighted)
+        self.manager_critic = Critic(fs, ac, wm_cfg)  # extrinsic reward, bootstrapped by B_M
         self.expl_critic = Critic(fs, ac, wm_cfg)  # exploration reward
+        self.critics = [
+            self.worker_critic,
+            self.worker_extr_critic,
+            self.manager_critic,
+            self.expl_critic,
+        ]
         self.worker_norm = _normalizer(ac)
+        self.worker_extr_norm = _normalizer(ac)
         self.manager_norm = _normalizer(ac)
         self.expl_norm = _normalizer(ac)
         self.schedule = ManagerSchedule(cfg.events)
@@ -198,11 +206,7 @@ class HierarchicalAgent(nn.Module):
         self.goal_opt = _adam(self.goal_ae.parameters(), wm_cfg.lr, wm_cfg.eps)
         actor_params = list(self.manager.parameters()) + list(self.worker.parameters())
         self.actor_opt = _adam(actor_params, ac.actor_lr, ac.eps)
-        critic_params = [
-            p
-            for c in (self.worker_critic, self.manager_critic, self.expl_critic)
-            for p in c.net.parameters()
-        ]
+        critic_params = [p for c in self.critics for p in c.net.parameters()]
         self.critic_opt = _adam(critic_params, ac.critic_lr, ac.eps)
         self.device = torch.device(cfg.train.device)
         self.to(self.device)
@@ -399,24 +403,36 @@ class HierarchicalAgent(nn.Module):
             start_cont = 1.0 - batch["is_terminal"].float().flatten(0, 1)
             cont_all = torch.cat([start_cont[None], cont], 0)
             weight = discount_weights(cont_all, ac.gamma)[:-1]  # [H, N] for states 0..H-1
-            # Worker: goal-reaching reward under the goal active during the transition.
-            r_w = hc.worker_goal_weight * maxcos(goal[:-1], deter[1:])
-            r_w = r_w + hc.worker_extr_weight * reward
-            v_w_next = self.worker_critic.value(torch.cat([feat[1:], goal[:-1]], -1))
-            ret_w = worker_returns(r_w, cont, v_w_next, update[1:], ac.gamma, ac.lam)
-            v_w = self.worker_critic.value(torch.cat([feat[:-1], goal[:-1]], -1))
+            # Intrinsic streams (goal reaching, exploration) are not cut by episode ends: a
+            # dense positive bonus that stops at termination would teach both policies to
+            # avoid ending the episode, success included (hierarchy.intrinsic_through_terminals).
+            icont = torch.ones_like(cont) if hc.intrinsic_through_terminals else cont
+            # Worker: goal-reaching reward under the goal active during the transition, one
+            # critic per reward (Director), returns cut at goal switches.
+            x_now = torch.cat([feat[:-1], goal[:-1]], -1)
+            x_next = torch.cat([feat[1:], goal[:-1]], -1)
+            r_g = maxcos(goal[:-1], deter[1:])
+            v_g_next = self.worker_critic.value(x_next)
+            ret_g = worker_returns(r_g, icont, v_g_next, update[1:], ac.gamma, ac.lam)
+            v_g = self.worker_critic.value(x_now)
+            adv_w = hc.worker_goal_weight * (ret_g - v_g) / self.worker_norm.update(ret_g)
+            ret_e = None
+            if hc.worker_extr_weight > 0:
+                v_e_next = self.worker_extr_critic.value(x_next)
+                ret_e = worker_returns(reward, cont, v_e_next, update[1:], ac.gamma, ac.lam)
+                v_e = self.worker_extr_critic.value(x_now)
+                scale = self.worker_extr_norm.update(ret_e)
+                adv_w = adv_w + hc.worker_extr_weight * (ret_e - v_e) / scale
             # Manager: extrinsic (with B_M) and exploration returns over its segments.
             v_m = self.manager_critic.value(feat)
             b_m, b_short, b_event = self.bootstrap(traj)
             ret_m = manager_returns(reward, cont, v_m, update, b_m, ac.gamma, ac.lam)
             r_x = self.goal_ae.novelty(deter[1:])
             v_x = self.expl_critic.value(feat)
-            ret_x = manager_returns(r_x, cont, v_x, update, v_x[-1], ac.gamma, ac.lam)
-            adv_w = (ret_w - v_w) / self.worker_norm.update(ret_w)
+            ret_x = manager_returns(r_x, icont, v_x, update, v_x[-1], ac.gamma, ac.lam)
             adv_m = hc.manager_extr_weight * (ret_m - v_m[:-1]) / self.manager_norm.update(ret_m)
-            adv_m = adv_m + hc.manager_expl_weight * (ret_x - v_x[:-1]) / self.expl_norm.update(
-                ret_x
-            )
+            scale = self.expl_norm.update(ret_x)
+            adv_m = adv_m + hc.manager_expl_weight * (ret_x - v_x[:-1]) / scale
 
         # Worker: REINFORCE on every step (discrete), entropy regulariser (DreamerV3).
         wdist = self.worker_dist(feat[:-1], goal[:-1])
@@ -438,16 +454,18 @@ class HierarchicalAgent(nn.Module):
         self.actor_opt.step()
 
         loss_c = (
-            self.worker_critic.loss(torch.cat([feat[:-1], goal[:-1]], -1), ret_w, weight)
+            self.worker_critic.loss(x_now, ret_g, weight)
             + self.manager_critic.loss(feat[:-1], ret_m, weight)
             + self.expl_critic.loss(feat[:-1], ret_x, weight)
         )
+        if ret_e is not None:
+            loss_c = loss_c + self.worker_extr_critic.loss(x_now, ret_e, weight)
         self.critic_opt.zero_grad(set_to_none=True)
         loss_c.backward()
         params = [p for g in self.critic_opt.param_groups for p in g["params"]]
         nn.utils.clip_grad_norm_(params, ac.grad_clip)
         self.critic_opt.step()
-        for critic in (self.worker_critic, self.manager_critic, self.expl_critic):
+        for critic in self.critics:
             critic.update_slow()
 
         with torch.no_grad():
@@ -467,7 +485,8 @@ class HierarchicalAgent(nn.Module):
                 "manager/entropy": float(ent_m.mean()),
                 "manager/actor_loss": float(loss_m),
                 "worker/goal_reward": float(maxcos(goal[:-1], deter[1:]).mean()),
-                "worker/return": float(ret_w[0].mean()),
+                "worker/return": float(ret_g[0].mean()),
+                "worker/extr_return": float(ret_e[0].mean()) if ret_e is not None else 0.0,
                 "worker/entropy": float(ent_w.mean()),
                 "worker/actor_loss": float(loss_w),
                 "critic/loss": float(loss_c),

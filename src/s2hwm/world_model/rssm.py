@@ -256,7 +256,9 @@ class RSSM(nn.Module):
         # The loop's matmuls have B rows: bf16 would not speed them up but would add a cast per
         # input, so the loop runs in fp32 even under bf16 autocast (same maths, more precise).
         with torch.autocast(embed.device.type, enabled=False):
-            e_proj, a_proj = e_proj.float(), a_proj.float()
+            # unbind: the backward of T per-step views is one stack, not T zero-filled
+            # full-size gradients (what indexing e_proj[t] would cost).
+            e_steps, a_steps = e_proj.float().unbind(0), a_proj.float().unbind(0)
             rec = self.gru.dense_recurrent()
             for t in range(T):
                 if resets[t]:
@@ -265,9 +267,9 @@ class RSSM(nn.Module):
                     if m is not None:
                         m = m * k
                 h, m, rho, gate = self._core(
-                    h, z, m, a_proj[t], gnoise[t] if gnoise is not None else None, rec
+                    h, z, m, a_steps[t], gnoise[t] if gnoise is not None else None, rec
                 )
-                raw = self._post_raw(h, m, e_proj[t])
+                raw = self._post_raw(h, m, e_steps[t])
                 z = self._sample(raw, noise[t] if sample else None, sample)
                 hs.append(h)
                 zs.append(z)

@@ -11,17 +11,24 @@ average, the measured 2048^3 matmul peak, seconds per update, the FLOPs of one u
 
 from __future__ import annotations
 
-import argparse
 import os
-import statistics
-import time
+import sys
 
-import gymnasium as gym
-import torch
-from torch.utils.flop_counter import FlopCounterMode
+if "--omp-passive" in sys.argv:
+    # Must precede the OpenMP runtime's start (importing torch): idle threads sleep instead of
+    # spinning, which avoids the barrier stalls of 2 threads on a core shared with other jobs.
+    os.environ["OMP_WAIT_POLICY"] = "PASSIVE"
 
-from s2hwm.agents import make_agent
-from s2hwm.config import make_config
+import argparse  # noqa: E402
+import statistics  # noqa: E402
+import time  # noqa: E402
+
+import gymnasium as gym  # noqa: E402
+import torch  # noqa: E402
+from torch.utils.flop_counter import FlopCounterMode  # noqa: E402
+
+from s2hwm.agents import make_agent  # noqa: E402
+from s2hwm.config import make_config  # noqa: E402
 
 
 def load() -> str:
@@ -77,6 +84,9 @@ def main() -> None:
     p.add_argument("--length", type=int, default=64)
     p.add_argument("--profile", action="store_true", help="print a torch.profiler op table")
     p.add_argument("--no-flops", action="store_true", help="skip the FLOP count")
+    p.add_argument(
+        "--omp-passive", action="store_true", help="OMP_WAIT_POLICY=PASSIVE (shared machines)"
+    )
     args = p.parse_args()
 
     torch.set_num_threads(args.threads)
@@ -98,7 +108,11 @@ def main() -> None:
     act_space = gym.spaces.Discrete(9)
     agent = make_agent(cfg, obs_space, act_space)
     batch = make_batch(args.batch, args.length, 3, 9, args.device)
-    print(f"torch {torch.__version__}, threads {torch.get_num_threads()}, device {args.device}")
+    omp = os.environ.get("OMP_WAIT_POLICY", "default")
+    print(
+        f"torch {torch.__version__}, threads {torch.get_num_threads()}, device {args.device}, "
+        f"OMP_WAIT_POLICY {omp}"
+    )
     print(f"before: {load()}")
     peak32 = matmul_peak(torch.float32, args.device)
     peak16 = matmul_peak(torch.bfloat16, args.device)

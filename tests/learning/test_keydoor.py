@@ -1,0 +1,181 @@
+"""Learning test: S²-HWM (debug preset) on the two-stage KeyDoor task (envs/toy.py).
+
+Two claims, both on the trained agent:
+1. the deterministic policy succeeds in >= 90% of evaluation episodes;
+2. accepted manager boundaries fall near the stage change (the key pickup) more often than
+   boundaries placed at random at the same rate.
+
+Alignment measure: for an episode whose key pickup happens at step k (first step whose phase is
+"door"), a hit is an accepted boundary at any step in [k - 2, k + 2]. Step 0 is excluded: an
+episode start is always a boundary by rule, so it says nothing about the event evidence. Chance:
+the same number of boundaries (steps >= 1) placed uniformly at random among the episode's steps
+>= 1; the probability that at least one lands in the window is 1 - C(L - w, n) / C(L, n)
+(hypergeometric), averaged over episodes like the hits.
+
+The training run is marked slow (run with `pytest -m slow tests/learning`); the measure itself
+is tested on hand-made episodes in the default suite.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from pathlib import Path
+
+import gymnasium as gym
+import numpy as np
+import pytest
+import torch
+
+from s2hwm.config import make_config
+from s2hwm.training.loop import Trainer
+
+WINDOW = 2
+
+
+def key_pickup_step(phases) -> int | None:
+    """First step whose phase is "door" (the key is held from then on)."""
+    for t in range(1, len(phases)):
+        if phases[t] == "door" and phases[t - 1] == "key":
+            return t
+    return None
+
+
+def boundary_alignment(episodes, window: int = WINDOW) -> tuple[float, float, int]:
+    """episodes: iterable of (phases [L], boundary [L] bool) -> (hit rate, chance rate, count)."""
+    hits, chance = [], []
+    for phases, boundary in episodes:
+        k = key_pickup_step(phases)
+        if k is None:
+            continue
+        b = np.asarray(boundary, bool)[1:]  # steps 1..L-1
+        lo, hi = max(1, k - window) - 1, min(len(b), k + window)  # window in b's indices
+        w, L, n = hi - lo, len(b), int(b.sum())
+        hits.append(float(b[lo:hi].any()))
+        chance.append(1.0 - math.comb(L - w, n) / math.comb(L, n) if n <= L else 1.0)
+    if not hits:
+        return 0.0, 0.0, 0
+    return float(np.mean(hits)), float(np.mean(chance)), len(hits)
+
+
+def test_alignment_measure_on_hand_made_episodes():
+    ph = ["key"] * 3 + ["door"] * 7  # pickup at step 3, 10 steps
+    at_pickup = np.zeros(10, bool)
+    at_pickup[[0, 3]] = True
+    far = np.zeros(10, bool)
+    far[[0, 9]] = True
+    hit, chance, n = boundary_alignment([(ph, at_pickup)])
+    # One boundary among steps 1..9, window [1, 5] holds 5 of the 9 steps.
+    assert (hit, n) == (1.0, 1) and chance == pytest.approx(5 / 9)
+    hit, chance, _ = boundary_alignment([(ph, far)])
+    assert hit == 0.0 and chance == pytest.approx(5 / 9)
+    # Episode starts alone never count, and episodes without a pickup are skipped.
+    only_start = np.zeros(10, bool)
+    only_start[0] = True
+    assert boundary_alignment([(ph, only_start), (["key"] * 10, at_pickup)]) == (0.0, 0.0, 1)
+
+
+def _rollouts(agent, env_id: str, episodes: int, seed: int, mode: str):
+    """Episodes of the trained agent with per-step phases and extras (batched, like eval)."""
+    envs = [gym.make(env_id) for _ in range(min(8, episodes))]
+    out = []
+    try:
+        for start in range(0, episodes, len(envs)):
+            k = min(len(envs), episodes - start)
+            resets = [env.reset(seed=seed + start + i) for i, env in enumerate(envs[:k])]
+            obs = np.stack([o for o, _ in resets])
+            phases = [[info["phase"]] for _, info in resets]
+            bounds = [[] for _ in range(k)]
+            success = [0.0] * k
+            first = np.ones(k, bool)
+            active = np.ones(k, bool)
+            state = agent.initial_state(k)
+            while active.any():
+                with torch.no_grad():
+                    action, state, extras = agent.policy(obs, first, state, mode=mode)
+                first[:] = False
+                for i in np.flatnonzero(active):
+                    bounds[i].append(bool(extras["boundary"][i]))
+                    o, _, term, trunc, info = envs[i].step(int(action[i]))
+                    obs[i] = o
+                    if term or trunc:
+                        active[i] = False
+                        success[i] = float(info["is_success"])
+                    else:
+                        phases[i].append(info["phase"])
+            out += [(p, b, s) for p, b, s in zip(phases, bounds, success)]
+    finally:
+        for env in envs:
+            env.close()
+    return out
+
+
+class HiddenKeyDoor(gym.ObservationWrapper):
+    """KeyDoor with the key flag blanked: the stage is held only in memory.
+
+    With the flag visible the observation is Markov and the coarse model (THICK) has no reason
+    to open a gate anywhere; hiding it makes the key pickup the one change the context must
+    record for the coarse reward and continue heads to predict the door.
+    """
+
+    def observation(self, obs):
+        obs = np.array(obs, copy=True)
+        obs[-1] = 0.0
+        return obs
+
+
+def _make_hidden(**kwargs):
+    from s2hwm.envs.toy import KeyDoor
+
+    return HiddenKeyDoor(KeyDoor(**kwargs))
+
+
+ENV_ID = "s2hwm-test/HiddenKeyDoor-v0"
+if ENV_ID not in gym.registry:
+    gym.register(ENV_ID, entry_point=_make_hidden)
+
+# Debug preset plus the settings this 7-24 step task needs (each with its reason):
+OVERRIDES = {
+    "env": {"name": ENV_ID, "obs": "state"},
+    "train": {
+        "steps": 1400,  # >= 90% train success from ~1250 steps in the tuning runs
+        "train_ratio": 256.0,  # updates are the budget; env steps are cheap here
+        "eval_every": 100_000,  # evaluated once at the end, below
+        "eval_episodes": 0,
+        "checkpoint_every": 100_000,
+        "log_every": 250,
+        "threads": 2,  # the 2-core budget
+    },
+    # lr 1e-3 / 3e-4 as the flat agent's Corridor tuning: DreamerV3's 1e-4 / 3e-5 need far
+    # more updates than 10 minutes allow on a toy task.
+    "actor_critic": {"actor_lr": 3e-4, "critic_lr": 3e-4},
+    "world_model": {"lr": 1e-3},
+    # Episodes are 7-24 steps: DESIGN.md's min/max gaps (4, 32) and ETM max length (32) are
+    # sized for 300-step PegTransfer episodes.
+    "events": {"manager_min_gap": 2, "manager_max_gap": 8, "etm_max_len": 8},
+    # The worker also sees the task reward (Director: helps where the task reward is usable).
+    "hierarchy": {"worker_extr_weight": 1.0},
+}
+
+
+@pytest.mark.slow
+def test_s2hwm_solves_keydoor_with_events_at_the_stage_change(tmp_path: Path):
+    torch.manual_seed(0)
+    cfg = make_config("s2hwm", "debug", OVERRIDES)
+    start = time.perf_counter()
+    trainer = Trainer(cfg, tmp_path / "run", progress=False)
+    trainer.run()
+    train_s = time.perf_counter() - start
+    agent = trainer.agent
+
+    evals = _rollouts(agent, ENV_ID, 16, 1_000_000, mode="eval")
+    success = float(np.mean([s for _, _, s in evals]))
+    rollouts = _rollouts(agent, ENV_ID, 48, 2_000_000, mode="train")
+    hit, chance, n = boundary_alignment([(p, b) for p, b, _ in rollouts])
+    print(
+        f"train {train_s:.0f}s, eval success {success:.2f}, boundary within +/-{WINDOW} of the "
+        f"key pickup: {hit:.2f} vs chance {chance:.2f} over {n} episodes"
+    )
+    assert success >= 0.9, f"eval success {success:.2f} < 0.90 after {train_s:.0f}s"
+    assert n >= 10, f"only {n} rollouts picked up the key"
+    assert hit > chance, f"boundary hit rate {hit:.2f} not above chance {chance:.2f}"

@@ -1,6 +1,6 @@
 import torch
 
-from s2hwm.nets.layers import MLP, BlockGRU, ConvDecoder, ConvEncoder, SplitLinear
+from s2hwm.nets.layers import MLP, BlockGRU, ConvDecoder, ConvEncoder, SplitLinear, onehot_linear
 
 
 def test_split_linear_equals_linear_on_concatenation():
@@ -38,3 +38,16 @@ def test_cnn_encoder_decoder_shapes_any_channels():
 def test_mlp_zero_output():
     mlp = MLP([5], 8, 2, out=3, zero_out=True)
     assert (mlp(torch.randn(4, 5)) == 0).all()
+
+
+def test_onehot_paths_equal_dense_products():
+    torch.manual_seed(0)
+    S, K = 4, 3
+    index = torch.randint(0, K, (5, S)) + torch.arange(S) * K
+    z = torch.zeros(5, S * K).scatter_(1, index, 1.0)
+    w = torch.randn(7, S * K)
+    assert torch.allclose(onehot_linear(index, w), z @ w.T, atol=1e-5)
+    mlp = MLP([S * K + 2], 8, 2, out=3)
+    rest = torch.randn(5, 2)
+    dense = mlp(torch.cat([z, rest], -1))
+    assert torch.allclose(mlp.forward_onehot(index, rest), dense, atol=1e-5)

@@ -117,8 +117,11 @@ def test_imagine_fast_path_matches_autograd_path(context):
     torch.manual_seed(5)
     slow = wm.imagine(start, policy, 5, grad=True)
     assert fast["feat"].shape == (6, 3, wm.feat_size) and fast["action"].shape == (5, 3, 4)
-    for key in fast:
+    for key in slow:
         assert torch.allclose(fast[key], slow[key].detach(), atol=1e-5), key
+    S, K = wm.cfg.stoch, wm.cfg.classes
+    ones = fast["stoch"].reshape(6, 3, S * K).gather(-1, fast["stoch_index"])
+    assert (ones == 1).all() and fast["stoch"].sum(-1).eq(S).all()
     assert torch.equal(fast["feat"][0], wm.feat(start).detach())
     step = wm.img_step(start, fast["action"][0])
     assert step["deter"].shape == start["deter"].shape

@@ -127,17 +127,24 @@ class FlatActorCritic(nn.Module):
         feat = traj["feat"]  # [H+1, N, F]
         H = feat.shape[0] - 1
         sfeat = autocast_input(feat.detach())  # one cast for the heads reading fixed features
-        with torch.set_grad_enabled(not self.reinforce):
-            head_in = sfeat[1:] if self.reinforce else feat[1:]
-            reward = wm.heads["reward"](head_in).mean  # [H, N]
-            cont = wm.heads["cont"](head_in).mean
+        sparse = self.reinforce and "stoch_index" in traj
+        if sparse:  # no-grad heads read z through its one-hot indices (onehot_linear)
+            index, rest = traj["stoch_index"], sfeat[..., wm.rssm.zsize :]
+            reward = wm.heads["reward"].forward_onehot(index[1:], rest[1:]).mean  # [H, N]
+            cont = wm.heads["cont"].forward_onehot(index[1:], rest[1:]).mean
+        else:
+            reward = wm.heads["reward"](feat[1:]).mean  # [H, N]
+            cont = wm.heads["cont"](feat[1:]).mean
         cont_all = torch.cat([start_cont.float().unsqueeze(0), cont], 0)  # [H+1, N]
         weight = discount_weights(cont_all.detach(), cfg.gamma)[:H]
 
         critic_dist = self.critic(sfeat[:H])  # trained on s_0..s_{H-1}
         if self.reinforce:
             with torch.no_grad():
-                last = self.critic(sfeat[H:]).mean
+                if sparse:
+                    last = self.critic.forward_onehot(index[H:], rest[H:]).mean
+                else:
+                    last = self.critic(sfeat[H:]).mean
             value = torch.cat([critic_dist.mean.detach(), last], 0)  # [H+1, N]
         else:
             value = self.critic(feat).mean  # gradients reach the actor through feat
@@ -159,7 +166,10 @@ class FlatActorCritic(nn.Module):
 
         target = returns.detach()
         with torch.no_grad():
-            slow = self.slow_critic(sfeat[:H]).mean
+            if sparse:
+                slow = self.slow_critic.forward_onehot(index[:H], rest[:H]).mean
+            else:
+                slow = self.slow_critic(sfeat[:H]).mean
         critic_nll = -critic_dist.log_prob(target) - cfg.slow_critic_reg * critic_dist.log_prob(
             slow
         )

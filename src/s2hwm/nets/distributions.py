@@ -185,10 +185,14 @@ def cdf_sample(probs: Tensor, u: Tensor) -> Tensor:
     class (32x fewer random numbers than Gumbel-max for 32 classes).
     probs: [..., K]; u: [...] -> one-hot [..., K] (no gradient)
     """
+    classes = torch.arange(probs.shape[-1], device=probs.device)
+    return (cdf_index(probs, u).unsqueeze(-1) == classes).to(probs.dtype)
+
+
+def cdf_index(probs: Tensor, u: Tensor) -> Tensor:
+    """The class index of `cdf_sample`. probs: [..., K]; u: [...] -> int64 [...] in [0, K)"""
     K = probs.shape[-1]
-    idx = (probs.cumsum(-1) <= u.unsqueeze(-1)).sum(-1).clamp_(max=K - 1)
-    classes = torch.arange(K, device=probs.device)
-    return (idx.unsqueeze(-1) == classes).to(probs.dtype)
+    return (probs.cumsum(-1) <= u.unsqueeze(-1)).sum(-1).clamp_(max=K - 1)
 
 
 class _SampleStraightThrough(torch.autograd.Function):

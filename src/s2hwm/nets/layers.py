@@ -73,6 +73,16 @@ class SplitLinear(nn.Module):
         return y + F.linear(x, w)
 
 
+def onehot_linear(index: Tensor, weight: Tensor) -> Tensor:
+    """W z for z made of one-hot blocks, given by its flat indices: sum_s W[:, index_s].
+
+    index: int64 [N, S] (positions of the ones in z [N, Z]); weight: [out, Z] -> [N, out].
+    A gather-sum (embedding_bag) instead of a dense product with a mostly-zero z: ~10x less
+    time in fp32 for z = 32 one-hots of 32. Forward only: no gradient reaches `weight`.
+    """
+    return F.embedding_bag(index, weight.detach().t().contiguous(), mode="sum")
+
+
 class Norm(nn.Module):
     """LayerNorm over the last axis (identity when norm='none').
 
@@ -127,10 +137,27 @@ class MLP(nn.Module):
         self.out_size = out or units
 
     def forward(self, *xs: Tensor) -> Tensor:
-        x = self.act(self.norms[0](self.first(*xs)))
+        return self._rest(self.first(*xs))
+
+    def _rest(self, pre: Tensor) -> Tensor:
+        x = self.act(self.norms[0](pre))
         for layer, norm in zip(self.hidden, self.norms[1:]):
             x = self.act(norm(layer(x)))
         return self.out(x) if self.out is not None else x
+
+    @torch.no_grad()
+    def forward_onehot(self, index: Tensor, rest: Tensor) -> Tensor:
+        """Same as forward([z, rest]) for a single input whose leading Z entries z are one-hot
+        blocks given by flat indices (see onehot_linear). No autograd.
+
+        index: int64 [..., S]; rest: [..., R] -> [..., out]
+        """
+        w = self.first.weights[0]
+        lead, R = rest.shape[:-1], rest.shape[-1]
+        Z = w.shape[1] - R
+        pre = onehot_linear(index.reshape(-1, index.shape[-1]), w[:, :Z]).view(*lead, -1)
+        pre = pre + F.linear(rest, w[:, Z:], self.first.bias)
+        return self._rest(pre)
 
 
 class ChannelNorm(nn.Module):

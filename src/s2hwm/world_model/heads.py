@@ -83,7 +83,13 @@ class ScalarHead(nn.Module):
         )
 
     def forward(self, feat: Tensor) -> TwoHot | MSE:
-        out = self.net(feat)
+        return self.dist(self.net(feat))
+
+    def forward_onehot(self, index: Tensor, rest: Tensor) -> TwoHot | MSE:
+        """forward(feat) without autograd, feat = [z given by flat one-hot indices, rest]."""
+        return self.dist(self.net.forward_onehot(index, rest))
+
+    def dist(self, out: Tensor) -> TwoHot | MSE:
         return TwoHot(out) if self.twohot else MSE(out.squeeze(-1))
 
 
@@ -96,3 +102,7 @@ class ContHead(nn.Module):
 
     def forward(self, feat: Tensor) -> Bernoulli:
         return Bernoulli(self.net(feat).squeeze(-1))
+
+    def forward_onehot(self, index: Tensor, rest: Tensor) -> Bernoulli:
+        """forward(feat) without autograd, feat = [z given by flat one-hot indices, rest]."""
+        return Bernoulli(self.net.forward_onehot(index, rest).squeeze(-1))

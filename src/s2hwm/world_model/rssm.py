@@ -28,12 +28,13 @@ from torch import Tensor, nn
 
 from s2hwm.config import WorldModelConfig
 from s2hwm.nets.distributions import (
+    cdf_index,
     cdf_sample_st,
     straight_through,
     unimix_logp,
     unimix_probs,
 )
-from s2hwm.nets.layers import MLP, BlockGRU, Norm, SplitLinear, activation
+from s2hwm.nets.layers import MLP, BlockGRU, Norm, SplitLinear, activation, onehot_linear
 
 State = dict[str, Tensor]
 
@@ -138,13 +139,19 @@ class RSSM(nn.Module):
         a_proj: Tensor,
         gate_noise: Tensor | None,
         rec: Tensor | None = None,
+        z_index: Tensor | None = None,
     ) -> tuple[Tensor, Tensor | None, Tensor | None, Tensor | None]:
         """Deterministic part of a step. a_proj = W_a a_{t-1} (+ bias), precomputed;
-        rec: optional dense block-diagonal GRU matrix (see BlockGRU.dense_recurrent).
+        rec: optional dense block-diagonal GRU matrix (see BlockGRU.dense_recurrent);
+        z_index: optional flat one-hot indices of z [N, S] (no-autograd fast path).
 
         -> h_t [N, D], m_t, rho_t, g_t [N, M] (None without context)
         """
-        x = self.act(self.img_in_norm(self.img_in.accumulate(a_proj, 0, z)))
+        if z_index is not None:
+            pre = a_proj + onehot_linear(z_index, self.img_in.weights[0])
+        else:
+            pre = self.img_in.accumulate(a_proj, 0, z)
+        x = self.act(self.img_in_norm(pre))
         rho = gate = None
         if self.context:
             m, rho, gate = self._context(x, m, gate_noise)
@@ -356,19 +363,24 @@ class RSSM(nn.Module):
 
     def _imagine_fast(self, h, z, m, rho, gate, policy, horizon, noise, gnoise, policy_grad):
         N, Z, D, M = h.shape[0], self.zsize, self.deter, self.msize
-        feat = torch.empty(horizon + 1, N, Z + D + M, device=h.device)
+        S, K = self.stoch, self.classes
+        feat = torch.zeros(horizon + 1, N, Z + D + M, device=h.device)
+        index = torch.empty(horizon + 1, N, S, dtype=torch.int64, device=h.device)
         rhos = torch.empty(horizon + 1, N, M, device=h.device) if self.context else None
+        offsets = torch.arange(S, device=h.device) * K  # flat index of latent s, class k
         actions = None
 
-        def write(t, z, h, m, rho):
-            feat[t, :, :Z].copy_(z)
+        def write(t, idx, h, m, rho):  # z goes in as ones at its indices (buffer is zeroed)
+            index[t] = idx
+            feat[t, :, :Z].scatter_(1, idx, 1.0)
             feat[t, :, Z : Z + D].copy_(h)
             if self.context:
                 feat[t, :, Z + D :].copy_(m)
                 rhos[t].copy_(rho)
 
         with torch.no_grad():
-            write(0, z, h, m, rho)
+            idx = z.view(N, S, K).argmax(-1) + offsets
+            write(0, idx, h, m, rho)
             for t in range(horizon):
                 if policy_grad:  # a fresh input: later writes into `feat` must not touch it
                     with torch.enable_grad():
@@ -378,15 +390,17 @@ class RSSM(nn.Module):
                 if actions is None:
                     actions = torch.empty(horizon, *a.shape, device=a.device, dtype=a.dtype)
                 actions[t].copy_(a)
-                h, m, rho, _ = self._core(
-                    h, z, m, self._proj_action(a), gnoise[t] if gnoise is not None else None
-                )
-                z = self._sample(self._prior_raw(h, m), noise[t], True)
-                write(t + 1, z, h, m, rho)
+                gn = gnoise[t] if gnoise is not None else None
+                h, m, rho, _ = self._core(h, None, m, self._proj_action(a), gn, z_index=idx)
+                raw = self._prior_raw(h, m)
+                probs = unimix_probs(raw.view(N, S, K), self.unimix)
+                idx = cdf_index(probs, noise[t]) + offsets
+                write(t + 1, idx, h, m, rho)
         out = {
             "feat": feat,
             "action": actions,
             "stoch": feat[..., :Z],
+            "stoch_index": index,  # flat positions of the ones in `stoch` [H+1, N, S]
             "deter": feat[..., Z : Z + D],
         }
         if self.context:

@@ -1,14 +1,13 @@
 """The debug preset learns the toy Corridor (DESIGN.md 8: `debug` = seconds to minutes, tests).
 
-Slow (minutes): run with `python -m pytest -q -m slow tests/training/test_learning.py -s`.
+Part of the default suite (CI): about 3 minutes on 2 cores. Print the curve with
+`python -m pytest -q tests/training/test_learning.py -s`.
 """
 
 from __future__ import annotations
 
 import resource
 import time
-
-import pytest
 
 from s2hwm.config import make_config
 from s2hwm.training.eval_run import evaluate
@@ -19,7 +18,6 @@ STEPS = 2500  # env steps, prefill included
 BUDGET_S = 300  # 5 minutes on 2 cores
 
 
-@pytest.mark.slow
 def test_debug_preset_learns_corridor(tmp_path):
     cfg = make_config(
         "gas_dreamerv3",

@@ -100,3 +100,12 @@ def test_training_reduces_the_loss():
         opt.step()
         losses.append(loss.item())
     assert losses[-1] < 0.7 * losses[0]
+
+
+def test_fused_image_nll_equals_mean_negative_log_prob():
+    wm = make("gas_dreamerv3", IMG)
+    feat = torch.randn(4, wm.feat_size)
+    target = torch.rand(4, 2, 64, 64) - 0.5
+    head = wm.heads["decoder"]
+    expected = -head(feat).log_prob(target).mean()
+    assert head.nll(feat, target).item() == pytest.approx(expected.item(), rel=1e-5)

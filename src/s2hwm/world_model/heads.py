@@ -5,6 +5,7 @@ Heads map features [..., F] to distributions with `.mean`, `.mode` and `.log_pro
 
 from __future__ import annotations
 
+import torch.nn.functional as F
 from torch import Tensor, nn
 
 from s2hwm.config import WorldModelConfig
@@ -44,6 +45,15 @@ class ImageHead(nn.Module):
         pred = self.net(feat.reshape(-1, feat.shape[-1]))
         return MSE(pred.reshape(*lead, *pred.shape[1:]), dims=3)
 
+    def nll(self, feat: Tensor, target: Tensor) -> Tensor:
+        """Mean over samples of -log_prob: sum over C, H, W of squared errors, averaged over N.
+
+        One fused mse_loss kernel (forward and backward) instead of sub, square and sum over
+        12.6 M pixels per update. feat: [N, F]; target: [N, C, H, W] -> []
+        """
+        pred = self.net(feat)
+        return F.mse_loss(pred, target, reduction="sum") / pred.shape[0]
+
 
 def image_target(obs: Tensor) -> Tensor:
     """uint8 pixels -> float targets in [-0.5, 0.5], channels-last. [N, C, H, W] -> same"""
@@ -60,6 +70,10 @@ class VectorHead(nn.Module):
 
     def forward(self, feat: Tensor) -> MSE:
         return MSE(self.net(feat), dims=1, transform=self.symlog)
+
+    def nll(self, feat: Tensor, target: Tensor) -> Tensor:
+        """-log_prob per sample. feat: [N, F]; target: [N, n] -> [N]"""
+        return -self(feat).log_prob(target)
 
 
 class ScalarHead(nn.Module):

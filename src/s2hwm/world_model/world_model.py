@@ -163,7 +163,8 @@ class WorldModel(nn.Module):
         terms: dict[str, Tensor] = {}
         recon = "image" if self.image else "vector"
         scale = cfg.image_scale if self.image else cfg.vector_scale
-        terms[recon] = (-self.heads["decoder"](flat).log_prob(target).view(T, B), scale)
+        # Image: the batch mean of the per-step NLL (a scalar term, fused kernel); vectors: [T, B]
+        terms[recon] = (_steps(self.heads["decoder"].nll(flat, target), T, B), scale)
         rew = -self.heads["reward"](flat).log_prob(reward.reshape(T * B)).view(T, B)
         terms["reward"] = (rew, cfg.reward_scale)
         con = -self.heads["cont"](flat).log_prob(cont.reshape(T * B)).view(T, B)
@@ -181,8 +182,8 @@ class WorldModel(nn.Module):
             terms["coarse_cont"] = (-self.heads["coarse_cont"](coarse_feat).log_prob(cont), c)
             if "coarse_decoder" in self.heads:
                 cflat = coarse_feat.reshape(T * B, -1)
-                nll = -self.heads["coarse_decoder"](cflat).log_prob(target).view(T, B)
-                terms[f"coarse_{recon}"] = (nll, c)
+                nll = self.heads["coarse_decoder"].nll(cflat, target)
+                terms[f"coarse_{recon}"] = (_steps(nll, T, B), c)
             gate = post["gate"]
             metrics["wm/sparsity_loss"] = sparsity_loss(gate)
             metrics["wm/gate_open"] = (gate > 0).float().mean()
@@ -203,6 +204,11 @@ class WorldModel(nn.Module):
         metrics["wm/loss"] = total
         metrics = {k: v.detach() for k, v in metrics.items()}
         return swap(post), swap(prior), metrics, total
+
+
+def _steps(nll: Tensor, T: int, B: int) -> Tensor:
+    """[T * B] per-step values -> [T, B]; a scalar (already the mean) stays a scalar."""
+    return nll if nll.dim() == 0 else nll.view(T, B)
 
 
 def _entropy(logp: Tensor) -> Tensor:

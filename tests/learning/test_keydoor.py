@@ -138,18 +138,20 @@ if ENV_ID not in gym.registry:
 OVERRIDES = {
     "env": {"name": ENV_ID, "obs": "state"},
     "train": {
-        "steps": 1400,  # >= 90% train success from ~1250 steps in the tuning runs
+        "steps": 1500,  # >= 90% train success from ~1250 steps in the tuning runs
         "train_ratio": 256.0,  # updates are the budget; env steps are cheap here
         "eval_every": 100_000,  # evaluated once at the end, below
         "eval_episodes": 0,
         "checkpoint_every": 100_000,
         "log_every": 250,
-        "threads": 2,  # the 2-core budget
+        "threads": 1,  # tiny networks: one thread is as fast and never oversubscribes 2 cores
     },
     # lr 1e-3 / 3e-4 as the flat agent's Corridor tuning: DreamerV3's 1e-4 / 3e-5 need far
     # more updates than 10 minutes allow on a toy task.
     "actor_critic": {"actor_lr": 3e-4, "critic_lr": 3e-4},
-    "world_model": {"lr": 1e-3},
+    # lambda_sparse 10 (THICK uses 1, 10 or 25 by task): at 1 the gates stayed open on ~40% of
+    # the context dims per step within this budget, so every step was an event.
+    "world_model": {"lr": 1e-3, "lambda_sparse": 10.0},
     # Episodes are 7-24 steps: DESIGN.md's min/max gaps (4, 32) and ETM max length (32) are
     # sized for 300-step PegTransfer episodes.
     "events": {"manager_min_gap": 2, "manager_max_gap": 8, "etm_max_len": 8},

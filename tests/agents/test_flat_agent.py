@@ -136,3 +136,10 @@ def test_hierarchy_hook_dispatches():
     except (ImportError, NotImplementedError):
         pytest.skip("hierarchical agent not available")
     assert not isinstance(agent, DreamerAgent)
+
+
+def test_cpu_agent_tunes_malloc_once():
+    from s2hwm.agents.agent import keep_freed_memory
+
+    first = keep_freed_memory()
+    assert keep_freed_memory() == first  # idempotent; False only where libc is not glibc

@@ -19,6 +19,32 @@ from s2hwm.agents.flat import FlatActorCritic
 from s2hwm.config import Config
 from s2hwm.world_model.world_model import WorldModel
 
+_MALLOC_TUNED = False
+
+
+def keep_freed_memory() -> bool:
+    """Ask glibc malloc to keep freed memory for reuse instead of returning it to the OS.
+
+    An update allocates ~2 GB of large tensors (conv maps, imagination buffers); glibc serves
+    each one above 32 MB with a fresh mmap and unmaps it on free, so every update pays page
+    faults on first touch. With mmap off and trimming off, freed blocks are reused: fp32
+    updates took 3.4-3.5 -> 2.9 CPU-s (bench/README.md). Process-wide, done once; the cost is
+    that the process keeps its peak heap. Returns whether it was applied (glibc only).
+    """
+    global _MALLOC_TUNED
+    if _MALLOC_TUNED:
+        return True
+    try:
+        import ctypes
+
+        libc = ctypes.CDLL("libc.so.6")
+        m_trim_threshold, m_mmap_max = -1, -4  # <malloc.h>
+        ok = libc.mallopt(m_mmap_max, 0) == 1 and libc.mallopt(m_trim_threshold, 2**30) == 1
+    except (OSError, AttributeError):
+        return False
+    _MALLOC_TUNED = ok
+    return ok
+
 
 def make_agent(cfg: Config, obs_space: gym.Space, act_space: gym.Space) -> nn.Module:
     """Build the agent named by the config (flat DreamerV3 for now)."""
@@ -51,6 +77,8 @@ class DreamerAgent(nn.Module):
         super().__init__()
         self.cfg = cfg
         self.device = torch.device(cfg.train.device)
+        if self.device.type == "cpu":
+            keep_freed_memory()
         self.precision = cfg.train.precision
         self.act_space = act_space
         self.discrete = isinstance(act_space, gym.spaces.Discrete)

@@ -48,6 +48,8 @@ def keep_freed_memory() -> bool:
 
 def make_agent(cfg: Config, obs_space: gym.Space, act_space: gym.Space) -> nn.Module:
     """Build the agent named by the config (flat DreamerV3 for now)."""
+    if torch.device(cfg.train.device).type == "cpu":
+        keep_freed_memory()
     if cfg.hierarchy.enabled:
         # Hierarchical agent (agents/hierarchy.py, another engineer's module): it reuses
         # WorldModel and agents/returns.py. Imported lazily so the flat agent never needs it.

@@ -151,9 +151,21 @@ def unimix_probs(logits: Tensor, unimix: float) -> Tensor:
     """p = (1 - u) softmax(logits) + u / K  (DreamerV3 unimix). [..., K] -> [..., K]"""
     probs = torch.softmax(logits.float(), -1)
     if unimix > 0:  # one fused pass: u / K + (1 - u) p
-        floor = torch.tensor(unimix / logits.shape[-1], device=probs.device)
-        probs = torch.add(floor, probs, alpha=1 - unimix)
+        probs = torch.add(
+            _constant(unimix / logits.shape[-1], probs.device), probs, alpha=1 - unimix
+        )
     return probs
+
+
+_CONSTANTS: dict = {}
+
+
+def _constant(value: float, device) -> Tensor:
+    """A cached 0-d tensor (no host-to-device copy per call on CUDA)."""
+    key = (value, str(device))
+    if key not in _CONSTANTS:
+        _CONSTANTS[key] = torch.tensor(value, device=device)
+    return _CONSTANTS[key]
 
 
 def unimix_logp(logits: Tensor, unimix: float) -> Tensor:

@@ -164,7 +164,8 @@ def _constant(value: float, device) -> Tensor:
     """A cached 0-d tensor (no host-to-device copy per call on CUDA)."""
     key = (value, str(device))
     if key not in _CONSTANTS:
-        _CONSTANTS[key] = torch.tensor(value, device=device)
+        with torch.inference_mode(False):  # a normal tensor even if first made in inference
+            _CONSTANTS[key] = torch.tensor(value, device=device)
     return _CONSTANTS[key]
 
 

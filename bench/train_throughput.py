@@ -148,11 +148,12 @@ def main() -> None:
             f"FLOPs per update: {flops / 1e9:.1f} GFLOP -> {rate:.0f} GFLOP/s at the best time "
             f"= {rate / peak:.0%} of the {args.precision} matmul peak"
         )
-        wm_flops, ac_flops = phase_flops(agent, batch)
-        print(
-            f"  world model (loss + backward) {wm_flops / 1e9:.1f} GFLOP, "
-            f"actor-critic (imagination + losses + backward) {ac_flops / 1e9:.1f} GFLOP"
-        )
+        if hasattr(agent, "ac"):  # flat agents (the hierarchical one has other phases)
+            wm_flops, ac_flops = phase_flops(agent, batch)
+            print(
+                f"  world model (loss + backward) {wm_flops / 1e9:.1f} GFLOP, "
+                f"actor-critic (imagination + losses + backward) {ac_flops / 1e9:.1f} GFLOP"
+            )
     if args.profile:
         profile_update(agent, batch)
 

@@ -138,3 +138,13 @@ def test_exponent_without_dot_is_a_float():
     assert cfg.world_model.lr == 1e-3
     with pytest.raises(ConfigError, match="world_model.lr"):
         make_config("gas_dreamerv3", "cpu", parse_set(["world_model.lr=fast"]))
+
+
+def test_merge_overrides_is_nested_and_does_not_modify_inputs():
+    from s2hwm.config import merge_overrides
+
+    base = {"env": {"obs": "dsa4", "setting": "single"}, "seed": 0}
+    extra = {"env": {"obs": "state"}, "seed": 2}
+    merged = merge_overrides(base, extra)
+    assert merged == {"env": {"obs": "state", "setting": "single"}, "seed": 2}
+    assert base == {"env": {"obs": "dsa4", "setting": "single"}, "seed": 0}

@@ -340,6 +340,17 @@ def apply_overrides(cfg: Any, overrides: dict[str, Any], prefix: str = "") -> No
             setattr(cfg, key, _coerce(value, types_[key], full))
 
 
+def merge_overrides(base: dict[str, Any], extra: dict[str, Any]) -> dict[str, Any]:
+    """Nested override dicts merged key by key; `extra` wins (neither input is modified)."""
+    out = dict(base)
+    for key, value in extra.items():
+        if isinstance(value, dict) and isinstance(out.get(key), dict):
+            out[key] = merge_overrides(out[key], value)
+        else:
+            out[key] = value
+    return out
+
+
 def parse_set(items: list[str]) -> dict[str, Any]:
     """Turn `["world_model.deter=512", "seed=1"]` into a nested dict (values parsed as YAML)."""
     out: dict[str, Any] = {}

@@ -7,17 +7,7 @@ import json
 import sys
 from typing import Any
 
-from s2hwm.config import METHODS, PRESETS, make_config, parse_set
-
-
-def _merge(base: dict[str, Any], extra: dict[str, Any]) -> dict[str, Any]:
-    out = dict(base)
-    for key, value in extra.items():
-        if isinstance(value, dict) and isinstance(out.get(key), dict):
-            out[key] = _merge(out[key], value)
-        else:
-            out[key] = value
-    return out
+from s2hwm.config import METHODS, PRESETS, make_config, merge_overrides, parse_set
 
 
 def overrides_from_args(args: argparse.Namespace) -> dict[str, Any]:
@@ -39,7 +29,7 @@ def overrides_from_args(args: argparse.Namespace) -> dict[str, Any]:
     }
     if train:
         flags["train"] = train
-    return _merge(flags, parse_set(args.set or []))
+    return merge_overrides(flags, parse_set(args.set or []))
 
 
 def run(args: argparse.Namespace) -> int:

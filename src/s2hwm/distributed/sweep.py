@@ -23,7 +23,7 @@ from pathlib import Path
 from typing import Any
 
 from s2hwm.analysis.rundirs import checkpoint_steps, last_step, read_eval
-from s2hwm.config import make_config
+from s2hwm.config import make_config, merge_overrides
 
 DONE = "done"  # marker file: the run reached train.steps and its requested evals exist
 
@@ -44,16 +44,6 @@ class SweepRun:
     @property
     def name(self) -> str:
         return self.run_dir.name
-
-
-def _merge(base: dict[str, Any], extra: dict[str, Any]) -> dict[str, Any]:
-    out = dict(base)
-    for key, value in extra.items():
-        if isinstance(value, dict) and isinstance(out.get(key), dict):
-            out[key] = _merge(out[key], value)
-        else:
-            out[key] = value
-    return out
 
 
 def plan(
@@ -81,7 +71,7 @@ def plan(
     runs = []
     for method in methods:
         for seed in seeds:
-            ov = _merge(_merge(flags, {"seed": int(seed)}), overrides or {})
+            ov = merge_overrides(merge_overrides(flags, {"seed": int(seed)}), overrides or {})
             cfg = make_config(method, preset, ov)
             run_dir = Path(out) / default_run_dir(cfg).name
             runs.append(

@@ -158,26 +158,10 @@ def agent_actor(agent) -> Callable[[np.ndarray, bool], tuple[Any, dict[str, Any]
 
 
 def load_run_agent(run_dir: str | Path, checkpoint: str | Path | None = None):
-    """(config, agent) from a run directory's latest (or the given) checkpoint."""
-    from s2hwm import config as config_lib
-    from s2hwm.training.checkpoint import CheckpointError, Checkpoints, load_checkpoint
-    from s2hwm.training.envs import make_env
-    from s2hwm.training.loop import default_agent_factory
-    from s2hwm.training.run_dir import RunPaths
+    """(config, agent) from a PegTransfer run directory's latest (or the given) checkpoint."""
+    from s2hwm.training.eval_run import load_agent
 
-    paths = RunPaths(Path(run_dir))
-    if checkpoint is not None:
-        data = load_checkpoint(Path(checkpoint))
-    else:
-        found = Checkpoints(paths.checkpoints).load_latest()
-        if found is None:
-            raise CheckpointError(f"no checkpoint in {paths.checkpoints}")
-        data = found[0]
-    cfg = config_lib.from_dict(data["config"])
+    cfg, agent, _, _ = load_agent(run_dir, checkpoint)
     if cfg.env.name != "peg_transfer":
         raise ValueError(f"demo needs a PegTransfer run; {run_dir} trained on {cfg.env.name!r}")
-    probe = make_env(config_lib.to_dict(cfg)["env"], 0, randomize=False)
-    agent = default_agent_factory(cfg, probe.observation_space, probe.action_space)
-    probe.close()
-    agent.load_state(data["agent"])
     return cfg, agent

@@ -16,6 +16,35 @@ from s2hwm.training.run_dir import RunPaths
 SETTINGS = ("single", "repeat", "perturb")
 
 
+def load_agent(
+    run_dir: str | Path,
+    checkpoint: str | Path | None = None,
+    device: str | None = None,
+    agent_factory: AgentFactory | None = None,
+) -> tuple[config_lib.Config, Any, dict[str, Any], Path]:
+    """(config, agent with loaded weights, checkpoint data, checkpoint path) of a run's latest
+    (or the given) checkpoint."""
+    paths = RunPaths(Path(run_dir))
+    if checkpoint is not None:
+        path = Path(checkpoint)
+        data = load_checkpoint(path)
+    else:
+        found = Checkpoints(paths.checkpoints).load_latest()
+        if found is None:
+            raise CheckpointError(f"no checkpoint in {paths.checkpoints}")
+        data, path = found
+    cfg = config_lib.from_dict(data["config"])
+    if device is not None:
+        cfg.train.device = device
+    probe = make_env(config_lib.to_dict(cfg)["env"], 0, randomize=False)
+    agent = (agent_factory or default_agent_factory)(
+        cfg, probe.observation_space, probe.action_space
+    )
+    probe.close()
+    agent.load_state(data["agent"])
+    return cfg, agent, data, path
+
+
 def evaluate(
     run_dir: str | Path,
     setting: str | None = None,
@@ -36,32 +65,16 @@ def evaluate(
         from s2hwm.agents import ppo  # sb3 checkpoints (.zip), its own evaluator
 
         return ppo.evaluate(run_dir, setting=setting, episodes=episodes, checkpoint=checkpoint)
-    if checkpoint is not None:
-        path = Path(checkpoint)
-        data = load_checkpoint(path)
-    else:
-        found = Checkpoints(paths.checkpoints).load_latest()
-        if found is None:
-            raise CheckpointError(f"no checkpoint in {paths.checkpoints}")
-        data, path = found
-    cfg = config_lib.from_dict(data["config"])
-    if device is not None:
-        cfg.train.device = device
-    setting = setting or cfg.env.setting
-    if setting not in SETTINGS:
+    if setting is not None and setting not in SETTINGS:
         raise ValueError(f"setting {setting!r} is not one of {', '.join(SETTINGS)}")
+    cfg, agent, data, path = load_agent(run_dir, checkpoint, device, agent_factory)
+    setting = setting or cfg.env.setting
     env_cfg = config_lib.to_dict(cfg)["env"]
     seed = eval_seed(cfg.seed) if seed is None else seed
 
     def make(i: int):
         return make_env(env_cfg, seed + i, randomize=False, setting=setting)
 
-    probe = make(0)
-    agent = (agent_factory or default_agent_factory)(
-        cfg, probe.observation_space, probe.action_space
-    )
-    probe.close()
-    agent.load_state(data["agent"])
     summary, records = run_episodes(agent, make, episodes, seed)
     step = int(data["counters"]["env_steps"])
     summary = {"step": step, "setting": setting, "checkpoint": str(path), **summary}

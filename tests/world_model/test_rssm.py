@@ -109,13 +109,24 @@ def test_imagine_fast_path_matches_autograd_path(context):
     post, _ = wm.rssm.observe(embed, prev_action, is_first)
     start = {k: v[-1] for k, v in post.items()}
 
-    def policy(feat, t):  # deterministic, depends on the features
-        return torch.nn.functional.one_hot(feat[:, :4].argmax(-1), 4).float()
+    gates = []
+
+    def policy(feat, t, gate):  # deterministic, depends on the features and the gates
+        k = feat[:, :4].argmax(-1)
+        if gate is not None:
+            gates.append(gate.clone())
+            k = (k + gate.sum(-1).long()) % 4
+        return torch.nn.functional.one_hot(k, 4).float()
 
     torch.manual_seed(5)
     fast = wm.imagine(start, policy, 5)
     torch.manual_seed(5)
     slow = wm.imagine(start, policy, 5, grad=True)
+    if context:  # the policy saw g_t of the state it acted in, the same on both paths
+        assert len(gates) == 10
+        for t in range(5):
+            assert torch.equal(gates[t], gates[5 + t])
+            assert torch.equal(gates[t], fast["gate"][t])
     assert fast["feat"].shape == (6, 3, wm.feat_size) and fast["action"].shape == (5, 3, 4)
     for key in slow:
         assert torch.allclose(fast[key], slow[key].detach(), atol=1e-5), key

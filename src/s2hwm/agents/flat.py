@@ -99,7 +99,7 @@ class FlatActorCritic(nn.Module):
         if self.reinforce:
             outs = []
 
-            def policy(feat: Tensor, t: int) -> Tensor:
+            def policy(feat: Tensor, t: int, gate: Tensor | None) -> Tensor:
                 out = self.actor.net(feat)
                 outs.append(out)
                 probs = unimix_probs(out.detach(), self.actor.unimix)
@@ -109,7 +109,7 @@ class FlatActorCritic(nn.Module):
             traj["policy_out"] = torch.stack(outs)
             return traj
 
-        def policy(feat: Tensor, t: int) -> Tensor:
+        def policy(feat: Tensor, t: int, gate: Tensor | None) -> Tensor:
             return self.actor(feat).sample().clamp(-1, 1)
 
         return wm.imagine(start, policy, self.cfg.horizon, grad=True)

@@ -45,9 +45,12 @@ from s2hwm.events.segments import next_boundary_index
 from s2hwm.nets.distributions import (
     BoundedNormal,
     OneHotCategorical,
+    cdf_index,
+    cdf_sample,
     exp_noise,
     race_sample,
     straight_through,
+    unimix_probs,
 )
 from s2hwm.nets.layers import MLP
 from s2hwm.world_model.heads import ScalarHead
@@ -68,12 +71,23 @@ class Critic(nn.Module):
     def value(self, x: Tensor) -> Tensor:
         return self.net(x).mean
 
-    def loss(self, x: Tensor, target: Tensor, weight: Tensor) -> Tensor:
-        """Weighted twohot NLL of the return plus -log p(sg(v_slow)) (DreamerV3). x [H, N, F]."""
-        x = x.detach()
-        dist = self.net(x)
+    @torch.no_grad()
+    def value_onehot(self, index: Tensor, rest: Tensor) -> Tensor:
+        """value([z, rest]) for z given by its one-hot indices (MLP.forward_onehot)."""
+        return self.net.forward_onehot(index, rest).mean
+
+    def dist(self, x: Tensor):
+        """Value distribution with gradients into the critic only. x [..., F]"""
+        return self.net(x.detach())
+
+    def loss(self, dist, index: Tensor, rest: Tensor, target: Tensor, weight: Tensor) -> Tensor:
+        """Weighted twohot NLL of the return plus -log p(sg(v_slow)) (DreamerV3).
+
+        dist: `self.dist(x)` [H, N] for x = [z, rest] with z given by its one-hot indices
+        `index` [H, N, S] (the slow critic reads them directly); target, weight [H, N].
+        """
         with torch.no_grad():
-            slow = self.slow(x).mean
+            slow = self.slow.forward_onehot(index, rest).mean
         nll = -dist.log_prob(target.detach()) - self.ac.slow_critic_reg * dist.log_prob(slow)
         return (weight.detach() * nll).mean()
 
@@ -216,7 +230,10 @@ class HierarchicalAgent(nn.Module):
         return OneHotCategorical(self.manager(feat), self.cfg.actor_critic.unimix)
 
     def worker_dist(self, feat: Tensor, goal: Tensor):
-        out = self.worker(feat, goal)
+        return self._worker_dist(self.worker(feat, goal))
+
+    def _worker_dist(self, out: Tensor):
+        """The worker's raw outputs [..., A] (or [..., 2A]) -> action distribution."""
         if self.discrete:
             return OneHotCategorical(out, self.cfg.actor_critic.unimix)
         mean, std = out.chunk(2, -1)
@@ -296,46 +313,72 @@ class HierarchicalAgent(nn.Module):
 
     # ------------------------------------------------------------------------- imagination
     @torch.no_grad()
-    def imagine(self, start: State, horizon: int) -> dict[str, Tensor]:
+    def imagine(self, start: State, horizon: int, policy_grad: bool = False) -> dict[str, Tensor]:
         """Hierarchical rollout in the world model (DESIGN.md 7, Imagination).
 
         start: posterior states [N] -> time-major dict: feat [H+1, N, F], deter, stoch,
-        context, gate [H+1, N, ...], goal [H+1, N, D], code [H+1, N] long, update [H+1, N] bool
-        (update[0] = True), action [H, N, A] (network input form).
+        stoch_index [H+1, N, S], context, gate [H+1, N, ...], goal [H+1, N, D], code [H+1, N]
+        long, update [H+1, N] bool (update[0] = True), action [H, N, A] (network input form).
+        policy_grad: also keep the manager's and the worker's raw outputs of the rollout with
+        gradients, `manager_out` [H, N, C] and `worker_out` [H, N, .] (states 0..H-1), so the
+        REINFORCE losses need no second pass through either policy.
+
+        The world model runs its no-autograd rollout (RSSM.imagine); the manager's rule is
+        applied to the imagined gates inside the policy callback: at state t the manager may
+        switch the code (t = 0 always), then the worker acts under the current goal.
         """
-        state = {k: v.detach() for k, v in start.items()}
-        N = state["deter"].shape[0]
-        feat = self.wm.feat(state)
-        code = self.manager_dist(feat).sample().argmax(-1)
-        goal = self._decode(code)
-        since = torch.ones(N, dtype=torch.long, device=self.device)  # update at t = 0
-        keys = [k for k in ("deter", "stoch", "context") if k in state]
-        traj = {k: [state[k]] for k in keys}
-        traj.update(feat=[feat], goal=[goal], code=[code], action=[], gate=[self._gate(state)])
-        traj["update"] = [torch.ones(N, dtype=torch.bool, device=self.device)]
-        for _ in range(horizon):
-            dist = self.worker_dist(feat, goal)
-            action = dist.sample()
-            if self.discrete:
-                action = action.detach()
+        N = start["deter"].shape[0]
+        dev = self.device
+        unimix = self.cfg.actor_critic.unimix
+        mem = {"code": None, "goal": None, "since": torch.ones(N, dtype=torch.long, device=dev)}
+        codes, goals, updates, m_outs, w_outs = [], [], [], [], []
+
+        def policy(feat: Tensor, t: int, gate: Tensor | None) -> Tensor:
+            m_out = self.manager(feat)
+            new_code = cdf_index(unimix_probs(m_out.detach(), unimix), torch.rand(N, device=dev))
+            with torch.no_grad():  # goals are inputs of the worker, not trained through it
+                new_goal = self._decode(new_code)
+            if t == 0:
+                accept = torch.ones(N, dtype=torch.bool, device=dev)
+                code, goal = new_code, new_goal
             else:
-                action = action.clamp(-1, 1)
-            state = self.wm.img_step(state, action)
-            feat = self.wm.feat(state)
-            gate = self._gate(state)
-            accept, since = self.schedule(gate, since)
-            new_code = self.manager_dist(feat).sample().argmax(-1)
-            code = torch.where(accept, new_code, code)
-            goal = torch.where(accept.unsqueeze(-1), self._decode(new_code), goal)
-            for k in keys:
-                traj[k].append(state[k])
-            traj["feat"].append(feat)
-            traj["goal"].append(goal)
-            traj["code"].append(code)
-            traj["update"].append(accept)
-            traj["gate"].append(gate)
-            traj["action"].append(action)
-        return {k: torch.stack(v) for k, v in traj.items()}
+                g = gate if gate is not None else self._gate({"deter": feat})
+                accept, mem["since"] = self.schedule(g, mem["since"])
+                code = torch.where(accept, new_code, mem["code"])
+                goal = torch.where(accept.unsqueeze(-1), new_goal, mem["goal"])
+            mem["code"], mem["goal"] = code, goal
+            w_out = self.worker(feat, goal)
+            if self.discrete:
+                probs = unimix_probs(w_out.detach(), unimix)
+                action = cdf_sample(probs, torch.rand(N, device=dev))
+            else:
+                mean, std = w_out.detach().chunk(2, -1)
+                action = BoundedNormal(mean, std).sample().clamp(-1, 1)
+            codes.append(code)
+            goals.append(goal)
+            updates.append(accept)
+            if policy_grad:
+                m_outs.append(m_out)
+                w_outs.append(w_out)
+            return action
+
+        traj = self.wm.imagine(start, policy, horizon, policy_grad=policy_grad)
+        # The manager's rule at the last state (its returns need update[H]; no action follows).
+        feat_H = traj["feat"][-1]
+        gate_H = traj["gate"][-1] if "gate" in traj else self._gate({"deter": feat_H})
+        accept, _ = self.schedule(gate_H, mem["since"])
+        new_code = self.manager_dist(feat_H).sample().argmax(-1)
+        codes.append(torch.where(accept, new_code, mem["code"]))
+        goals.append(torch.where(accept.unsqueeze(-1), self._decode(new_code), mem["goal"]))
+        updates.append(accept)
+        traj.update(code=torch.stack(codes), goal=torch.stack(goals), update=torch.stack(updates))
+        if "gate" not in traj:
+            traj["gate"] = torch.zeros(horizon + 1, N, 1, device=dev)
+        if policy_grad:
+            with torch.enable_grad():
+                traj["manager_out"] = torch.stack(m_outs)
+                traj["worker_out"] = torch.stack(w_outs)
+        return traj
 
     def bootstrap(self, traj: dict[str, Tensor]) -> tuple[Tensor, Tensor, Tensor | None]:
         """Eq. (manager-bootstrap): (B_M, B_short, B_event) at the imagination horizon [N]."""
@@ -395,11 +438,22 @@ class HierarchicalAgent(nn.Module):
     def _train_policy(self, post: State, batch) -> dict:
         ac, hc = self.cfg.actor_critic, self.cfg.hierarchy
         start = {k: v.flatten(0, 1) for k, v in post.items() if k != "logits"}
-        traj = self.imagine(start, hc.horizon)
+        traj = self.imagine(start, hc.horizon, policy_grad=True)
         feat, deter, goal, update = traj["feat"], traj["deter"], traj["goal"], traj["update"]
+        # Heads and no-gradient critic passes read z through its one-hot indices
+        # (MLP.forward_onehot): x = [z, rest], rest = [h, m] or [h, m, goal].
+        index, rest = traj["stoch_index"], feat[..., self.wm.rssm.zsize :]
+        rest_now = torch.cat([rest[:-1], goal[:-1]], -1)  # x_now = [f_t, eta_t], t < H
+        rest_next = torch.cat([rest[1:], goal[:-1]], -1)  # x_next = [f_{t+1}, eta_t]
+        x_now = torch.cat([feat[:-1], goal[:-1]], -1)
+        # One pass with gradients per critic on states 0..H-1; its mean is also the value.
+        dist_g = self.worker_critic.dist(x_now)
+        dist_m = self.manager_critic.dist(feat[:-1])
+        dist_x = self.expl_critic.dist(feat[:-1])
+        dist_e = self.worker_extr_critic.dist(x_now) if hc.worker_extr_weight > 0 else None
         with torch.no_grad():
-            reward = self.wm.heads["reward"](feat[1:]).mean  # [H, N]
-            cont = self.wm.heads["cont"](feat[1:]).mean
+            reward = self.wm.heads["reward"].forward_onehot(index[1:], rest[1:]).mean  # [H, N]
+            cont = self.wm.heads["cont"].forward_onehot(index[1:], rest[1:]).mean
             start_cont = 1.0 - batch["is_terminal"].float().flatten(0, 1)
             cont_all = torch.cat([start_cont[None], cont], 0)
             weight = discount_weights(cont_all, ac.gamma)[:-1]  # [H, N] for states 0..H-1
@@ -409,39 +463,38 @@ class HierarchicalAgent(nn.Module):
             icont = torch.ones_like(cont) if hc.intrinsic_through_terminals else cont
             # Worker: goal-reaching reward under the goal active during the transition, one
             # critic per reward (Director), returns cut at goal switches.
-            x_now = torch.cat([feat[:-1], goal[:-1]], -1)
-            x_next = torch.cat([feat[1:], goal[:-1]], -1)
             r_g = maxcos(goal[:-1], deter[1:])
-            v_g_next = self.worker_critic.value(x_next)
+            v_g_next = self.worker_critic.value_onehot(index[1:], rest_next)
             ret_g = worker_returns(r_g, icont, v_g_next, update[1:], ac.gamma, ac.lam)
-            v_g = self.worker_critic.value(x_now)
+            v_g = dist_g.mean
             adv_w = hc.worker_goal_weight * (ret_g - v_g) / self.worker_norm.update(ret_g)
             ret_e = None
-            if hc.worker_extr_weight > 0:
-                v_e_next = self.worker_extr_critic.value(x_next)
+            if dist_e is not None:
+                v_e_next = self.worker_extr_critic.value_onehot(index[1:], rest_next)
                 ret_e = worker_returns(reward, cont, v_e_next, update[1:], ac.gamma, ac.lam)
-                v_e = self.worker_extr_critic.value(x_now)
                 scale = self.worker_extr_norm.update(ret_e)
-                adv_w = adv_w + hc.worker_extr_weight * (ret_e - v_e) / scale
+                adv_w = adv_w + hc.worker_extr_weight * (ret_e - dist_e.mean) / scale
             # Manager: extrinsic (with B_M) and exploration returns over its segments.
-            v_m = self.manager_critic.value(feat)
+            last = (index[-1:], rest[-1:])
+            v_m = torch.cat([dist_m.mean, self.manager_critic.value_onehot(*last)], 0)
             b_m, b_short, b_event = self.bootstrap(traj)
             ret_m = manager_returns(reward, cont, v_m, update, b_m, ac.gamma, ac.lam)
             r_x = self.goal_ae.novelty(deter[1:])
-            v_x = self.expl_critic.value(feat)
+            v_x = torch.cat([dist_x.mean, self.expl_critic.value_onehot(*last)], 0)
             ret_x = manager_returns(r_x, icont, v_x, update, v_x[-1], ac.gamma, ac.lam)
             adv_m = hc.manager_extr_weight * (ret_m - v_m[:-1]) / self.manager_norm.update(ret_m)
             scale = self.expl_norm.update(ret_x)
             adv_m = adv_m + hc.manager_expl_weight * (ret_x - v_x[:-1]) / scale
 
-        # Worker: REINFORCE on every step (discrete), entropy regulariser (DreamerV3).
-        wdist = self.worker_dist(feat[:-1], goal[:-1])
+        # Worker: REINFORCE on every step (discrete), entropy regulariser (DreamerV3). The
+        # policies' outputs come from the rollout itself (imagine(policy_grad=True)).
+        wdist = self._worker_dist(traj["worker_out"])
         logp_a = wdist.log_prob(traj["action"])
         ent_w = wdist.entropy()
         loss_w = -(weight * (logp_a * adv_w + ac.entropy * ent_w)).mean()
         # Manager: REINFORCE at its decision points t_j < H only.
         decide = update[:-1].float() * weight
-        mdist = self.manager_dist(feat[:-1])
+        mdist = OneHotCategorical(traj["manager_out"], ac.unimix)
         code_in = F.one_hot(traj["code"][:-1], self.codes).float()
         logp_c = mdist.log_prob(code_in)
         ent_m = mdist.entropy()
@@ -453,13 +506,14 @@ class HierarchicalAgent(nn.Module):
         nn.utils.clip_grad_norm_(params, ac.grad_clip)
         self.actor_opt.step()
 
+        now, states = (index[:-1], rest_now), (index[:-1], rest[:-1])
         loss_c = (
-            self.worker_critic.loss(x_now, ret_g, weight)
-            + self.manager_critic.loss(feat[:-1], ret_m, weight)
-            + self.expl_critic.loss(feat[:-1], ret_x, weight)
+            self.worker_critic.loss(dist_g, *now, ret_g, weight)
+            + self.manager_critic.loss(dist_m, *states, ret_m, weight)
+            + self.expl_critic.loss(dist_x, *states, ret_x, weight)
         )
-        if ret_e is not None:
-            loss_c = loss_c + self.worker_extr_critic.loss(x_now, ret_e, weight)
+        if dist_e is not None:
+            loss_c = loss_c + self.worker_extr_critic.loss(dist_e, *now, ret_e, weight)
         self.critic_opt.zero_grad(set_to_none=True)
         loss_c.backward()
         params = [p for g in self.critic_opt.param_groups for p in g["params"]]

@@ -310,7 +310,10 @@ class RSSM(nn.Module):
         grad: bool = False,
         policy_grad: bool = False,
     ) -> dict[str, Tensor]:
-        """Roll the prior forward under `policy(feat_t [N, F], t) -> action [N, A]`.
+        """Roll the prior forward under `policy(feat_t [N, F], t, gate_t) -> action [N, A]`.
+
+        gate_t: the binary event evidence g_t [N, M] of state t (None without context), so a
+        policy can apply an acceptance rule (the hierarchical agent's manager schedule).
 
         start: state [N] -> dict with `feat` [H+1, N, F], `action` [H, N, A], `deter`,
         `stoch` [H+1, N, ...] and with context `context`, `rho`, `gate` [H+1, N, M]
@@ -338,7 +341,7 @@ class RSSM(nn.Module):
         if self.context:
             keep.update(context=[m], rho=[rho], gate=[gate])
         for t in range(horizon):
-            a = policy(feats[-1], t)
+            a = policy(feats[-1], t, gate)
             h, m, rho, gate = self._core(
                 h, z, m, self._proj_action(a), gnoise[t] if gnoise is not None else None
             )
@@ -382,11 +385,12 @@ class RSSM(nn.Module):
             idx = z.view(N, S, K).argmax(-1) + offsets
             write(0, idx, h, m, rho)
             for t in range(horizon):
+                g_t = (rhos[t] > 0).float() if self.context else None
                 if policy_grad:  # a fresh input: later writes into `feat` must not touch it
                     with torch.enable_grad():
-                        a = policy(feat[t].clone(), t).detach()
+                        a = policy(feat[t].clone(), t, g_t).detach()
                 else:
-                    a = policy(feat[t], t)
+                    a = policy(feat[t], t, g_t)
                 if actions is None:
                     actions = torch.empty(horizon, *a.shape, device=a.device, dtype=a.dtype)
                 actions[t].copy_(a)

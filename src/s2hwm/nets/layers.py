@@ -16,6 +16,8 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
+from s2hwm.nets.fused import layer_norm_act
+
 
 def activation(name: str):
     """silu (DreamerV3) | elu (DreamerV2)."""
@@ -174,6 +176,16 @@ class ChannelNorm(nn.Module):
         y = F.layer_norm(x.permute(0, 2, 3, 1), (x.shape[1],), n.weight, n.bias, n.eps)
         return y.permute(0, 3, 1, 2)
 
+    def norm_act(self, x: Tensor, act: str) -> Tensor:
+        """act(self(x)); LayerNorm + SiLU of a channels-last map as one fused kernel on CPU
+        (`nets.fused`, same maths)."""
+        if self.norm.kind == "none" or act != "silu":
+            return activation(act)(self(x))
+        n = self.norm
+        return layer_norm_act(x.permute(0, 2, 3, 1), n.weight, n.bias, n.eps, True).permute(
+            0, 3, 1, 2
+        )
+
 
 def autocast_input(x: Tensor) -> Tensor:
     """Cast x once to the autocast dtype (if autocast is on), so that several layers reading
@@ -193,7 +205,7 @@ class ConvEncoder(nn.Module):
 
     def __init__(self, channels: int, depth: int, act: str = "silu", norm: str = "layer"):
         super().__init__()
-        self.act = activation(act)
+        self.act, self.act_name = activation(act), act
         chans = [channels] + [depth * m for m in (1, 2, 4, 8)]
         self.convs = nn.ModuleList(
             [nn.Conv2d(chans[i], chans[i + 1], 4, 2, 1, bias=norm == "none") for i in range(4)]
@@ -212,7 +224,7 @@ class ConvEncoder(nn.Module):
         if x.shape[-2:] != (64, 64):
             raise ValueError(f"ConvEncoder expects 64x64 images, got {tuple(x.shape)}")
         for conv, norm in zip(self.convs, self.norms):
-            x = self.act(norm(conv(x)))
+            x = norm.norm_act(conv(x), self.act_name)
         return x.permute(0, 2, 3, 1).reshape(x.shape[0], -1)  # NHWC flatten: no copy
 
 
@@ -233,7 +245,7 @@ class ConvDecoder(nn.Module):
         self, in_size: int, channels: int, depth: int, act: str = "silu", norm: str = "layer"
     ):
         super().__init__()
-        self.act = activation(act)
+        self.act, self.act_name = activation(act), act
         self.depth = depth
         chans = [depth * m for m in (8, 4, 2, 1)] + [channels]
         self.linear = SplitLinear([in_size], 16 * chans[0])
@@ -252,11 +264,16 @@ class ConvDecoder(nn.Module):
     def forward(self, feat: Tensor) -> Tensor:
         n = feat.shape[0]
         x = self.linear(feat).view(n, 4, 4, 8 * self.depth)  # NHWC
-        x = self.act(self.norm0(x)).permute(0, 3, 1, 2)  # channels-last NCHW view
+        n0 = self.norm0
+        if n0.kind == "layer" and self.act_name == "silu":
+            x = layer_norm_act(x, n0.weight, n0.bias, n0.eps, True)
+        else:
+            x = self.act(n0(x))
+        x = x.permute(0, 3, 1, 2)  # channels-last NCHW view
         for i, dc in enumerate(self.deconvs):
             x = dc(x)
             if i < 3:
-                x = self.act(self.norms[i](x))
+                x = self.norms[i].norm_act(x, self.act_name)
         return x.float()
 
 

@@ -1,0 +1,101 @@
+"""Fused per-pixel LayerNorm + SiLU for the CPU conv stacks (a small C++ extension).
+
+`layer_norm_act(x, weight, bias, eps, silu)` = silu(F.layer_norm(x, (C,), weight, bias, eps))
+(or the LayerNorm alone with silu=False) over the last axis of a contiguous [..., C] tensor.
+The conv encoder/decoder normalise 16-128 channels per pixel of ~1M pixels; ATen's row-wise
+LayerNorm kernel, a separate SiLU and their two backward kernels pass over these maps four
+times and are slow for short rows. One forward pass writes the output and the per-row
+mean / rstd; one backward pass recomputes the normalised value and the activation from the
+input and writes dx (and the weight / bias gradients, accumulated in fp64). Same maths, fp32
+arithmetic, input dtype kept (float32 or bfloat16; one rounding to bf16 instead of two).
+
+The extension is compiled on first use (torch.utils.cpp_extension, cached under
+~/.cache/torch_extensions). Where it cannot be built, on other devices, for other dtypes, or
+with S2HWM_FUSED=0 the plain ATen ops run instead.
+"""
+
+from __future__ import annotations
+
+import os
+from pathlib import Path
+
+import torch
+import torch.nn.functional as F
+from torch import Tensor
+
+_EXT = None
+_TRIED = False
+
+
+def extension():
+    """The compiled module, or None where it is disabled or cannot be built."""
+    global _EXT, _TRIED
+    if _TRIED:
+        return _EXT
+    _TRIED = True
+    if os.environ.get("S2HWM_FUSED", "1") == "0":
+        return None
+    try:
+        from torch.utils.cpp_extension import load
+
+        src = Path(__file__).with_name("csrc") / "ln_act.cpp"
+        # -ffast-math at compile time only (vectorised expf); never at link time, where GCC < 13
+        # would add crtfastmath.o and switch the whole process to flush-to-zero.
+        _EXT = load(
+            name="s2hwm_ln_act",
+            sources=[str(src)],
+            extra_cflags=["-O3", "-march=native", "-ffast-math", "-fopenmp"],
+            extra_ldflags=["-fopenmp"],
+            verbose=False,
+        )
+    except Exception as e:  # no compiler, no headers, ...: fall back to ATen
+        import warnings
+
+        warnings.warn(f"s2hwm fused LayerNorm+SiLU unavailable, using ATen ops: {e}", stacklevel=2)
+        _EXT = None
+    return _EXT
+
+
+class _LayerNormAct(torch.autograd.Function):
+    @staticmethod
+    def forward(ctx, x: Tensor, weight: Tensor, bias: Tensor, eps: float, silu: bool):
+        ext = extension()
+        y, mean, rstd = ext.forward(x, weight, bias, eps, silu)
+        ctx.save_for_backward(x, weight, bias, mean, rstd)
+        ctx.silu = silu
+        return y
+
+    @staticmethod
+    @torch.autograd.function.once_differentiable
+    def backward(ctx, gy: Tensor):
+        x, weight, bias, mean, rstd = ctx.saved_tensors
+        gy = gy.to(x.dtype).contiguous()
+        gx, gw, gb = extension().backward(gy, x, weight, bias, mean, rstd, ctx.silu)
+        return gx, gw, gb, None, None
+
+
+def can_fuse(x: Tensor, weight: Tensor) -> bool:
+    return (
+        x.device.type == "cpu"
+        and x.dtype in (torch.float32, torch.bfloat16)
+        and weight.dtype == torch.float32
+        and x.shape[-1] == weight.numel()
+        and x.is_contiguous()
+        and not torch.jit.is_scripting()
+        and not torch.compiler.is_compiling()
+        and extension() is not None
+    )
+
+
+def layer_norm_act(x: Tensor, weight: Tensor, bias: Tensor, eps: float, silu: bool) -> Tensor:
+    """act(LayerNorm over the last axis); act = SiLU or identity. [..., C] -> same, x.dtype.
+
+    Fused kernel on CPU for contiguous float32 / bf16 inputs, else ATen (F.layer_norm keeps the
+    input dtype there as well).
+    """
+    if can_fuse(x, weight):
+        shape = x.shape
+        y = _LayerNormAct.apply(x.reshape(-1, shape[-1]), weight, bias, float(eps), silu)
+        return y.view(shape)
+    y = F.layer_norm(x, (x.shape[-1],), weight, bias, eps)
+    return F.silu(y) if silu else y

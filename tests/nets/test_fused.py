@@ -1,0 +1,76 @@
+"""The fused LayerNorm + SiLU kernel (nets/fused.py) against the ATen ops it replaces."""
+
+import pytest
+import torch
+import torch.nn.functional as F
+
+from s2hwm.nets import fused
+from s2hwm.nets.layers import ConvDecoder, ConvEncoder
+
+pytestmark = pytest.mark.skipif(fused.extension() is None, reason="extension not built")
+
+
+def _grads(fn, x, w, b, g):
+    x, w, b = (t.detach().clone().requires_grad_() for t in (x, w, b))
+    y = fn(x, w, b)
+    y.backward(g.to(y.dtype))
+    return y.detach().float(), x.grad.float(), w.grad, b.grad
+
+
+@pytest.mark.parametrize("channels", [16, 24, 128])
+@pytest.mark.parametrize("silu", [True, False])
+def test_layer_norm_act_matches_aten_fp32(channels, silu):
+    torch.manual_seed(0)
+    x = torch.randn(3000, channels) * 2 + 0.5
+    w, b = torch.rand(channels) + 0.5, torch.randn(channels)
+    g = torch.randn(3000, channels)
+
+    def ref(x, w, b):
+        y = F.layer_norm(x, (channels,), w, b, 1e-3)
+        return F.silu(y) if silu else y
+
+    got = _grads(lambda x, w, b: fused.layer_norm_act(x, w, b, 1e-3, silu), x, w, b, g)
+    want = _grads(ref, x, w, b, g)
+    for a, e in zip(got[:2], want[:2]):  # y, dx
+        torch.testing.assert_close(a, e, rtol=1e-5, atol=2e-5)
+    for a, e in zip(got[2:], want[2:]):  # dw, db: sums over 3000 rows (fp64 vs fp32 sums)
+        torch.testing.assert_close(a, e, rtol=1e-4, atol=1e-4)
+
+
+def test_layer_norm_act_bf16_rounds_once():
+    torch.manual_seed(1)
+    x = (torch.randn(2000, 32) * 3).bfloat16()
+    w, b = torch.rand(32) + 0.5, torch.randn(32)
+    g = torch.randn(2000, 32).bfloat16()
+    got = _grads(lambda x, w, b: fused.layer_norm_act(x, w, b, 1e-3, True), x, w, b, g)
+    # reference in fp32 from the same bf16 input and output gradient
+    want = _grads(
+        lambda x, w, b: F.silu(F.layer_norm(x.float(), (32,), w, b, 1e-3)), x, w, b, g.float()
+    )
+    assert got[0].dtype == torch.float32
+    for a, e in zip(got, want):
+        torch.testing.assert_close(a, e, rtol=1e-2, atol=1e-2)
+
+
+def test_conv_stacks_same_loss_and_gradients(monkeypatch):
+    torch.manual_seed(0)
+    enc, dec = ConvEncoder(3, 8), ConvDecoder(64, 3, 8)
+    obs = torch.randint(0, 256, (6, 3, 64, 64), dtype=torch.uint8)
+    feat = torch.randn(6, 64)
+    from s2hwm.nets.layers import pixels
+
+    def run():
+        enc.zero_grad(set_to_none=True)
+        dec.zero_grad(set_to_none=True)
+        t = pixels(obs)
+        loss = enc.encode_pixels(t).square().mean() + F.mse_loss(dec(feat), t, reduction="sum")
+        loss.backward()
+        params = list(enc.parameters()) + list(dec.parameters())
+        return loss.detach(), [p.grad.clone() for p in params]
+
+    loss_f, grads_f = run()
+    monkeypatch.setattr(fused, "_EXT", None)  # ATen path
+    loss_a, grads_a = run()
+    torch.testing.assert_close(loss_f, loss_a, rtol=1e-5, atol=1e-5)
+    for a, e in zip(grads_f, grads_a):  # float rounding only: tiny relative to the gradient
+        assert ((a - e).norm() / e.norm()).item() < 1e-5

@@ -1,3 +1,4 @@
+import pytest
 import torch
 
 from s2hwm.nets.layers import MLP, BlockGRU, ConvDecoder, ConvEncoder, SplitLinear, onehot_linear
@@ -51,3 +52,31 @@ def test_onehot_paths_equal_dense_products():
     rest = torch.randn(5, 2)
     dense = mlp(torch.cat([z, rest], -1))
     assert torch.allclose(mlp.forward_onehot(index, rest), dense, atol=1e-5)
+
+
+@pytest.mark.parametrize("sizes", [[52], [40, 12], [44, 8]])
+def test_forward_sparse_matches_dense_outputs_and_weight_gradients(sizes):
+    """z (4 one-hots of 10) and the remaining inputs laid over the first layer's parts."""
+    torch.manual_seed(0)
+    mlp = MLP(sizes, 16, 2, out=5)
+    S, K, N = 4, 10, 6
+    index = torch.randint(0, K, (N, S)) + torch.arange(S) * K
+    z = torch.zeros(N, S * K).scatter_(1, index, 1.0)
+    rest = torch.randn(N, sum(sizes) - S * K)
+    if sizes == [52]:
+        ref, parts = mlp(torch.cat([z, rest], -1)), [rest]
+    elif sizes == [40, 12]:
+        ref, parts = mlp(z, rest), [rest]
+    else:  # rest spans both parts: 4 columns after z, then the second input
+        ref, parts = mlp(torch.cat([z, rest[:, :4]], -1), rest[:, 4:]), [rest[:, :4], rest[:, 4:]]
+    g = torch.randn_like(ref)
+    params = list(mlp.parameters())
+    want = torch.autograd.grad((ref * g).sum(), params)
+    out = mlp.forward_sparse(index, z[:, None, :].expand(N, 2, S * K)[:, 0], *parts)
+    got = torch.autograd.grad((out * g).sum(), params)
+    assert torch.allclose(out, ref, atol=1e-5)
+    for a, b in zip(want, got):
+        assert torch.allclose(a, b, atol=1e-5)
+    assert torch.allclose(mlp.forward_onehot(index, *parts), ref, atol=1e-5)
+    with pytest.raises(ValueError, match="crosses"):
+        MLP([44, 8], 16, 1).forward_sparse(index, z, rest[:, :2], torch.randn(N, 10))

@@ -111,9 +111,10 @@ def test_imagine_fast_path_matches_autograd_path(context):
 
     gates = []
 
-    def policy(feat, t, gate):  # deterministic, depends on the features and the gates
+    def policy(feat, t, extra):  # deterministic, depends on the features and the gates
         k = feat[:, :4].argmax(-1)
-        if gate is not None:
+        if "gate" in extra:
+            gate = extra["gate"]
             gates.append(gate.clone())
             k = (k + gate.sum(-1).long()) % 4
         return torch.nn.functional.one_hot(k, 4).float()

@@ -98,9 +98,15 @@ class FlatActorCritic(nn.Module):
         """
         if self.reinforce:
             outs = []
+            Z = wm.rssm.zsize
 
-            def policy(feat: Tensor, t: int, gate: Tensor | None) -> Tensor:
-                out = self.actor.net(feat)
+            def policy(feat: Tensor, t: int, extra: dict[str, Tensor]) -> Tensor:
+                if "stoch_index" in extra:  # z through its one-hot indices, same gradients
+                    out = self.actor.net.forward_sparse(
+                        extra["stoch_index"], feat[:, :Z], feat[:, Z:]
+                    )
+                else:
+                    out = self.actor.net(feat)
                 outs.append(out)
                 probs = unimix_probs(out.detach(), self.actor.unimix)
                 return cdf_sample(probs, torch.rand(probs.shape[:-1], device=probs.device))
@@ -109,7 +115,7 @@ class FlatActorCritic(nn.Module):
             traj["policy_out"] = torch.stack(outs)
             return traj
 
-        def policy(feat: Tensor, t: int, gate: Tensor | None) -> Tensor:
+        def policy(feat: Tensor, t: int, extra: dict[str, Tensor]) -> Tensor:
             return self.actor(feat).sample().clamp(-1, 1)
 
         return wm.imagine(start, policy, self.cfg.horizon, grad=True)
@@ -138,7 +144,11 @@ class FlatActorCritic(nn.Module):
         cont_all = torch.cat([start_cont.float().unsqueeze(0), cont], 0)  # [H+1, N]
         weight = discount_weights(cont_all.detach(), cfg.gamma)[:H]
 
-        critic_dist = self.critic(sfeat[:H])  # trained on s_0..s_{H-1}
+        if sparse:  # trained on s_0..s_{H-1}
+            Z = wm.rssm.zsize
+            critic_dist = self.critic.forward_sparse(index[:H], feat[:H, :, :Z], rest[:H])
+        else:
+            critic_dist = self.critic(sfeat[:H])
         if self.reinforce:
             with torch.no_grad():
                 if sparse:

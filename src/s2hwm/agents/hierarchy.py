@@ -72,22 +72,22 @@ class Critic(nn.Module):
         return self.net(x).mean
 
     @torch.no_grad()
-    def value_onehot(self, index: Tensor, rest: Tensor) -> Tensor:
-        """value([z, rest]) for z given by its one-hot indices (MLP.forward_onehot)."""
-        return self.net.forward_onehot(index, rest).mean
+    def value_onehot(self, index: Tensor, *rest: Tensor) -> Tensor:
+        """value([z, *rest]) for z given by its one-hot indices (MLP.forward_onehot)."""
+        return self.net.forward_onehot(index, *rest).mean
 
-    def dist(self, x: Tensor):
-        """Value distribution with gradients into the critic only. x [..., F]"""
-        return self.net(x.detach())
+    def dist(self, index: Tensor, z: Tensor, *rest: Tensor):
+        """Value distribution of [z, *rest], gradients into the critic only. [..., .] inputs"""
+        return self.net.forward_sparse(index, z.detach(), *(r.detach() for r in rest))
 
-    def loss(self, dist, index: Tensor, rest: Tensor, target: Tensor, weight: Tensor) -> Tensor:
+    def loss(self, dist, target: Tensor, weight: Tensor, index: Tensor, *rest: Tensor) -> Tensor:
         """Weighted twohot NLL of the return plus -log p(sg(v_slow)) (DreamerV3).
 
-        dist: `self.dist(x)` [H, N] for x = [z, rest] with z given by its one-hot indices
-        `index` [H, N, S] (the slow critic reads them directly); target, weight [H, N].
+        dist: `self.dist(index, z, *rest)` [H, N]; the slow critic reads z through its one-hot
+        indices `index` [H, N, S]; target, weight [H, N].
         """
         with torch.no_grad():
-            slow = self.slow.forward_onehot(index, rest).mean
+            slow = self.slow.forward_onehot(index, *rest).mean
         nll = -dist.log_prob(target.detach()) - self.ac.slow_critic_reg * dist.log_prob(slow)
         return (weight.detach() * nll).mean()
 
@@ -157,11 +157,15 @@ class GoalAutoencoder(nn.Module):
             self.beta.div_(1 + rate)
         self.beta.clamp_(1e-4, 1e4)
 
+    def goal_table(self) -> Tensor:
+        """E(c) for every code c, [C, D]: the decoder acts row-wise, so decoding a batch of
+        codes is a lookup in this table (C rows instead of one per state)."""
+        return self.dec(torch.eye(self.codes, device=self.beta.device))
+
     @torch.no_grad()
     def novelty(self, h: Tensor) -> Tensor:
         """Exploration reward: reconstruction error of h through its most likely code. [..., D]"""
-        code = F.one_hot(self.encode(h).argmax(-1), self.codes).float()
-        return ((self.decode(code) - h) ** 2).sum(-1)
+        return ((self.goal_table()[self.encode(h).argmax(-1)] - h) ** 2).sum(-1)
 
 
 class HierarchicalAgent(nn.Module):
@@ -319,35 +323,56 @@ class HierarchicalAgent(nn.Module):
         start: posterior states [N] -> time-major dict: feat [H+1, N, F], deter, stoch,
         stoch_index [H+1, N, S], context, gate [H+1, N, ...], goal [H+1, N, D], code [H+1, N]
         long, update [H+1, N] bool (update[0] = True), action [H, N, A] (network input form).
-        policy_grad: also keep the manager's and the worker's raw outputs of the rollout with
-        gradients, `manager_out` [H, N, C] and `worker_out` [H, N, .] (states 0..H-1), so the
-        REINFORCE losses need no second pass through either policy.
+        policy_grad: also keep the policies' raw outputs of the rollout with gradients, so the
+        REINFORCE losses need no second pass through either policy: `worker_out` [H, N, .]
+        (states 0..H-1) and, at the manager's decision points t < H only, `manager_out`
+        [U, C] with their positions `manager_at` (t [U], row [U]).
 
         The world model runs its no-autograd rollout (RSSM.imagine); the manager's rule is
         applied to the imagined gates inside the policy callback: at state t the manager may
-        switch the code (t = 0 always), then the worker acts under the current goal.
+        switch the code (t = 0 always), then the worker acts under the current goal. The
+        manager and the goal decoder run only on the rows that accept an update.
         """
         N = start["deter"].shape[0]
         dev = self.device
         unimix = self.cfg.actor_critic.unimix
+        Z = self.wm.rssm.zsize
         mem = {"code": None, "goal": None, "since": torch.ones(N, dtype=torch.long, device=dev)}
-        codes, goals, updates, m_outs, w_outs = [], [], [], [], []
+        codes, goals, updates, w_outs = [], [], [], []
+        m_outs, m_t, m_rows = [], [], []
+        goal_table = self.goal_ae.goal_table().detach()  # [C, D]
 
-        def policy(feat: Tensor, t: int, gate: Tensor | None) -> Tensor:
-            m_out = self.manager(feat)
-            new_code = cdf_index(unimix_probs(m_out.detach(), unimix), torch.rand(N, device=dev))
-            with torch.no_grad():  # goals are inputs of the worker, not trained through it
-                new_goal = self._decode(new_code)
-            if t == 0:
-                accept = torch.ones(N, dtype=torch.bool, device=dev)
+        def switch(feat, index, accept, keep_out: bool, t: int):
+            """New codes and goals on the accepting rows. -> code [N], goal [N, D]"""
+            rows = accept.nonzero().squeeze(-1)
+            if index is None:
+                m_out = self.manager(feat[rows])
+            else:
+                m_out = self.manager.forward_sparse(index[rows], feat[rows, :Z], feat[rows, Z:])
+            u = torch.rand(rows.shape[0], device=dev)
+            new_code = cdf_index(unimix_probs(m_out.detach(), unimix), u)
+            new_goal = goal_table[new_code]  # goals are worker inputs, not trained through it
+            if mem["code"] is None:  # t = 0: every row accepts
                 code, goal = new_code, new_goal
             else:
-                g = gate if gate is not None else self._gate({"deter": feat})
+                code = mem["code"].index_put((rows,), new_code)
+                goal = mem["goal"].index_put((rows,), new_goal)
+            if keep_out:
+                m_outs.append(m_out)
+                m_t.append(torch.full_like(rows, t))
+                m_rows.append(rows)
+            return code, goal
+
+        def policy(feat: Tensor, t: int, extra: dict[str, Tensor]) -> Tensor:
+            index = extra["stoch_index"]
+            if t == 0:
+                accept = torch.ones(N, dtype=torch.bool, device=dev)
+            else:
+                g = extra["gate"] if "gate" in extra else self._gate({"deter": feat})
                 accept, mem["since"] = self.schedule(g, mem["since"])
-                code = torch.where(accept, new_code, mem["code"])
-                goal = torch.where(accept.unsqueeze(-1), new_goal, mem["goal"])
+            code, goal = switch(feat, index, accept, policy_grad, t)
             mem["code"], mem["goal"] = code, goal
-            w_out = self.worker(feat, goal)
+            w_out = self.worker.forward_sparse(index, feat[:, :Z], feat[:, Z:], goal)
             if self.discrete:
                 probs = unimix_probs(w_out.detach(), unimix)
                 action = cdf_sample(probs, torch.rand(N, device=dev))
@@ -358,7 +383,6 @@ class HierarchicalAgent(nn.Module):
             goals.append(goal)
             updates.append(accept)
             if policy_grad:
-                m_outs.append(m_out)
                 w_outs.append(w_out)
             return action
 
@@ -367,17 +391,18 @@ class HierarchicalAgent(nn.Module):
         feat_H = traj["feat"][-1]
         gate_H = traj["gate"][-1] if "gate" in traj else self._gate({"deter": feat_H})
         accept, _ = self.schedule(gate_H, mem["since"])
-        new_code = self.manager_dist(feat_H).sample().argmax(-1)
-        codes.append(torch.where(accept, new_code, mem["code"]))
-        goals.append(torch.where(accept.unsqueeze(-1), self._decode(new_code), mem["goal"]))
+        code, goal = switch(feat_H, traj["stoch_index"][-1], accept, False, horizon)
+        codes.append(code)
+        goals.append(goal)
         updates.append(accept)
         traj.update(code=torch.stack(codes), goal=torch.stack(goals), update=torch.stack(updates))
         if "gate" not in traj:
             traj["gate"] = torch.zeros(horizon + 1, N, 1, device=dev)
         if policy_grad:
             with torch.enable_grad():
-                traj["manager_out"] = torch.stack(m_outs)
+                traj["manager_out"] = torch.cat(m_outs)
                 traj["worker_out"] = torch.stack(w_outs)
+            traj["manager_at"] = (torch.cat(m_t), torch.cat(m_rows))
         return traj
 
     def bootstrap(self, traj: dict[str, Tensor]) -> tuple[Tensor, Tensor, Tensor | None]:
@@ -440,17 +465,18 @@ class HierarchicalAgent(nn.Module):
         start = {k: v.flatten(0, 1) for k, v in post.items() if k != "logits"}
         traj = self.imagine(start, hc.horizon, policy_grad=True)
         feat, deter, goal, update = traj["feat"], traj["deter"], traj["goal"], traj["update"]
-        # Heads and no-gradient critic passes read z through its one-hot indices
-        # (MLP.forward_onehot): x = [z, rest], rest = [h, m] or [h, m, goal].
-        index, rest = traj["stoch_index"], feat[..., self.wm.rssm.zsize :]
-        rest_now = torch.cat([rest[:-1], goal[:-1]], -1)  # x_now = [f_t, eta_t], t < H
-        rest_next = torch.cat([rest[1:], goal[:-1]], -1)  # x_next = [f_{t+1}, eta_t]
-        x_now = torch.cat([feat[:-1], goal[:-1]], -1)
+        # Every head and critic reads z through its one-hot indices (MLP.forward_sparse):
+        # x = [z, rest], rest = [h, m], and the worker critic's x = [z, rest, goal].
+        Z = self.wm.rssm.zsize
+        index, z, rest = traj["stoch_index"], feat[..., :Z], feat[..., Z:]
+        now = (index[:-1], z[:-1], rest[:-1])  # states 0..H-1
         # One pass with gradients per critic on states 0..H-1; its mean is also the value.
-        dist_g = self.worker_critic.dist(x_now)
-        dist_m = self.manager_critic.dist(feat[:-1])
-        dist_x = self.expl_critic.dist(feat[:-1])
-        dist_e = self.worker_extr_critic.dist(x_now) if hc.worker_extr_weight > 0 else None
+        dist_g = self.worker_critic.dist(*now, goal[:-1])
+        dist_m = self.manager_critic.dist(*now)
+        dist_x = self.expl_critic.dist(*now)
+        dist_e = None
+        if hc.worker_extr_weight > 0:
+            dist_e = self.worker_extr_critic.dist(*now, goal[:-1])
         with torch.no_grad():
             reward = self.wm.heads["reward"].forward_onehot(index[1:], rest[1:]).mean  # [H, N]
             cont = self.wm.heads["cont"].forward_onehot(index[1:], rest[1:]).mean
@@ -464,13 +490,14 @@ class HierarchicalAgent(nn.Module):
             # Worker: goal-reaching reward under the goal active during the transition, one
             # critic per reward (Director), returns cut at goal switches.
             r_g = maxcos(goal[:-1], deter[1:])
-            v_g_next = self.worker_critic.value_onehot(index[1:], rest_next)
+            nxt = (index[1:], rest[1:], goal[:-1])  # x_next = [f_{t+1}, eta_t]
+            v_g_next = self.worker_critic.value_onehot(*nxt)
             ret_g = worker_returns(r_g, icont, v_g_next, update[1:], ac.gamma, ac.lam)
             v_g = dist_g.mean
             adv_w = hc.worker_goal_weight * (ret_g - v_g) / self.worker_norm.update(ret_g)
             ret_e = None
             if dist_e is not None:
-                v_e_next = self.worker_extr_critic.value_onehot(index[1:], rest_next)
+                v_e_next = self.worker_extr_critic.value_onehot(*nxt)
                 ret_e = worker_returns(reward, cont, v_e_next, update[1:], ac.gamma, ac.lam)
                 scale = self.worker_extr_norm.update(ret_e)
                 adv_w = adv_w + hc.worker_extr_weight * (ret_e - dist_e.mean) / scale
@@ -492,13 +519,14 @@ class HierarchicalAgent(nn.Module):
         logp_a = wdist.log_prob(traj["action"])
         ent_w = wdist.entropy()
         loss_w = -(weight * (logp_a * adv_w + ac.entropy * ent_w)).mean()
-        # Manager: REINFORCE at its decision points t_j < H only.
-        decide = update[:-1].float() * weight
+        # Manager: REINFORCE at its decision points t_j < H only (where it was evaluated).
+        at = traj["manager_at"]
+        decide = weight[at]
         mdist = OneHotCategorical(traj["manager_out"], ac.unimix)
-        code_in = F.one_hot(traj["code"][:-1], self.codes).float()
+        code_in = F.one_hot(traj["code"][at], self.codes).float()
         logp_c = mdist.log_prob(code_in)
         ent_m = mdist.entropy()
-        loss_m = -(decide * (logp_c * adv_m + hc.manager_entropy * ent_m)).sum()
+        loss_m = -(decide * (logp_c * adv_m[at] + hc.manager_entropy * ent_m)).sum()
         loss_m = loss_m / decide.sum().clamp(min=1.0)
         self.actor_opt.zero_grad(set_to_none=True)
         (loss_w + loss_m).backward()
@@ -506,14 +534,16 @@ class HierarchicalAgent(nn.Module):
         nn.utils.clip_grad_norm_(params, ac.grad_clip)
         self.actor_opt.step()
 
-        now, states = (index[:-1], rest_now), (index[:-1], rest[:-1])
+        states = (index[:-1], rest[:-1])
         loss_c = (
-            self.worker_critic.loss(dist_g, *now, ret_g, weight)
-            + self.manager_critic.loss(dist_m, *states, ret_m, weight)
-            + self.expl_critic.loss(dist_x, *states, ret_x, weight)
+            self.worker_critic.loss(dist_g, ret_g, weight, *states, goal[:-1])
+            + self.manager_critic.loss(dist_m, ret_m, weight, *states)
+            + self.expl_critic.loss(dist_x, ret_x, weight, *states)
         )
         if dist_e is not None:
-            loss_c = loss_c + self.worker_extr_critic.loss(dist_e, *now, ret_e, weight)
+            loss_c = loss_c + self.worker_extr_critic.loss(
+                dist_e, ret_e, weight, *states, goal[:-1]
+            )
         self.critic_opt.zero_grad(set_to_none=True)
         loss_c.backward()
         params = [p for g in self.critic_opt.param_groups for p in g["params"]]

@@ -69,8 +69,14 @@ def twohot_nll(
 
     logits: [..., K]; y: [...] in symlog space -> [...]
     """
-    logp = F.log_softmax(logits.float(), -1)
-    k, w = twohot_index(y, logits.shape[-1], low, high)
+    return twohot_nll_logp(F.log_softmax(logits.float(), -1), y, low, high)
+
+
+def twohot_nll_logp(
+    logp: Tensor, y: Tensor, low: float = TWOHOT_LOW, high: float = TWOHOT_HIGH
+) -> Tensor:
+    """twohot_nll from log-probabilities logp = log softmax(logits) [..., K]. -> [...]"""
+    k, w = twohot_index(y, logp.shape[-1], low, high)
     lo = logp.gather(-1, k.unsqueeze(-1)).squeeze(-1)
     hi = logp.gather(-1, (k + 1).unsqueeze(-1)).squeeze(-1)
     return -((1 - w) * lo + w * hi)
@@ -90,6 +96,7 @@ class TwoHot:
     def __init__(self, logits: Tensor, transform: bool = True):
         self.logits = logits.float()
         self.transform = transform  # symlog/symexp around the bins
+        self._logp: Tensor | None = None  # log softmax, shared by several log_prob calls
 
     @property
     def mean(self) -> Tensor:
@@ -100,7 +107,9 @@ class TwoHot:
 
     def log_prob(self, x: Tensor) -> Tensor:
         y = symlog(x) if self.transform else x
-        return -twohot_nll(self.logits, y)
+        if self._logp is None:
+            self._logp = F.log_softmax(self.logits, -1)
+        return -twohot_nll_logp(self._logp, y)
 
 
 class MSE:

@@ -75,14 +75,33 @@ class SplitLinear(nn.Module):
         return y + F.linear(x, w)
 
 
-def onehot_linear(index: Tensor, weight: Tensor) -> Tensor:
+def onehot_linear(index: Tensor, weight: Tensor, z: Tensor | None = None) -> Tensor:
     """W z for z made of one-hot blocks, given by its flat indices: sum_s W[:, index_s].
 
     index: int64 [N, S] (positions of the ones in z [N, Z]); weight: [out, Z] -> [N, out].
     A gather-sum (embedding_bag) instead of a dense product with a mostly-zero z: ~10x less
-    time in fp32 for z = 32 one-hots of 32. Forward only: no gradient reaches `weight`.
+    time in fp32 for z = 32 one-hots of 32. Without `z` no gradient reaches `weight`; with the
+    dense z [N, Z] (a strided view is fine) the weight gets its exact gradient g^T z (no
+    gradient reaches z or index: for inputs that are data, e.g. imagined states).
     """
+    if z is not None and weight.requires_grad and torch.is_grad_enabled():
+        return _OneHotLinear.apply(index, z, weight)
     return F.embedding_bag(index, weight.detach().t().contiguous(), mode="sum")
+
+
+class _OneHotLinear(torch.autograd.Function):
+    """Forward: the gather-sum of `onehot_linear`; backward: dW = g^T z (one GEMM)."""
+
+    @staticmethod
+    def forward(ctx, index: Tensor, z: Tensor, weight: Tensor) -> Tensor:
+        ctx.save_for_backward(z)
+        ctx.wdtype = weight.dtype
+        return F.embedding_bag(index, weight.detach().t().contiguous(), mode="sum")
+
+    @staticmethod
+    def backward(ctx, grad: Tensor):
+        (z,) = ctx.saved_tensors
+        return None, None, (grad.t().to(z.dtype) @ z).to(ctx.wdtype)
 
 
 class Norm(nn.Module):
@@ -148,17 +167,42 @@ class MLP(nn.Module):
         return self.out(x) if self.out is not None else x
 
     @torch.no_grad()
-    def forward_onehot(self, index: Tensor, rest: Tensor) -> Tensor:
-        """Same as forward([z, rest]) for a single input whose leading Z entries z are one-hot
-        blocks given by flat indices (see onehot_linear). No autograd.
+    def forward_onehot(self, index: Tensor, *rest: Tensor) -> Tensor:
+        """forward([z, *rest]) without autograd, for a first input whose leading Z entries z
+        are one-hot blocks given by flat indices (see onehot_linear).
 
-        index: int64 [..., S]; rest: [..., R] -> [..., out]
+        index: int64 [..., S]; rest: [..., R_1], ... (the remaining columns of the first
+        layer's single input, in order, so no concatenation is needed) -> [..., out]
         """
-        w = self.first.weights[0]
-        lead, R = rest.shape[:-1], rest.shape[-1]
-        Z = w.shape[1] - R
-        pre = onehot_linear(index.reshape(-1, index.shape[-1]), w[:, :Z]).view(*lead, -1)
-        pre = pre + F.linear(rest, w[:, Z:], self.first.bias)
+        return self.forward_sparse(index, None, *rest)
+
+    def forward_sparse(self, index: Tensor, z: Tensor | None, *rest: Tensor) -> Tensor:
+        """forward(...) on the inputs [z, *rest] laid end to end over the first layer's input
+        parts, z read through its one-hot indices. With the dense z given (any strided view),
+        gradients reach every weight, but no input (the inputs are data).
+
+        index: int64 [..., S]; z: [..., Z] or None; rest: [..., R_i], each inside one input
+        part of the first layer -> [..., out]
+        """
+        sizes, weights = self.first.in_sizes, self.first.weights
+        Z = sum(sizes) - sum(r.shape[-1] for r in rest)
+        if not 0 < Z <= sizes[0]:
+            raise ValueError(f"one-hot part of size {Z} does not fit input sizes {sizes}")
+        lead = rest[0].shape[:-1] if rest else index.shape[:-1]
+        flat_z = z.reshape(-1, Z) if z is not None else None
+        pre = onehot_linear(index.reshape(-1, index.shape[-1]), weights[0][:, :Z], flat_z)
+        pre = pre.view(*lead, self.first.out)
+        if self.first.bias is not None:
+            pre = pre + self.first.bias
+        part, col = 0, Z
+        for r in rest:
+            while col >= sizes[part]:
+                col, part = col - sizes[part], part + 1
+            width = r.shape[-1]
+            if col + width > sizes[part]:
+                raise ValueError(f"input of size {width} crosses the parts {sizes}")
+            pre = pre + F.linear(r, weights[part][:, col : col + width])
+            col += width
         return self._rest(pre)
 
 

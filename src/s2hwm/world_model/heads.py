@@ -99,9 +99,13 @@ class ScalarHead(nn.Module):
     def forward(self, feat: Tensor) -> TwoHot | MSE:
         return self.dist(self.net(feat))
 
-    def forward_onehot(self, index: Tensor, rest: Tensor) -> TwoHot | MSE:
-        """forward(feat) without autograd, feat = [z given by flat one-hot indices, rest]."""
-        return self.dist(self.net.forward_onehot(index, rest))
+    def forward_onehot(self, index: Tensor, *rest: Tensor) -> TwoHot | MSE:
+        """forward(feat) without autograd, feat = [z given by flat one-hot indices, *rest]."""
+        return self.dist(self.net.forward_onehot(index, *rest))
+
+    def forward_sparse(self, index: Tensor, z: Tensor, *rest: Tensor) -> TwoHot | MSE:
+        """forward([z, *rest]) with gradients into the weights only (MLP.forward_sparse)."""
+        return self.dist(self.net.forward_sparse(index, z, *rest))
 
     def dist(self, out: Tensor) -> TwoHot | MSE:
         return TwoHot(out) if self.twohot else MSE(out.squeeze(-1))

@@ -310,10 +310,12 @@ class RSSM(nn.Module):
         grad: bool = False,
         policy_grad: bool = False,
     ) -> dict[str, Tensor]:
-        """Roll the prior forward under `policy(feat_t [N, F], t, gate_t) -> action [N, A]`.
+        """Roll the prior forward under `policy(feat_t [N, F], t, extra_t) -> action [N, A]`.
 
-        gate_t: the binary event evidence g_t [N, M] of state t (None without context), so a
-        policy can apply an acceptance rule (the hierarchical agent's manager schedule).
+        extra_t: a dict with what else is known of state t: `gate` (the binary event evidence
+        g_t [N, M], with context), so a policy can apply an acceptance rule (the hierarchical
+        agent's manager schedule), and on the no-autograd path `stoch_index` (the flat one-hot
+        indices of z_t [N, S], for MLP.forward_sparse).
 
         start: state [N] -> dict with `feat` [H+1, N, F], `action` [H, N, A], `deter`,
         `stoch` [H+1, N, ...] and with context `context`, `rho`, `gate` [H+1, N, M]
@@ -341,7 +343,7 @@ class RSSM(nn.Module):
         if self.context:
             keep.update(context=[m], rho=[rho], gate=[gate])
         for t in range(horizon):
-            a = policy(feats[-1], t, gate)
+            a = policy(feats[-1], t, {"gate": gate} if self.context else {})
             h, m, rho, gate = self._core(
                 h, z, m, self._proj_action(a), gnoise[t] if gnoise is not None else None
             )
@@ -385,12 +387,14 @@ class RSSM(nn.Module):
             idx = z.view(N, S, K).argmax(-1) + offsets
             write(0, idx, h, m, rho)
             for t in range(horizon):
-                g_t = (rhos[t] > 0).float() if self.context else None
+                extra = {"stoch_index": idx}
+                if self.context:
+                    extra["gate"] = (rhos[t] > 0).float()
                 if policy_grad:  # a fresh input: later writes into `feat` must not touch it
                     with torch.enable_grad():
-                        a = policy(feat[t].clone(), t, g_t).detach()
+                        a = policy(feat[t].clone(), t, extra).detach()
                 else:
-                    a = policy(feat[t], t, g_t)
+                    a = policy(feat[t], t, extra)
                 if actions is None:
                     actions = torch.empty(horizon, *a.shape, device=a.device, dtype=a.dtype)
                 actions[t].copy_(a)

@@ -74,3 +74,23 @@ def test_conv_stacks_same_loss_and_gradients(monkeypatch):
     torch.testing.assert_close(loss_f, loss_a, rtol=1e-5, atol=1e-5)
     for a, e in zip(grads_f, grads_a):  # float rounding only: tiny relative to the gradient
         assert ((a - e).norm() / e.norm()).item() < 1e-5
+
+
+@pytest.mark.parametrize("dtype", [torch.float32, torch.bfloat16])
+def test_squared_error_sum_matches_mse_loss(dtype):
+    torch.manual_seed(2)
+    from s2hwm.nets.layers import pixels
+
+    target = pixels(torch.randint(0, 256, (8, 3, 64, 64), dtype=torch.uint8))
+    pred0 = (torch.randn(8, 3, 64, 64) * 0.3).contiguous(memory_format=torch.channels_last)
+    pred0 = pred0.to(dtype)
+    out = []
+    for fn in (fused.squared_error_sum, lambda p, t: F.mse_loss(p.float(), t, reduction="sum")):
+        pred = pred0.clone().requires_grad_()
+        loss = fn(pred, target) / 8
+        loss.backward()
+        out.append((loss.detach(), pred.grad))
+    (loss_f, grad_f), (loss_a, grad_a) = out
+    torch.testing.assert_close(loss_f, loss_a, rtol=1e-5, atol=0)
+    assert grad_f.dtype == dtype and grad_f.stride() == grad_a.stride()
+    torch.testing.assert_close(grad_f.float(), grad_a.float(), rtol=1e-6, atol=1e-7)

@@ -16,6 +16,7 @@ with S2HWM_FUSED=0 the plain ATen ops run instead.
 
 from __future__ import annotations
 
+import hashlib
 import os
 from pathlib import Path
 
@@ -39,10 +40,12 @@ def extension():
         from torch.utils.cpp_extension import load
 
         src = Path(__file__).with_name("csrc") / "ln_act.cpp"
+        # the source hash in the name: checkouts with different sources do not rebuild each other
+        tag = hashlib.sha1(src.read_bytes()).hexdigest()[:10]
         # -ffast-math at compile time only (vectorised expf); never at link time, where GCC < 13
         # would add crtfastmath.o and switch the whole process to flush-to-zero.
         _EXT = load(
-            name="s2hwm_ln_act",
+            name=f"s2hwm_ln_act_{tag}",
             sources=[str(src)],
             extra_cflags=["-O3", "-march=native", "-ffast-math", "-fopenmp"],
             extra_ldflags=["-fopenmp"],
@@ -99,3 +102,38 @@ def layer_norm_act(x: Tensor, weight: Tensor, bias: Tensor, eps: float, silu: bo
         return y.view(shape)
     y = F.layer_norm(x, (x.shape[-1],), weight, bias, eps)
     return F.silu(y) if silu else y
+
+
+class _SquaredError(torch.autograd.Function):
+    @staticmethod
+    def forward(ctx, pred: Tensor, target: Tensor):
+        ctx.save_for_backward(pred, target)
+        return extension().sse(pred, target)
+
+    @staticmethod
+    @torch.autograd.function.once_differentiable
+    def backward(ctx, g: Tensor):
+        pred, target = ctx.saved_tensors
+        return extension().sse_grad(pred, target, 2.0 * float(g)), None
+
+
+def squared_error_sum(pred: Tensor, target: Tensor) -> Tensor:
+    """F.mse_loss(pred.float(), target, reduction="sum") as one pass forward and one backward.
+
+    pred: float32 or bf16 (the decoder's output under autocast, no fp32 copy needed); target:
+    float32 with the same strides (both channels-last). -> fp32 scalar (fp64 partial sums).
+    The gradient 2 g (pred - target) is written in pred's dtype and layout, so no zero-filled
+    buffer and no cast back to bf16. Falls back to ATen where the kernel does not apply.
+    """
+    if (
+        pred.device.type == "cpu"
+        and pred.dtype in (torch.float32, torch.bfloat16)
+        and target.dtype == torch.float32
+        and pred.shape == target.shape
+        and pred.stride() == target.stride()
+        and not target.requires_grad
+        and not torch.compiler.is_compiling()
+        and extension() is not None
+    ):
+        return _SquaredError.apply(pred, target)
+    return F.mse_loss(pred.float(), target, reduction="sum")

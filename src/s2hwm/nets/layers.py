@@ -278,7 +278,7 @@ def pixels(obs: Tensor) -> Tensor:
     Channels-last on both sides keeps the conv stack and the pixel MSE on one memory layout
     (mixed layouts make elementwise ops several times slower on CPU).
     """
-    x = obs.contiguous(memory_format=torch.channels_last).float()
+    x = obs.to(torch.float32, memory_format=torch.channels_last)  # one pass: cast + layout
     return x.mul_(1.0 / 255.0).sub_(0.5)
 
 
@@ -305,7 +305,8 @@ class ConvDecoder(nn.Module):
             _init_(dc.weight, dc.in_channels * 4, dc.out_channels * 4)
         self.channels = channels
 
-    def forward(self, feat: Tensor) -> Tensor:
+    def forward(self, feat: Tensor, fp32: bool = True) -> Tensor:
+        """[N, F] -> [N, C, 64, 64] (channels-last); fp32=False keeps the autocast dtype."""
         n = feat.shape[0]
         x = self.linear(feat).view(n, 4, 4, 8 * self.depth)  # NHWC
         n0 = self.norm0
@@ -318,7 +319,7 @@ class ConvDecoder(nn.Module):
             x = dc(x)
             if i < 3:
                 x = self.norms[i].norm_act(x, self.act_name)
-        return x.float()
+        return x.float() if fp32 else x
 
 
 class BlockGRU(nn.Module):

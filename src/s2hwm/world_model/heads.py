@@ -5,11 +5,11 @@ Heads map features [..., F] to distributions with `.mean`, `.mode` and `.log_pro
 
 from __future__ import annotations
 
-import torch.nn.functional as F
 from torch import Tensor, nn
 
 from s2hwm.config import WorldModelConfig
 from s2hwm.nets.distributions import MSE, Bernoulli, TwoHot, symlog
+from s2hwm.nets.fused import squared_error_sum
 from s2hwm.nets.layers import MLP, ConvDecoder, ConvEncoder, pixels
 
 
@@ -48,11 +48,12 @@ class ImageHead(nn.Module):
     def nll(self, feat: Tensor, target: Tensor) -> Tensor:
         """Mean over samples of -log_prob: sum over C, H, W of squared errors, averaged over N.
 
-        One fused mse_loss kernel (forward and backward) instead of sub, square and sum over
-        12.6 M pixels per update. feat: [N, F]; target: [N, C, H, W] -> []
+        One fused pass forward and one backward over the 12.6 M pixels of an update
+        (`nets.fused.squared_error_sum`: reads the bf16 prediction directly under autocast, no
+        fp32 copy, no zero-filled gradient buffer). feat: [N, F]; target: [N, C, H, W] -> []
         """
-        pred = self.net(feat)
-        return F.mse_loss(pred, target, reduction="sum") / pred.shape[0]
+        pred = self.net(feat, fp32=False)
+        return squared_error_sum(pred, target) / pred.shape[0]
 
 
 def image_target(obs: Tensor) -> Tensor:

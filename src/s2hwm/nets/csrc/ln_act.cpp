@@ -195,9 +195,82 @@ std::vector<torch::Tensor> backward(torch::Tensor gy, torch::Tensor x, torch::Te
   return {gx, gw.sum(0).to(at::kFloat), gb.sum(0).to(at::kFloat)};
 }
 
+// Sum of squared errors of pred (float or bf16) against a float target with the same strides,
+// read as flat arrays; fp64 partial sums per chunk. And its gradient 2 g (pred - target),
+// written in pred's dtype and layout.
+template <typename T>
+double sse_flat(const T* __restrict__ p, const float* __restrict__ t, int64_t n) {
+  const int64_t chunks = std::max<int64_t>(1, std::min<int64_t>(at::get_num_threads(), n / 65536));
+  const int64_t per = (n + chunks - 1) / chunks;
+  std::vector<double> parts(chunks, 0.0);
+  at::parallel_for(0, chunks, 1, [&](int64_t cb, int64_t ce) {
+    for (int64_t k = cb; k < ce; ++k) {
+      const int64_t begin = k * per, end = std::min(n, begin + per);
+      double acc = 0.0;
+      for (int64_t blk = begin; blk < end; blk += 1024) {
+        const int64_t bend = std::min(end, blk + 1024);
+        float s = 0.0f;
+        for (int64_t i = blk; i < bend; ++i) {
+          const float d = static_cast<float>(p[i]) - t[i];
+          s += d * d;
+        }
+        acc += s;
+      }
+      parts[k] = acc;
+    }
+  });
+  double total = 0.0;
+  for (double v : parts) total += v;
+  return total;
+}
+
+template <typename T>
+void sse_grad_flat(const T* __restrict__ p, const float* __restrict__ t, T* __restrict__ g,
+                   float scale, int64_t n) {
+  at::parallel_for(0, n, 65536, [&](int64_t begin, int64_t end) {
+    for (int64_t i = begin; i < end; ++i)
+      g[i] = static_cast<T>(scale * (static_cast<float>(p[i]) - t[i]));
+  });
+}
+
+void check_sse(const torch::Tensor& p, const torch::Tensor& t) {
+  TORCH_CHECK(p.device().is_cpu() && t.device().is_cpu(), "CPU tensors");
+  TORCH_CHECK(p.scalar_type() == at::kFloat || p.scalar_type() == at::kBFloat16, "pred: float or bf16");
+  TORCH_CHECK(t.scalar_type() == at::kFloat, "target: float");
+  TORCH_CHECK(p.sizes() == t.sizes() && p.strides() == t.strides() && p.is_non_overlapping_and_dense(),
+              "pred, target: same shape and strides, dense");
+}
+
+torch::Tensor sse(torch::Tensor p, torch::Tensor t) {
+  check_sse(p, t);
+  double v;
+  if (p.scalar_type() == at::kFloat) {
+    v = sse_flat<float>(p.data_ptr<float>(), t.data_ptr<float>(), p.numel());
+  } else {
+    v = sse_flat<c10::BFloat16>(p.data_ptr<c10::BFloat16>(), t.data_ptr<float>(), p.numel());
+  }
+  return torch::full({}, v, t.options());
+}
+
+torch::Tensor sse_grad(torch::Tensor p, torch::Tensor t, double scale) {
+  check_sse(p, t);
+  auto g = torch::empty_like(p);  // preserves the (dense) strides of p
+  TORCH_CHECK(g.strides() == p.strides(), "grad layout");
+  if (p.scalar_type() == at::kFloat) {
+    sse_grad_flat<float>(p.data_ptr<float>(), t.data_ptr<float>(), g.data_ptr<float>(),
+                         static_cast<float>(scale), p.numel());
+  } else {
+    sse_grad_flat<c10::BFloat16>(p.data_ptr<c10::BFloat16>(), t.data_ptr<float>(),
+                                 g.data_ptr<c10::BFloat16>(), static_cast<float>(scale), p.numel());
+  }
+  return g;
+}
+
 }  // namespace
 
 PYBIND11_MODULE(TORCH_EXTENSION_NAME, m) {
   m.def("forward", &forward, "LayerNorm(+SiLU) forward over rows of [M, C]");
   m.def("backward", &backward, "LayerNorm(+SiLU) backward over rows of [M, C]");
+  m.def("sse", &sse, "sum of squared errors, pred float/bf16 vs float target");
+  m.def("sse_grad", &sse_grad, "scale * (pred - target) in pred's dtype");
 }

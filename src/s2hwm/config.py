@@ -65,7 +65,9 @@ class WorldModelConfig:
     context: bool = False
     context_size: int = 16
     gate_noise: float = 0.1  # std of gate pre-activation noise, training only
-    lambda_sparse: float = 1.0  # weight of mean(g) (L0 sparsity)
+    # Weight of mean(g) (L0 sparsity). THICK uses 1, 10 or 25 by task; 3 from bench/gate_probe.py:
+    # sparse and above-chance events on KeyDoor (10 closes every gate), 4.5% open on PegTransfer.
+    lambda_sparse: float = 3.0
     coarse_scale: float = 1.0  # weight of coarse prior KL and coarse heads
     # THICK has a coarse image decoder; off by default: the image decoder is the costliest head
     # on CPU (vector observations always get a coarse decoder).

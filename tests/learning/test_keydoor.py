@@ -28,6 +28,7 @@ import pytest
 import torch
 
 from s2hwm.config import make_config
+from s2hwm.events.acceptance import accept_etm
 from s2hwm.training.loop import Trainer
 
 WINDOW = 2
@@ -86,6 +87,7 @@ def _rollouts(agent, env_id: str, episodes: int, seed: int, mode: str):
             obs = np.stack([o for o, _ in resets])
             phases = [[info["phase"]] for _, info in resets]
             bounds = [[] for _ in range(k)]
+            gates = [[] for _ in range(k)]
             success = [0.0] * k
             first = np.ones(k, bool)
             active = np.ones(k, bool)
@@ -96,6 +98,7 @@ def _rollouts(agent, env_id: str, episodes: int, seed: int, mode: str):
                 first[:] = False
                 for i in np.flatnonzero(active):
                     bounds[i].append(bool(extras["boundary"][i]))
+                    gates[i].append(np.asarray(extras["gate"][i], np.float32))
                     o, _, term, trunc, info = envs[i].step(int(action[i]))
                     obs[i] = o
                     if term or trunc:
@@ -103,7 +106,7 @@ def _rollouts(agent, env_id: str, episodes: int, seed: int, mode: str):
                         success[i] = float(info["is_success"])
                     else:
                         phases[i].append(info["phase"])
-            out += [(p, b, s) for p, b, s in zip(phases, bounds, success)]
+            out += [(p, b, s, np.stack(g)) for p, b, s, g in zip(phases, bounds, success, gates)]
     finally:
         for env in envs:
             env.close()
@@ -149,9 +152,9 @@ OVERRIDES = {
     # lr 1e-3 / 3e-4 as the flat agent's Corridor tuning: DreamerV3's 1e-4 / 3e-5 need far
     # more updates than 10 minutes allow on a toy task.
     "actor_critic": {"actor_lr": 3e-4, "critic_lr": 3e-4},
-    # lambda_sparse 10 (THICK uses 1, 10 or 25 by task): at 1 the gates stayed open on ~40% of
-    # the context dims per step within this budget, so every step was an event.
-    "world_model": {"lr": 1e-3, "lambda_sparse": 10.0},
+    # lambda_sparse: the default 3 (bench/gate_probe.py: at 10 every gate closes, at 1 they open on
+    # most steps).
+    "world_model": {"lr": 1e-3},
     # Episodes are 7-24 steps: DESIGN.md's min/max gaps (4, 32) and ETM max length (32) are
     # sized for 300-step PegTransfer episodes.
     "events": {"manager_min_gap": 2, "manager_max_gap": 8, "etm_max_len": 8},
@@ -171,12 +174,20 @@ def test_s2hwm_solves_keydoor_with_events_at_the_stage_change(tmp_path: Path):
     agent = trainer.agent
 
     evals = _rollouts(agent, ENV_ID, 16, 1_000_000, mode="eval")
-    success = float(np.mean([s for _, _, s in evals]))
+    success = float(np.mean([s for _, _, s, _ in evals]))
     rollouts = _rollouts(agent, ENV_ID, 48, 2_000_000, mode="train")
-    hit, chance, n = boundary_alignment([(p, b) for p, b, _ in rollouts])
+    hit, chance, n = boundary_alignment([(p, b) for p, b, _, _ in rollouts])
+    ev = cfg.events
+    etm = [
+        (p, accept_etm(torch.as_tensor(g)[None], None, ev.etm_threshold, ev.etm_max_len)[0])
+        for p, _, _, g in rollouts
+    ]
+    etm_hit, etm_chance, _ = boundary_alignment([(p, b.numpy()) for p, b in etm])
+    open_frac = float(np.mean([g.mean() for *_, g in rollouts]))
     print(
-        f"train {train_s:.0f}s, eval success {success:.2f}, boundary within +/-{WINDOW} of the "
-        f"key pickup: {hit:.2f} vs chance {chance:.2f} over {n} episodes"
+        f"train {train_s:.0f}s, eval success {success:.2f}, gate open {open_frac:.3f}; "
+        f"manager boundary within +/-{WINDOW} of the key pickup: {hit:.2f} vs chance "
+        f"{chance:.2f} over {n} episodes; ETM boundary: {etm_hit:.2f} vs chance {etm_chance:.2f}"
     )
     assert success >= 0.9, f"eval success {success:.2f} < 0.90 after {train_s:.0f}s"
     assert n >= 10, f"only {n} rollouts picked up the key"

@@ -162,3 +162,26 @@ def test_help(flag, capsys):
     with pytest.raises(SystemExit):
         main(["train", flag])
     assert "--run-dir" in capsys.readouterr().out
+
+
+@pytest.mark.parametrize("sig", [signal.SIGINT, signal.SIGTERM])
+def test_interrupt_writes_a_checkpoint_at_the_current_step(tmp_path, sig):
+    run = tmp_path / "run"
+    proc = _cli(_train_args(run, 100_000))
+    deadline = time.time() + 240
+    while time.time() < deadline and proc.poll() is None:
+        if (run / "metrics.jsonl").exists():
+            if any(m["step"] >= 250 for m in read_metrics(run / "metrics.jsonl")):
+                break
+        time.sleep(0.2)
+    assert proc.poll() is None, proc.communicate()[1][-3000:]
+    proc.send_signal(sig)
+    _, err = proc.communicate(timeout=120)
+    assert proc.returncode == 128 + sig, err[-3000:]
+    assert "run the same command again to resume" in err
+    latest = (run / "checkpoints" / "latest").read_text().strip()
+    step = int(latest[5:15])
+    assert step >= 250  # where it stopped, past the last periodic checkpoint (step 200)
+    data = torch.load(run / "checkpoints" / latest, weights_only=True)
+    assert data["counters"]["env_steps"] == step
+    assert max(m["step"] for m in read_metrics(run / "metrics.jsonl")) <= step

@@ -33,7 +33,7 @@ def overrides_from_args(args: argparse.Namespace) -> dict[str, Any]:
 
 
 def run(args: argparse.Namespace) -> int:
-    from s2hwm.training.loop import TrainingDiverged, train
+    from s2hwm.training.loop import TrainingDiverged, TrainingInterrupted, train
 
     cfg = make_config(args.method, args.preset, overrides_from_args(args))
     try:
@@ -41,6 +41,9 @@ def run(args: argparse.Namespace) -> int:
     except TrainingDiverged as err:
         print(f"s2hwm train: {err}", file=sys.stderr)
         return 1
+    except TrainingInterrupted as err:
+        print(f"s2hwm train: {err}; run the same command again to resume", file=sys.stderr)
+        return 128 + err.signum
     print(json.dumps(result))
     return 0
 

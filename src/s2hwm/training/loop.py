@@ -3,15 +3,19 @@
 `train(cfg, run_dir)` starts a run, or resumes the one in `run_dir` from its newest readable
 checkpoint (the stored config must match, except `train.steps`). Episodes that were running
 when the checkpoint was written are not restored: every env starts a fresh episode, so the
-replay sees is_first there.
+replay sees is_first there. SIGINT / SIGTERM stop the loop at the end of the current step
+with a checkpoint (`TrainingInterrupted`); SIGKILL loses at most the steps since the last one.
 """
 
 from __future__ import annotations
 
+import contextlib
 import math
 import os
 import random
+import signal
 import sys
+import threading
 import time
 from collections import deque
 from collections.abc import Callable
@@ -40,6 +44,39 @@ CKPT_FORMAT = 1
 
 class TrainingDiverged(RuntimeError):
     """A training metric became NaN/inf; the run stops, the last good checkpoint stays."""
+
+
+class TrainingInterrupted(KeyboardInterrupt):
+    """SIGINT / SIGTERM: the run stopped after writing a checkpoint at `step`."""
+
+    def __init__(self, step: int, signum: int, path: Path):
+        super().__init__(f"interrupted by signal {signum} at step {step}; checkpoint {path}")
+        self.step, self.signum, self.path = step, signum, path
+
+
+@contextlib.contextmanager
+def stop_requests():
+    """While active, SIGINT and SIGTERM set `flag["signum"]` instead of killing the process, so
+    the loop can stop at the end of its current step with a checkpoint. A second signal acts
+    as usual (the default handlers are back). Outside the main thread: no handlers."""
+    flag: dict[str, int | None] = {"signum": None}
+    if threading.current_thread() is not threading.main_thread():
+        yield flag
+        return
+    old = {sig: signal.getsignal(sig) for sig in (signal.SIGINT, signal.SIGTERM)}
+
+    def handler(signum, frame):
+        flag["signum"] = signum
+        for sig, h in old.items():
+            signal.signal(sig, h)
+
+    for sig in old:
+        signal.signal(sig, handler)
+    try:
+        yield flag
+    finally:
+        for sig, h in old.items():
+            signal.signal(sig, h)
 
 
 def default_agent_factory(cfg: Config, obs_space, act_space):
@@ -318,7 +355,7 @@ class Trainer:
             disable=not self.progress,
             file=sys.stderr,
         )
-        with bar:
+        with bar, stop_requests() as stop:
             while c["env_steps"] < t.steps:
                 before = c["env_steps"]
                 episodes = self.driver.step(self._policy(before))
@@ -336,6 +373,11 @@ class Trainer:
                     before, step, t.checkpoint_every
                 ):
                     self._checkpoint(step)
+                if stop["signum"] is not None:
+                    if self.last_ckpt_step != step:
+                        self._checkpoint(step)
+                    path = self.ckpts.path(step)
+                    raise TrainingInterrupted(step, stop["signum"], path)
         step = c["env_steps"]
         if evaluate and self.last_eval_step != step:
             self._evaluate(step)

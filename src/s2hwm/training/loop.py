@@ -326,7 +326,9 @@ class Trainer:
             item = {"episode/return": ep.ret, "episode/length": ep.length}
             if ep.success is not None:
                 item["episode/success"] = ep.success
-                self.recent_success.append(ep.success)
+                t = self.cfg.train
+                if step - ep.length >= t.prefill_random + t.prefill_oracle:  # agent episodes
+                    self.recent_success.append(ep.success)  # (the progress bar's "success")
             self.logger.write(step, item)
 
     def run(self) -> dict[str, Any]:

@@ -178,3 +178,20 @@ def test_no_etm_ablation_trains_without_event_bootstrap():
     assert metrics["manager/B_event"] == 0.0
     assert metrics["manager/B_M"] == pytest.approx(metrics["manager/B_short"])
     assert not any(k.startswith("etm/") for k in metrics)
+
+
+@pytest.mark.parametrize("method", ["s2hwm", "s2hwm_no_etm"])
+def test_bf16_precision_trains_and_acts(method):
+    """train.precision=bf16 runs the hierarchy's forward passes under bf16 autocast."""
+    agent, env = agent_for(method, train={"precision": "bf16"})
+    before = {k: v.clone() for k, v in agent.state_dict().items()}
+    metrics = agent.train_step(batch())
+    assert all(np.isfinite(v) for v in metrics.values())
+    changed = [k for k, v in agent.state_dict().items() if not torch.equal(v, before[k])]
+    assert any(k.startswith("manager.") for k in changed)
+    assert any(k.startswith("worker_critic.net.") for k in changed)
+    state = agent.initial_state(2)
+    obs = np.stack([env.reset(seed=0)[0]] * 2)
+    action, state, extras = agent.policy(obs, np.array([True, True]), state, mode="train")
+    assert action.shape == (2,) and state["goal"].dtype == torch.float32
+    assert extras["gate"].dtype == np.float32

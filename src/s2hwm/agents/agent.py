@@ -66,7 +66,7 @@ def autocast(device: torch.device, precision: str):
     return contextlib.nullcontext()
 
 
-def _adam(params, lr: float, eps: float) -> torch.optim.Adam:
+def adam(params, lr: float, eps: float) -> torch.optim.Adam:
     params = list(params)
     try:  # fused Adam runs one kernel for all parameters (CPU and CUDA)
         return torch.optim.Adam(params, lr=lr, eps=eps, fused=True)
@@ -90,9 +90,9 @@ class DreamerAgent(nn.Module):
         )
         self.to(self.device)
         wm, ac = cfg.world_model, cfg.actor_critic
-        self.opt_wm = _adam(self.wm.parameters(), wm.lr, wm.eps)
-        self.opt_actor = _adam(self.ac.actor.parameters(), ac.actor_lr, ac.eps)
-        self.opt_critic = _adam(self.ac.critic.parameters(), ac.critic_lr, ac.eps)
+        self.opt_wm = adam(self.wm.parameters(), wm.lr, wm.eps)
+        self.opt_actor = adam(self.ac.actor.parameters(), ac.actor_lr, ac.eps)
+        self.opt_critic = adam(self.ac.critic.parameters(), ac.critic_lr, ac.eps)
         self.register_buffer("updates", torch.zeros((), dtype=torch.int64))
         if not self.discrete:
             low = torch.as_tensor(act_space.low, dtype=torch.float32)

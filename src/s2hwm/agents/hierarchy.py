@@ -30,6 +30,7 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
+from s2hwm.agents.agent import adam, autocast
 from s2hwm.agents.manager_returns import (
     event_bootstrap,
     manager_bootstrap,
@@ -96,14 +97,6 @@ class Critic(nn.Module):
         torch._foreach_lerp_(
             list(self.slow.parameters()), list(self.net.parameters()), self.ac.slow_critic_rate
         )
-
-
-def _adam(params, lr: float, eps: float) -> torch.optim.Adam:
-    params = list(params)
-    try:  # fused Adam: one kernel for all parameters (as the flat agent)
-        return torch.optim.Adam(params, lr=lr, eps=eps, fused=True)
-    except (RuntimeError, TypeError):
-        return torch.optim.Adam(params, lr=lr, eps=eps, foreach=True)
 
 
 def _normalizer(ac: ActorCriticConfig) -> ReturnNormalizer:
@@ -220,13 +213,14 @@ class HierarchicalAgent(nn.Module):
                 reward_bins=wm_cfg.bins,
                 unimix=wm_cfg.unimix,
             )
-        self.wm_opt = _adam(self.wm.parameters(), wm_cfg.lr, wm_cfg.eps)
-        self.goal_opt = _adam(self.goal_ae.parameters(), wm_cfg.lr, wm_cfg.eps)
+        self.wm_opt = adam(self.wm.parameters(), wm_cfg.lr, wm_cfg.eps)
+        self.goal_opt = adam(self.goal_ae.parameters(), wm_cfg.lr, wm_cfg.eps)
         actor_params = list(self.manager.parameters()) + list(self.worker.parameters())
-        self.actor_opt = _adam(actor_params, ac.actor_lr, ac.eps)
+        self.actor_opt = adam(actor_params, ac.actor_lr, ac.eps)
         critic_params = [p for c in self.critics for p in c.net.parameters()]
-        self.critic_opt = _adam(critic_params, ac.critic_lr, ac.eps)
+        self.critic_opt = adam(critic_params, ac.critic_lr, ac.eps)
         self.device = torch.device(cfg.train.device)
+        self.precision = cfg.train.precision  # bf16: autocast around the forward passes
         self.to(self.device)
 
     # ------------------------------------------------------------------------- policies
@@ -276,31 +270,32 @@ class HierarchicalAgent(nn.Module):
         obs_t = torch.as_tensor(np.asarray(obs), device=self.device)
         first = torch.as_tensor(np.asarray(is_first), device=self.device).bool()
         explore = mode == "train"
-        rssm = self.wm.rssm
-        was_training = rssm.training
-        rssm.train(False)  # gate noise is a training regulariser of the model, not of acting
-        try:
-            latent = self.wm.obs_step(
-                state["latent"], state["action"], self.wm.embed(obs_t), first, sample=explore
-            )
-        finally:
-            rssm.train(was_training)
-        gate = self._gate(latent)
-        since = torch.where(first, torch.zeros_like(state["since"]), state["since"])
-        accept, since = self.schedule(gate, since, first)
-        feat = self.wm.feat(latent)
-        mdist = self.manager_dist(feat)
-        new_code = (mdist.sample() if explore else mdist.mode).argmax(-1)
-        code = torch.where(accept, new_code, state["code"])
-        goal = torch.where(accept.unsqueeze(-1), self._decode(new_code), state["goal"])
-        wdist = self.worker_dist(feat, goal)
-        action = wdist.sample() if explore else wdist.mode
-        if self.discrete:
-            env_action = action.argmax(-1)
-            action_in = F.one_hot(env_action, self.action_size).float()
-        else:
-            action_in = action.clamp(-1, 1)
-            env_action = self.act_low + (action_in + 1) / 2 * (self.act_high - self.act_low)
+        with self._autocast():
+            rssm = self.wm.rssm
+            was_training = rssm.training
+            rssm.train(False)  # gate noise is a training regulariser of the model, not of acting
+            try:
+                latent = self.wm.obs_step(
+                    state["latent"], state["action"], self.wm.embed(obs_t), first, sample=explore
+                )
+            finally:
+                rssm.train(was_training)
+            gate = self._gate(latent)
+            since = torch.where(first, torch.zeros_like(state["since"]), state["since"])
+            accept, since = self.schedule(gate, since, first)
+            feat = self.wm.feat(latent)
+            mdist = self.manager_dist(feat)
+            new_code = (mdist.sample() if explore else mdist.mode).argmax(-1)
+            code = torch.where(accept, new_code, state["code"])
+            goal = torch.where(accept.unsqueeze(-1), self._decode(new_code), state["goal"])
+            wdist = self.worker_dist(feat, goal)
+            action = wdist.sample() if explore else wdist.mode
+            if self.discrete:
+                env_action = action.argmax(-1)
+                action_in = F.one_hot(env_action, self.action_size).float()
+            else:
+                action_in = action.float().clamp(-1, 1)
+                env_action = self.act_low + (action_in + 1) / 2 * (self.act_high - self.act_low)
         new_state = {
             "latent": latent,
             "action": action_in,
@@ -425,8 +420,12 @@ class HierarchicalAgent(nn.Module):
         return manager_bootstrap(b_short, b_event, cfg.etm.omega), b_short, b_event
 
     # ------------------------------------------------------------------------- learning
+    def _autocast(self):
+        return autocast(self.device, self.precision)
+
     def _train_wm(self, batch) -> tuple[State, dict]:
-        post, _, metrics, loss = self.wm.loss(batch)
+        with self._autocast():
+            post, _, metrics, loss = self.wm.loss(batch)
         self.wm_opt.zero_grad(set_to_none=True)
         loss.backward()
         nn.utils.clip_grad_norm_(self.wm.parameters(), self.cfg.world_model.grad_clip)
@@ -463,55 +462,59 @@ class HierarchicalAgent(nn.Module):
     def _train_policy(self, post: State, batch) -> dict:
         ac, hc = self.cfg.actor_critic, self.cfg.hierarchy
         start = {k: v.flatten(0, 1) for k, v in post.items() if k != "logits"}
-        traj = self.imagine(start, hc.horizon, policy_grad=True)
-        feat, deter, goal, update = traj["feat"], traj["deter"], traj["goal"], traj["update"]
-        # Every head and critic reads z through its one-hot indices (MLP.forward_sparse):
-        # x = [z, rest], rest = [h, m], and the worker critic's x = [z, rest, goal].
-        Z = self.wm.rssm.zsize
-        index, z, rest = traj["stoch_index"], feat[..., :Z], feat[..., Z:]
-        now = (index[:-1], z[:-1], rest[:-1])  # states 0..H-1
-        # One pass with gradients per critic on states 0..H-1; its mean is also the value.
-        dist_g = self.worker_critic.dist(*now, goal[:-1])
-        dist_m = self.manager_critic.dist(*now)
-        dist_x = self.expl_critic.dist(*now)
-        dist_e = None
-        if hc.worker_extr_weight > 0:
-            dist_e = self.worker_extr_critic.dist(*now, goal[:-1])
-        with torch.no_grad():
-            reward = self.wm.heads["reward"].forward_onehot(index[1:], rest[1:]).mean  # [H, N]
-            cont = self.wm.heads["cont"].forward_onehot(index[1:], rest[1:]).mean
-            start_cont = 1.0 - batch["is_terminal"].float().flatten(0, 1)
-            cont_all = torch.cat([start_cont[None], cont], 0)
-            weight = discount_weights(cont_all, ac.gamma)[:-1]  # [H, N] for states 0..H-1
-            # Intrinsic streams (goal reaching, exploration) are not cut by episode ends: a
-            # dense positive bonus that stops at termination would teach both policies to
-            # avoid ending the episode, success included (hierarchy.intrinsic_through_terminals).
-            icont = torch.ones_like(cont) if hc.intrinsic_through_terminals else cont
-            # Worker: goal-reaching reward under the goal active during the transition, one
-            # critic per reward (Director), returns cut at goal switches.
-            r_g = maxcos(goal[:-1], deter[1:])
-            nxt = (index[1:], rest[1:], goal[:-1])  # x_next = [f_{t+1}, eta_t]
-            v_g_next = self.worker_critic.value_onehot(*nxt)
-            ret_g = worker_returns(r_g, icont, v_g_next, update[1:], ac.gamma, ac.lam)
-            v_g = dist_g.mean
-            adv_w = hc.worker_goal_weight * (ret_g - v_g) / self.worker_norm.update(ret_g)
-            ret_e = None
-            if dist_e is not None:
-                v_e_next = self.worker_extr_critic.value_onehot(*nxt)
-                ret_e = worker_returns(reward, cont, v_e_next, update[1:], ac.gamma, ac.lam)
-                scale = self.worker_extr_norm.update(ret_e)
-                adv_w = adv_w + hc.worker_extr_weight * (ret_e - dist_e.mean) / scale
-            # Manager: extrinsic (with B_M) and exploration returns over its segments.
-            last = (index[-1:], rest[-1:])
-            v_m = torch.cat([dist_m.mean, self.manager_critic.value_onehot(*last)], 0)
-            b_m, b_short, b_event = self.bootstrap(traj)
-            ret_m = manager_returns(reward, cont, v_m, update, b_m, ac.gamma, ac.lam)
-            r_x = self.goal_ae.novelty(deter[1:])
-            v_x = torch.cat([dist_x.mean, self.expl_critic.value_onehot(*last)], 0)
-            ret_x = manager_returns(r_x, icont, v_x, update, v_x[-1], ac.gamma, ac.lam)
-            adv_m = hc.manager_extr_weight * (ret_m - v_m[:-1]) / self.manager_norm.update(ret_m)
-            scale = self.expl_norm.update(ret_x)
-            adv_m = adv_m + hc.manager_expl_weight * (ret_x - v_x[:-1]) / scale
+        with self._autocast():  # bf16 forward passes (train.precision)
+            traj = self.imagine(start, hc.horizon, policy_grad=True)
+            feat, deter, goal, update = traj["feat"], traj["deter"], traj["goal"], traj["update"]
+            # Every head and critic reads z through its one-hot indices (MLP.forward_sparse):
+            # x = [z, rest], rest = [h, m], and the worker critic's x = [z, rest, goal].
+            Z = self.wm.rssm.zsize
+            index, z, rest = traj["stoch_index"], feat[..., :Z], feat[..., Z:]
+            now = (index[:-1], z[:-1], rest[:-1])  # states 0..H-1
+            # One pass with gradients per critic on states 0..H-1; its mean is also the value.
+            dist_g = self.worker_critic.dist(*now, goal[:-1])
+            dist_m = self.manager_critic.dist(*now)
+            dist_x = self.expl_critic.dist(*now)
+            dist_e = None
+            if hc.worker_extr_weight > 0:
+                dist_e = self.worker_extr_critic.dist(*now, goal[:-1])
+            with torch.no_grad():
+                reward = self.wm.heads["reward"].forward_onehot(index[1:], rest[1:]).mean  # [H, N]
+                cont = self.wm.heads["cont"].forward_onehot(index[1:], rest[1:]).mean
+                start_cont = 1.0 - batch["is_terminal"].float().flatten(0, 1)
+                cont_all = torch.cat([start_cont[None], cont], 0)
+                weight = discount_weights(cont_all, ac.gamma)[:-1]  # [H, N] for states 0..H-1
+                # Intrinsic streams (goal reaching, exploration) are not cut by episode ends: a
+                # dense positive bonus that stops at termination would teach both policies to
+                # avoid ending the episode, success included
+                # (hierarchy.intrinsic_through_terminals).
+                icont = torch.ones_like(cont) if hc.intrinsic_through_terminals else cont
+                # Worker: goal-reaching reward under the goal active during the transition, one
+                # critic per reward (Director), returns cut at goal switches.
+                r_g = maxcos(goal[:-1], deter[1:])
+                nxt = (index[1:], rest[1:], goal[:-1])  # x_next = [f_{t+1}, eta_t]
+                v_g_next = self.worker_critic.value_onehot(*nxt)
+                ret_g = worker_returns(r_g, icont, v_g_next, update[1:], ac.gamma, ac.lam)
+                v_g = dist_g.mean
+                adv_w = hc.worker_goal_weight * (ret_g - v_g) / self.worker_norm.update(ret_g)
+                ret_e = None
+                if dist_e is not None:
+                    v_e_next = self.worker_extr_critic.value_onehot(*nxt)
+                    ret_e = worker_returns(reward, cont, v_e_next, update[1:], ac.gamma, ac.lam)
+                    scale = self.worker_extr_norm.update(ret_e)
+                    adv_w = adv_w + hc.worker_extr_weight * (ret_e - dist_e.mean) / scale
+                # Manager: extrinsic (with B_M) and exploration returns over its segments.
+                last = (index[-1:], rest[-1:])
+                v_m = torch.cat([dist_m.mean, self.manager_critic.value_onehot(*last)], 0)
+                b_m, b_short, b_event = self.bootstrap(traj)
+                ret_m = manager_returns(reward, cont, v_m, update, b_m, ac.gamma, ac.lam)
+                r_x = self.goal_ae.novelty(deter[1:])
+                v_x = torch.cat([dist_x.mean, self.expl_critic.value_onehot(*last)], 0)
+                ret_x = manager_returns(r_x, icont, v_x, update, v_x[-1], ac.gamma, ac.lam)
+                adv_m = (
+                    hc.manager_extr_weight * (ret_m - v_m[:-1]) / self.manager_norm.update(ret_m)
+                )
+                scale = self.expl_norm.update(ret_x)
+                adv_m = adv_m + hc.manager_expl_weight * (ret_x - v_x[:-1]) / scale
 
         # Worker: REINFORCE on every step (discrete), entropy regulariser (DreamerV3). The
         # policies' outputs come from the rollout itself (imagine(policy_grad=True)).
@@ -534,16 +537,17 @@ class HierarchicalAgent(nn.Module):
         nn.utils.clip_grad_norm_(params, ac.grad_clip)
         self.actor_opt.step()
 
-        states = (index[:-1], rest[:-1])
-        loss_c = (
-            self.worker_critic.loss(dist_g, ret_g, weight, *states, goal[:-1])
-            + self.manager_critic.loss(dist_m, ret_m, weight, *states)
-            + self.expl_critic.loss(dist_x, ret_x, weight, *states)
-        )
-        if dist_e is not None:
-            loss_c = loss_c + self.worker_extr_critic.loss(
-                dist_e, ret_e, weight, *states, goal[:-1]
+        with self._autocast():  # the slow critics' forward passes
+            states = (index[:-1], rest[:-1])
+            loss_c = (
+                self.worker_critic.loss(dist_g, ret_g, weight, *states, goal[:-1])
+                + self.manager_critic.loss(dist_m, ret_m, weight, *states)
+                + self.expl_critic.loss(dist_x, ret_x, weight, *states)
             )
+            if dist_e is not None:
+                loss_c = loss_c + self.worker_extr_critic.loss(
+                    dist_e, ret_e, weight, *states, goal[:-1]
+                )
         self.critic_opt.zero_grad(set_to_none=True)
         loss_c.backward()
         params = [p for g in self.critic_opt.param_groups for p in g["params"]]

@@ -101,3 +101,13 @@ def test_training_eval_json_counts_for_its_setting(tmp_path, fake_run):
     table = success_table(runs, 500, ["single", "repeat"])
     assert table[("s2hwm", "repeat")].rates == {0: 0.25}
     assert table[("s2hwm", "single")].n == 0
+
+
+def test_curves_drop_episodes_that_straddle_the_prefill_end():
+    from s2hwm.analysis.curves import straddles_prefill
+
+    prefill = 2000
+    assert not straddles_prefill({"step": 1900, "episode/length": 300}, prefill)  # prefill
+    assert straddles_prefill({"step": 2100, "episode/length": 300}, prefill)  # started at 1800
+    assert not straddles_prefill({"step": 2400, "episode/length": 300}, prefill)  # agent's
+    assert not straddles_prefill({"step": 2100, "fps": 5.0}, prefill)  # not an episode row

@@ -51,13 +51,21 @@ def binned(steps: np.ndarray, values: np.ndarray, edges: np.ndarray) -> np.ndarr
     return out
 
 
+def straddles_prefill(row: dict, prefill: int) -> bool:
+    """A training episode that started in the prefill and ended after it: its actions were
+    mostly the prefill policy's (the oracle's, at the end of the prefill), so it is neither a
+    prefill point (it ends outside the grey region) nor an agent point; it is left out."""
+    length = row.get("episode/length")
+    return length is not None and row["step"] > prefill and row["step"] - length < prefill
+
+
 def seed_curves(
     runs: list[Run], train_key: str, eval_key: str, edges: np.ndarray
 ) -> tuple[np.ndarray, str]:
     """[seeds, bins] curves of one method, from training episodes (or eval points if none)."""
     curves, source = [], "training episodes"
     for run in runs:
-        rows = read_metrics(run.path)
+        rows = [r for r in read_metrics(run.path) if not straddles_prefill(r, run.prefill)]
         steps, values = metric_series(rows, train_key)
         if steps.size == 0:
             steps, values = metric_series(rows, eval_key)

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import os
 import time
 
 import numpy as np
@@ -145,3 +146,30 @@ def test_prune_keeps_files_needed_by_kept_checkpoints(tmp_path):
     replay.prune(keep_from=48)  # rows >= 32 may still be needed
     starts = sorted(int(p.stem.split("_")[1]) for p in tmp_path.glob("chunk_*.npz"))
     assert starts == [32, 40, 48, 56]
+
+
+def _rss_bytes() -> int:
+    with open("/proc/self/statm") as f:
+        return int(f.read().split()[1]) * os.sysconf("SC_PAGE_SIZE")
+
+
+@pytest.mark.skipif(not os.path.exists("/proc/self/statm"), reason="needs /proc")
+def test_replay_storage_is_committed_only_where_written():
+    """A replay reserves capacity x obs bytes (GBs for images); the pages must stay
+    uncommitted until written, also with malloc's mmap off (agents.agent.keep_freed_memory)
+    and a replay freed before it with other memory allocated after it (a reused process)."""
+    from s2hwm.agents.agent import keep_freed_memory
+    from s2hwm.training.replay import lazy_zeros
+
+    keep_freed_memory()
+    shape = (1, 120_000, 4, 64, 64)  # ~2 GB of uint8
+    first = lazy_zeros(shape, np.uint8)
+    first[0, :10] = 1
+    pin = np.ones(1 << 20)  # allocated after it: the heap cannot shrink below this
+    del first
+    before = _rss_bytes()
+    arr = lazy_zeros(shape, np.uint8)
+    arr[0, :1000] = 7  # 16 MB written
+    grown = _rss_bytes() - before
+    assert (arr[0, :1000] == 7).all() and arr[0, 1000:1010].max() == 0 and pin[0] == 1
+    assert grown < 200 * 2**20, f"{grown / 2**20:.0f} MB resident after writing 16 MB"

@@ -211,7 +211,14 @@ def run_sweep(
         while queue or running:
             while queue and len(running) < limit:
                 run = queue.pop(0)
-                opts = {"num_cpus": run.threads, "num_gpus": run.gpus, "max_retries": 0}
+                # max_calls=1: a fresh worker process per run, so no run inherits the memory
+                # (replay, allocator caches) or torch thread settings of the previous one.
+                opts = {
+                    "num_cpus": run.threads,
+                    "num_gpus": run.gpus,
+                    "max_retries": 0,
+                    "max_calls": 1,
+                }
                 running[remote.options(**opts).remote(run)] = run
                 log(f"[sweep] start {run.name}")
             ready, _ = ray.wait(list(running), num_returns=1, timeout=min(progress_every, 5.0))

@@ -14,6 +14,7 @@ copies each file's overlap with the wanted range `[count - size, count)`.
 
 from __future__ import annotations
 
+import mmap
 import os
 import re
 from pathlib import Path
@@ -27,6 +28,18 @@ _FILE_RE = re.compile(r"^(chunk|partial)_(\d+)_(\d+)\.npz$")
 
 class ReplayError(RuntimeError):
     """Replay files missing or inconsistent with the checkpoint."""
+
+
+def lazy_zeros(shape: tuple[int, ...], dtype) -> np.ndarray:
+    """A zero array in its own anonymous memory map: the kernel commits its pages only when
+    they are written, and returns them when the array is freed. (np.zeros goes through malloc,
+    and with malloc's mmap turned off, agents.agent.keep_freed_memory, a process that already
+    freed a replay gets its next one from the heap and memsets all of it: 8 GB resident at
+    once for 500k 4 x 64 x 64 observations.)"""
+    count = int(np.prod(shape, dtype=np.int64))
+    dtype = np.dtype(dtype)
+    buf = mmap.mmap(-1, max(1, count * dtype.itemsize))
+    return np.frombuffer(buf, dtype=dtype, count=count).reshape(shape)
 
 
 def atomic_savez(path: Path, arrays: dict[str, np.ndarray]) -> None:
@@ -60,7 +73,7 @@ class Replay:
         self.chunk = max(1, min(chunk // num_streams, self.capacity))
         self.spec = {k: (tuple(shape), np.dtype(dtype)) for k, (shape, dtype) in spec.items()}
         self.data = {
-            k: np.zeros((num_streams, self.capacity, *shape), dtype)
+            k: lazy_zeros((num_streams, self.capacity, *shape), dtype)
             for k, (shape, dtype) in self.spec.items()
         }
         self.count = 0  # vector steps added since the start of the run

@@ -203,7 +203,9 @@ def run_sweep(
     else:  # an existing cluster (or a ray:// client): its own resources and dashboard
         ray.init(address=address)
     try:
-        remote = ray.remote(train_one)
+        # max_calls=1: a fresh worker process per run, so no run inherits the memory (replay,
+        # allocator caches) or the torch thread settings of the previous one.
+        remote = ray.remote(max_calls=1)(train_one)
         limit = max_concurrent or len(todo)
         queue, running = list(todo), {}
         total, done = len(todo), 0
@@ -211,14 +213,7 @@ def run_sweep(
         while queue or running:
             while queue and len(running) < limit:
                 run = queue.pop(0)
-                # max_calls=1: a fresh worker process per run, so no run inherits the memory
-                # (replay, allocator caches) or torch thread settings of the previous one.
-                opts = {
-                    "num_cpus": run.threads,
-                    "num_gpus": run.gpus,
-                    "max_retries": 0,
-                    "max_calls": 1,
-                }
+                opts = {"num_cpus": run.threads, "num_gpus": run.gpus, "max_retries": 0}
                 running[remote.options(**opts).remote(run)] = run
                 log(f"[sweep] start {run.name}")
             ready, _ = ray.wait(list(running), num_returns=1, timeout=min(progress_every, 5.0))

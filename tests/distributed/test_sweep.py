@@ -51,7 +51,11 @@ def test_plan_names_runs_like_train_and_status(tmp_path):
     (run.run_dir / "checkpoints" / "ckpt_0000000300.zip").write_bytes(b"")
     assert run_status(run) == "partial"  # trained, but the requested eval is missing
     (run.run_dir / "eval").mkdir()
-    (run.run_dir / "eval" / "single_300.json").write_text(json.dumps({"success_rate": 1.0}))
+    short = {"setting": "single", "success_rate": 1.0, "episodes": 1}  # training's periodic eval
+    (run.run_dir / "eval" / "step_300.json").write_text(json.dumps(short))
+    assert run_status(run) == "partial"  # fewer episodes than the sweep asks for (2)
+    full = {"setting": "single", "success_rate": 1.0, "episodes": 2}
+    (run.run_dir / "eval" / "single_300.json").write_text(json.dumps(full))
     assert run_status(run) == "done"
     (run.run_dir / DONE).write_text(json.dumps({"step": 300}))
     assert run_status(run) == "done"

@@ -22,7 +22,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from s2hwm.analysis.rundirs import checkpoint_steps, last_step, read_eval
+from s2hwm.analysis.rundirs import checkpoint_steps, eval_episode_count, last_step, read_eval
 from s2hwm.config import make_config, merge_overrides
 
 DONE = "done"  # marker file: the run reached train.steps and its requested evals exist
@@ -115,7 +115,12 @@ def run_status(run: SweepRun) -> str:
 def _evals_missing(run: SweepRun, step: int) -> list[str]:
     if run.eval_episodes <= 0:
         return []
-    return [s for s in run.eval_settings if read_eval(run.run_dir, s, step) is None]
+    missing = []
+    for setting in run.eval_settings:  # training's own periodic eval counts if it is as long
+        result = read_eval(run.run_dir, setting, step)
+        if result is None or eval_episode_count(result) < run.eval_episodes:
+            missing.append(setting)
+    return missing
 
 
 def train_one(run: SweepRun) -> dict[str, Any]:

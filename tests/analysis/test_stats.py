@@ -111,3 +111,12 @@ def test_curves_drop_episodes_that_straddle_the_prefill_end():
     assert straddles_prefill({"step": 2100, "episode/length": 300}, prefill)  # started at 1800
     assert not straddles_prefill({"step": 2400, "episode/length": 300}, prefill)  # agent's
     assert not straddles_prefill({"step": 2100, "fps": 5.0}, prefill)  # not an episode row
+
+
+def test_curve_bins_have_the_prefill_end_as_an_edge():
+    from s2hwm.analysis.curves import step_edges
+
+    edges = step_edges(4000, 2000, 5)
+    assert 2000 in edges and edges[0] == 0 and edges[-1] == 4000 and len(edges) == 6
+    assert (np.diff(edges) > 0).all()
+    assert np.allclose(step_edges(4000, 0, 4), [0, 1000, 2000, 3000, 4000])

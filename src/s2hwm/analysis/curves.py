@@ -51,6 +51,16 @@ def binned(steps: np.ndarray, values: np.ndarray, edges: np.ndarray) -> np.ndarr
     return out
 
 
+def step_edges(max_step: int, prefill: int, bins: int) -> np.ndarray:
+    """Bin edges over [0, max_step] with the prefill end as one of them, so that no bin mixes
+    prefill episodes with the agent's (each bin's mean is drawn at its end)."""
+    if 0 < prefill < max_step:
+        first = int(np.clip(round(bins * prefill / max_step), 1, bins - 1))
+        head = np.linspace(0, prefill, first + 1)
+        return np.concatenate([head, np.linspace(prefill, max_step, bins - first + 1)[1:]])
+    return np.linspace(0, max_step, bins + 1)
+
+
 def straddles_prefill(row: dict, prefill: int) -> bool:
     """A training episode that started in the prefill and ended after it: its actions were
     mostly the prefill policy's (the oracle's, at the end of the prefill), so it is neither a
@@ -116,9 +126,9 @@ def plot_learning_curves(
         for r in by_method[m]
     )
     bins = int(np.clip(episodes // 5, 5, bins))
-    edges = np.linspace(0, max_step, bins + 1)
-    centres = edges[1:]
     prefill = max((r.prefill for m in methods for r in by_method[m]), default=0)
+    edges = step_edges(max_step, prefill, bins)
+    centres = edges[1:]  # a bin's mean is drawn at its end
 
     fig, axes = plt.subplots(1, len(PANELS), figsize=(6 * len(PANELS), 4.2))
     for ax, (title, ylabel, train_key, eval_key, scale) in zip(axes, PANELS):

@@ -105,7 +105,11 @@ def plot_timeline(
         elif kind == "code":
             c = code.reshape(-1)
             ax.step(np.arange(len(c)), c, where="mid", color="tab:purple", lw=1.5)
-            for b in bounds if bounds is not None else []:
+            # Label the code where it changes (at t = 0 and where an update picked a new
+            # one): a label at every accepted update overprints into a smear when they are
+            # dense.
+            changes = [t for t in range(len(c)) if t == 0 or c[t] != c[t - 1]]
+            for b in changes:
                 ax.annotate(
                     f"{int(c[b]):02d}",
                     (b, c[b]),

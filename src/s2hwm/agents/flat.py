@@ -132,20 +132,21 @@ class FlatActorCritic(nn.Module):
         traj = self.imagine(wm, start)
         feat = traj["feat"]  # [H+1, N, F]
         H = feat.shape[0] - 1
-        sfeat = autocast_input(feat.detach())  # one cast for the heads reading fixed features
         sparse = self.reinforce and "stoch_index" in traj
-        if sparse:  # no-grad heads read z through its one-hot indices (onehot_linear)
-            index, rest = traj["stoch_index"], sfeat[..., wm.rssm.zsize :]
+        Z = wm.rssm.zsize
+        if sparse:  # heads and critic read z through its one-hot indices (MLP.forward_sparse)
+            index = traj["stoch_index"]
+            rest = autocast_input(feat[..., Z:].detach())  # one cast, of the dense part only
             reward = wm.heads["reward"].forward_onehot(index[1:], rest[1:]).mean  # [H, N]
             cont = wm.heads["cont"].forward_onehot(index[1:], rest[1:]).mean
         else:
+            sfeat = autocast_input(feat.detach())  # one cast for the heads on fixed features
             reward = wm.heads["reward"](feat[1:]).mean  # [H, N]
             cont = wm.heads["cont"](feat[1:]).mean
         cont_all = torch.cat([start_cont.float().unsqueeze(0), cont], 0)  # [H+1, N]
         weight = discount_weights(cont_all.detach(), cfg.gamma)[:H]
 
         if sparse:  # trained on s_0..s_{H-1}
-            Z = wm.rssm.zsize
             critic_dist = self.critic.forward_sparse(index[:H], feat[:H, :, :Z], rest[:H])
         else:
             critic_dist = self.critic(sfeat[:H])

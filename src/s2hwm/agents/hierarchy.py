@@ -340,10 +340,7 @@ class HierarchicalAgent(nn.Module):
         def switch(feat, index, accept, keep_out: bool, t: int):
             """New codes and goals on the accepting rows. -> code [N], goal [N, D]"""
             rows = accept.nonzero().squeeze(-1)
-            if index is None:
-                m_out = self.manager(feat[rows])
-            else:
-                m_out = self.manager.forward_sparse(index[rows], feat[rows, :Z], feat[rows, Z:])
+            m_out = self.manager.forward_sparse(index[rows], feat[rows, :Z], feat[rows, Z:])
             u = torch.rand(rows.shape[0], device=dev)
             new_code = cdf_index(unimix_probs(m_out.detach(), unimix), u)
             new_goal = goal_table[new_code]  # goals are worker inputs, not trained through it

@@ -8,7 +8,7 @@ import pytest
 import torch
 
 from s2hwm.agents import make_agent
-from s2hwm.agents.hierarchy import GoalAutoencoder, HierarchicalAgent
+from s2hwm.agents.hierarchy import GoalAutoencoder, HierarchicalAgent, next_values
 from s2hwm.config import make_config
 from s2hwm.envs.toy import KeyDoor
 from s2hwm.events.acceptance import accept_manager
@@ -131,6 +131,30 @@ def test_bootstrap_omega_extremes():
             assert b_event is None and torch.equal(b_m, b_short)
         else:
             assert torch.allclose(b_m, (1 - omega) * b_short + omega * b_event)
+
+
+def test_worker_bootstrap_values_reuse_the_critic_pass():
+    """next_values: V([f_{t+1}, eta_t]) for every t, recomputed only at goal switches."""
+    agent, _ = agent_for("s2hwm", events={"manager_min_gap": 2, "manager_max_gap": 3})
+    post, *_ = agent.wm.loss(batch())
+    start = {k: v.detach().flatten(0, 1) for k, v in post.items()}
+    traj = agent.imagine(start, 8)
+    Z = agent.wm.rssm.zsize
+    index, z, rest = traj["stoch_index"], traj["feat"][..., :Z], traj["feat"][..., Z:]
+    goal, update = traj["goal"], traj["update"]
+    assert update[1:-1].any() and not update[1:-1].all()  # switches and carried goals
+    critic = agent.worker_critic
+    with torch.no_grad():  # the twohot output layer starts at zero: give it values to compare
+        for w in critic.net.parameters():
+            w.normal_(0.0, 0.3)
+    dist = critic.dist(index[:-1], z[:-1], rest[:-1], goal[:-1])
+    full = critic.value_onehot(index[1:], rest[1:], goal[:-1])  # every x_next directly
+    got = next_values(critic, dist, index, rest, goal, update)
+    assert got.shape == full.shape
+    assert torch.allclose(got, full, rtol=1e-5, atol=1e-6)
+    # At a switch, x_next keeps the old goal: it is not the critic's value of state t+1.
+    t, n = update[1:-1].nonzero(as_tuple=True)
+    assert not torch.allclose(got[t, n], dist.mean[t + 1, n].detach())
 
 
 def test_train_step_metrics_and_checkpoint_roundtrip(tmp_path):

@@ -397,20 +397,25 @@ class HierarchicalAgent(nn.Module):
             traj["manager_at"] = (torch.cat(m_t), torch.cat(m_rows))
         return traj
 
-    def bootstrap(self, traj: dict[str, Tensor]) -> tuple[Tensor, Tensor, Tensor | None]:
-        """Eq. (manager-bootstrap): (B_M, B_short, B_event) at the imagination horizon [N]."""
+    def bootstrap(
+        self, traj: dict[str, Tensor], b_short: Tensor | None = None
+    ) -> tuple[Tensor, Tensor, Tensor | None]:
+        """Eq. (manager-bootstrap): (B_M, B_short, B_event) at the imagination horizon [N].
+
+        b_short: the manager critic's value of the last imagined state, if already computed.
+        """
         cfg = self.cfg
-        b_short = self.manager_critic.value(traj["feat"][-1])
+        Z = self.wm.rssm.zsize
+        rest_H = traj["feat"][-1][:, Z:]  # [h_H, m_H]: deter and retained context
+        if b_short is None:
+            b_short = self.manager_critic.value_onehot(traj["stoch_index"][-1], rest_H)
         b_event = None
         if self.use_etm and cfg.etm.omega > 0:
-            z_H, h_H = traj["stoch"][-1], traj["deter"][-1]
             m_H = traj.get("context")
             m_H = m_H[-1] if m_H is not None else None
-            chain = self.etm.chain(z_H, m_H, cfg.etm.chain)
-            end = {"stoch": chain["z"][-1], "deter": h_H}
-            if m_H is not None:
-                end["context"] = m_H
-            v_end = self.manager_critic.value(self.wm.feat(end))
+            chain = self.etm.chain(traj["stoch"][-1], m_H, cfg.etm.chain)
+            # Terminal state of the chain: z from the last event step, h_H and m_H retained.
+            v_end = self.manager_critic.value_onehot(chain["index"][-1], rest_H)
             b_event = event_bootstrap(
                 chain["reward"], chain["duration"], v_end, cfg.actor_critic.gamma, chain["cont"]
             )
@@ -488,21 +493,22 @@ class HierarchicalAgent(nn.Module):
                 # Worker: goal-reaching reward under the goal active during the transition, one
                 # critic per reward (Director), returns cut at goal switches.
                 r_g = maxcos(goal[:-1], deter[1:])
-                nxt = (index[1:], rest[1:], goal[:-1])  # x_next = [f_{t+1}, eta_t]
-                v_g_next = self.worker_critic.value_onehot(*nxt)
+                v_g_next = next_values(self.worker_critic, dist_g, index, rest, goal, update)
                 ret_g = worker_returns(r_g, icont, v_g_next, update[1:], ac.gamma, ac.lam)
                 v_g = dist_g.mean
                 adv_w = hc.worker_goal_weight * (ret_g - v_g) / self.worker_norm.update(ret_g)
                 ret_e = None
                 if dist_e is not None:
-                    v_e_next = self.worker_extr_critic.value_onehot(*nxt)
+                    v_e_next = next_values(
+                        self.worker_extr_critic, dist_e, index, rest, goal, update
+                    )
                     ret_e = worker_returns(reward, cont, v_e_next, update[1:], ac.gamma, ac.lam)
                     scale = self.worker_extr_norm.update(ret_e)
                     adv_w = adv_w + hc.worker_extr_weight * (ret_e - dist_e.mean) / scale
                 # Manager: extrinsic (with B_M) and exploration returns over its segments.
                 last = (index[-1:], rest[-1:])
                 v_m = torch.cat([dist_m.mean, self.manager_critic.value_onehot(*last)], 0)
-                b_m, b_short, b_event = self.bootstrap(traj)
+                b_m, b_short, b_event = self.bootstrap(traj, v_m[-1])
                 ret_m = manager_returns(reward, cont, v_m, update, b_m, ac.gamma, ac.lam)
                 r_x = self.goal_ae.novelty(deter[1:])
                 v_x = torch.cat([dist_x.mean, self.expl_critic.value_onehot(*last)], 0)
@@ -625,6 +631,24 @@ class HierarchicalAgent(nn.Module):
             self.etm.opt.load_state_dict(data["etm_opt"])
 
 
+@torch.no_grad()
+def next_values(critic: Critic, dist, index: Tensor, rest: Tensor, goal: Tensor, update: Tensor):
+    """V(x_next) = V([f_{t+1}, eta_t]) for t = 0..H-1, the worker critics' bootstrap. [H, N]
+
+    dist: the critic's distribution on x_t = [f_t, eta_t], t < H; index [H+1, N, S], rest
+    [H+1, N, R] (f = [z, rest], z by index), goal [H+1, N, D], update [H+1, N] (goal switch).
+    Where the goal does not switch at t + 1 < H, x_next is x_{t+1} and its value is
+    dist.mean[t + 1]; the critic runs only at switches and at the horizon.
+    """
+    v = dist.mean.detach()
+    last = critic.value_onehot(index[-1], rest[-1], goal[-2]).to(v.dtype)
+    v_next = torch.cat([v[1:], last[None]], 0)
+    t, n = update[1:-1].nonzero(as_tuple=True)  # switches at states 1..H-1
+    if t.numel():
+        v_next[t, n] = critic.value_onehot(index[t + 1, n], rest[t + 1, n], goal[t, n]).to(v.dtype)
+    return v_next
+
+
 def _mean_gap(boundary: Tensor) -> float:
     """Mean number of steps between consecutive accepted boundaries (0 if there are none)."""
     B, T = boundary.shape
@@ -641,4 +665,10 @@ def make_hierarchical_agent(cfg: Config, obs_space: gym.Space, act_space: gym.Sp
     return HierarchicalAgent(cfg, obs_space, act_space)
 
 
-__all__ = ["Critic", "GoalAutoencoder", "HierarchicalAgent", "make_hierarchical_agent"]
+__all__ = [
+    "Critic",
+    "GoalAutoencoder",
+    "HierarchicalAgent",
+    "make_hierarchical_agent",
+    "next_values",
+]

@@ -69,23 +69,40 @@ class Corridor(gym.Env):
 
 
 class KeyDoor(gym.Env):
-    """1-D corridor with the key at cell `key` and the door at the last cell; start at 0.
+    """1-D corridor with the key at cell `key` and the door at cell `door` (default: the last).
 
     Actions 0 left, 1 right. Observation: float32 [one-hot position (length), key flag].
-    Reward 1 (terminated) on the door cell with the key; truncated after 4 x length steps.
-    By default the key is at cell 0 and the start at cell 2, so the agent must first walk away
-    from the door.
+    Reward 1 (terminated) on the door cell with the key; a visit without the key is an
+    ordinary step. Truncated after 4 x length steps. By default the key is at cell 0 and the
+    start at cell 2, so the agent must first walk away from the door. With the key beyond the
+    door (e.g. start 0, door 2, key 7) the way to the key passes the door without it, so what
+    happens at the door depends on the stage even in the agent's own successful episodes.
     """
 
     metadata = {"render_modes": []}
 
-    def __init__(self, length: int = 6, key: int = 0, start: int = 2, max_steps: int | None = None):
-        if length < 3 or not (0 <= key < length - 1) or not (0 <= start < length - 1):
+    def __init__(
+        self,
+        length: int = 6,
+        key: int = 0,
+        start: int = 2,
+        max_steps: int | None = None,
+        door: int | None = None,
+    ):
+        door = length - 1 if door is None else door
+        if (
+            length < 3
+            or not (0 <= door < length)
+            or not (0 <= key < length)
+            or not (0 <= start < length)
+            or door in (key, start)
+        ):
             raise ValueError(
-                f"bad KeyDoor layout (length={length}, key={key}, start={start}); allowed: "
-                "length >= 3, 0 <= key, start < length - 1"
+                f"bad KeyDoor layout (length={length}, key={key}, start={start}, door={door}); "
+                "allowed: length >= 3, key, start and door in 0..length-1, the door on neither "
+                "the key nor the start"
             )
-        self.length, self.key, self.start = int(length), int(key), int(start)
+        self.length, self.key, self.start, self.door = int(length), int(key), int(start), door
         self.max_steps = int(max_steps or 4 * length)
         self.observation_space = spaces.Box(0.0, 1.0, (self.length + 1,), np.float32)
         self.action_space = spaces.Discrete(2)
@@ -111,6 +128,6 @@ class KeyDoor(gym.Env):
         self.t += 1
         if self.pos == self.key:
             self.has_key = True
-        done = self.has_key and self.pos == self.length - 1
+        done = self.has_key and self.pos == self.door
         truncated = (not done) and self.t >= self.max_steps
         return self._obs(), 1.0 if done else 0.0, done, truncated, self._info(done)

@@ -19,9 +19,9 @@ from torch import Tensor, nn
 
 from s2hwm.events.acceptance import accept_etm
 from s2hwm.events.segments import etm_segments, gather_time
+from s2hwm.nets.layers import onehot_linear
 from s2hwm.nets.distributions import (
     categorical_kl,
-    onehot_mode,
     symexp,
     symlog,
     twohot_expectation,
@@ -55,7 +55,7 @@ class ETM(nn.Module):
         self.stoch, self.classes = stoch, classes
         self.modes = cfg.modes
         self.unimix = unimix
-        zdim = stoch * classes
+        zdim = self.zdim = stoch * classes
         xdim = zdim + context_size
         self.context_size = context_size
         self.prior_net = nn.Sequential(mlp(xdim, cfg.units, 1), nn.Linear(cfg.units, cfg.modes))
@@ -80,15 +80,45 @@ class ETM(nn.Module):
         parts = [z.detach()] + ([m.detach()] if m is not None and self.context_size else [])
         return torch.cat(parts, -1)
 
-    def prior_logits(self, x: Tensor) -> Tensor:
-        return unimix_logp(self.prior_net(x), self.unimix)
+    def z_index(self, z: Tensor) -> Tensor:
+        """Flat positions of the ones of a one-hot z [..., stoch * classes] -> int64 [..., stoch].
 
-    def post_logits(self, x: Tensor, z_next: Tensor) -> Tensor:
-        return unimix_logp(self.post_net(torch.cat([x, z_next], -1)), self.unimix)
+        z_tau is always one-hot here (a posterior sample, or the argmax one-hot of a chained
+        prediction), so the first layers read it as a gather-sum of weight columns
+        (`onehot_linear`, same maths) instead of a dense product with a mostly-zero vector.
+        """
+        S, C = self.stoch, self.classes
+        z = z.detach().reshape(*z.shape[:-1], S, C)
+        return z.argmax(-1) + torch.arange(S, device=z.device) * C
 
-    def heads(self, x: Tensor, u: Tensor) -> dict[str, Tensor]:
+    def _first(self, linear: nn.Linear, x: Tensor, index: Tensor | None, *more: Tensor) -> Tensor:
+        """linear([x, *more]); with `index`, the z part of x [..., Z] is read by its indices."""
+        if index is None:
+            return linear(torch.cat([x, *more], -1) if more else x)
+        Z, W = self.stoch * self.classes, linear.weight
+        lead = x.shape[:-1]
+        pre = onehot_linear(index.reshape(-1, self.stoch), W[:, :Z], x[..., :Z].reshape(-1, Z))
+        pre = pre.view(*lead, -1) + linear.bias
+        col = Z
+        for part in (x[..., Z:], *more):
+            if part.shape[-1]:
+                pre = pre + F.linear(part, W[:, col : col + part.shape[-1]])
+            col += part.shape[-1]
+        return pre
+
+    def prior_logits(self, x: Tensor, index: Tensor | None = None) -> Tensor:
+        """x [..., X] (index: z's one-hot positions [..., S], optional) -> log p(u | x) [..., U]"""
+        mlp_, out = self.prior_net
+        return unimix_logp(out(mlp_[1:](self._first(mlp_[0], x, index))), self.unimix)
+
+    def post_logits(self, x: Tensor, z_next: Tensor, index: Tensor | None = None) -> Tensor:
+        """x [..., X], z_next [..., Z] probabilities -> log q(u | x, z_next) [..., U]"""
+        mlp_, out = self.post_net
+        return unimix_logp(out(mlp_[1:](self._first(mlp_[0], x, index, z_next))), self.unimix)
+
+    def heads(self, x: Tensor, u: Tensor, index: Tensor | None = None) -> dict[str, Tensor]:
         """Eq. (etm-transition): logits of z^, duration and reward, and continuation logit."""
-        feat = self.body(torch.cat([x, u], -1))
+        feat = self.body[1:](self._first(self.body[0], x, index, u))
         z_logits = self.z_head(feat).reshape(*feat.shape[:-1], self.stoch, self.classes)
         return {
             "z": unimix_logp(z_logits, self.unimix),
@@ -98,32 +128,42 @@ class ETM(nn.Module):
         }
 
     @torch.no_grad()
-    def predict(self, x: Tensor) -> dict[str, Tensor]:
+    def predict(self, x: Tensor, index: Tensor | None = None) -> dict[str, Tensor]:
         """One imagined event step with the prior's most probable mode.
 
-        x: [N, X] -> z (one-hot of the most probable class per latent) [N, stoch * classes],
-        duration [N] (expected, at least 1), reward [N], cont [N] probability.
+        x: [N, X] (index: z's one-hot positions [N, S], optional) -> z (one-hot of the most
+        probable class per latent) [N, stoch * classes], its `index` [N, S], duration [N]
+        (expected, at least 1), reward [N], cont [N] probability.
         """
-        mode = self.prior_logits(x).argmax(-1)
+        mode = self.prior_logits(x, index).argmax(-1)
         u = F.one_hot(mode, self.modes).float()
-        out = self.heads(x, u)
-        z = onehot_mode(out["z"]).flatten(-2)
+        out = self.heads(x, u, index)
+        cls = out["z"].argmax(-1)  # [N, S]
+        S, C = self.stoch, self.classes
+        z = F.one_hot(cls, C).to(out["z"].dtype).flatten(-2)
         dur = twohot_expectation(out["duration"], 0.0, float(self.max_len)).clamp(min=1.0)
         rew = symexp(twohot_expectation(out["reward"]))
-        return {"z": z, "duration": dur, "reward": rew, "cont": torch.sigmoid(out["cont"])}
+        return {
+            "z": z,
+            "index": cls + torch.arange(S, device=cls.device) * C,
+            "duration": dur,
+            "reward": rew,
+            "cont": torch.sigmoid(out["cont"]),
+        }
 
     @torch.no_grad()
     def chain(self, z0: Tensor, m: Tensor | None, steps: int) -> dict[str, Tensor]:
         """K chained event steps from x_0 = [z0, m] with the context m retained (DESIGN.md 7).
 
-        z0: [N, stoch * classes], m: [N, d] -> z [K, N, Z], duration/reward/cont [K, N].
+        z0: one-hot [N, stoch * classes], m: [N, d] -> z [K, N, Z], index [K, N, S],
+        duration/reward/cont [K, N].
         """
-        z = z0
+        z, index = z0, self.z_index(z0)
         outs = []
         for _ in range(steps):
-            out = self.predict(self.event_state(z, m))
+            out = self.predict(self.event_state(z, m), index)
             outs.append(out)
-            z = out["z"]
+            z, index = out["z"], out["index"]
         return {k: torch.stack([o[k] for o in outs]) for k in outs[0]}
 
     # ------------------------------------------------------------------------- training
@@ -134,21 +174,23 @@ class ETM(nn.Module):
         duration: Tensor,
         reward: Tensor,
         terminal: Tensor,
+        index: Tensor | None = None,
     ) -> tuple[Tensor, dict[str, Tensor]]:
         """ETM loss on M valid segments.
 
         x: [M, X]; z_next_probs: [M, stoch, classes] posterior probabilities at tau_{i+1};
-        duration, reward, terminal: [M].
+        duration, reward, terminal: [M]; index: the one-hot positions of x's z [M, S]
+        (optional; `z_index`).
         """
         cfg = self.cfg
         z_next = z_next_probs.flatten(-2)
-        post = self.post_logits(x, z_next)
-        prior = self.prior_logits(x)
+        post = self.post_logits(x, z_next, index)
+        prior = self.prior_logits(x, index)
         # Straight-through sample of the posterior mode.
         probs = post.exp()
         sample = F.one_hot(torch.multinomial(probs, 1).squeeze(-1), self.modes).float()
         u = sample + probs - probs.detach()
-        out = self.heads(x, u)
+        out = self.heads(x, u, index)
         loss_state = -(z_next_probs * out["z"]).sum((-2, -1))
         loss_duration = twohot_nll(out["duration"], duration, 0.0, float(self.max_len))
         loss_reward = twohot_nll(out["reward"], symlog(reward))
@@ -205,7 +247,7 @@ class ETM(nn.Module):
             x = self.event_state(post["stoch"], post.get("context"))
             x, z_probs = x[valid], z_probs[valid]
             dur, rew, term = seg["duration"][valid], seg["reward"][valid], seg["terminal"][valid]
-        loss, parts = self.loss(x, z_probs, dur, rew, term)
+        loss, parts = self.loss(x, z_probs, dur, rew, term, self.z_index(x[:, : self.zdim]))
         self.opt.zero_grad(set_to_none=True)
         loss.backward()
         nn.utils.clip_grad_norm_(self.parameters(), self.cfg.grad_clip)

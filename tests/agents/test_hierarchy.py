@@ -12,6 +12,7 @@ from s2hwm.agents.hierarchy import GoalAutoencoder, HierarchicalAgent, next_valu
 from s2hwm.config import make_config
 from s2hwm.envs.toy import KeyDoor
 from s2hwm.events.acceptance import accept_manager
+from s2hwm.nets.layers import Rows
 
 
 def agent_for(method="s2hwm", **sections):
@@ -147,9 +148,13 @@ def test_worker_bootstrap_values_reuse_the_critic_pass():
     with torch.no_grad():  # the twohot output layer starts at zero: give it values to compare
         for w in critic.net.parameters():
             w.normal_(0.0, 0.3)
-    dist = critic.dist(index[:-1], z[:-1], rest[:-1], goal[:-1])
+    goals = Rows(traj["code"], traj["goal_table"])
+    assert torch.equal(goals.dense(), goal)
+    dist = critic.dist(index[:-1], z[:-1], rest[:-1], Rows(traj["code"][:-1], goals.table))
+    dense = critic.dist(index[:-1], z[:-1], rest[:-1], goal[:-1])  # the goal as a dense input
+    assert torch.allclose(dist.mean, dense.mean, rtol=1e-5, atol=1e-6)
     full = critic.value_onehot(index[1:], rest[1:], goal[:-1])  # every x_next directly
-    got = next_values(critic, dist, index, rest, goal, update)
+    got = next_values(critic, dist, index, rest, goals, update)
     assert got.shape == full.shape
     assert torch.allclose(got, full, rtol=1e-5, atol=1e-6)
     # At a switch, x_next keeps the old goal: it is not the critic's value of state t+1.

@@ -1,7 +1,15 @@
 import pytest
 import torch
 
-from s2hwm.nets.layers import MLP, BlockGRU, ConvDecoder, ConvEncoder, SplitLinear, onehot_linear
+from s2hwm.nets.layers import (
+    MLP,
+    BlockGRU,
+    ConvDecoder,
+    ConvEncoder,
+    Rows,
+    SplitLinear,
+    onehot_linear,
+)
 
 
 def test_split_linear_equals_linear_on_concatenation():
@@ -52,6 +60,30 @@ def test_onehot_paths_equal_dense_products():
     rest = torch.randn(5, 2)
     dense = mlp(torch.cat([z, rest], -1))
     assert torch.allclose(mlp.forward_onehot(index, rest), dense, atol=1e-5)
+
+
+def test_table_rows_input_matches_the_dense_input_and_its_gradients():
+    """Rows(code, table): the same outputs and weight gradients as table[code] given densely."""
+    torch.manual_seed(0)
+    S, K, N, C, D = 3, 4, 9, 5, 6
+    mlp = MLP([S * K, 2 + D], 16, 2, out=5)
+    index = torch.randint(0, K, (N, S)) + torch.arange(S) * K
+    z = torch.zeros(N, S * K).scatter_(1, index, 1.0)
+    h = torch.randn(N, 2)
+    table = torch.randn(C, D)
+    code = torch.randint(0, C, (N,))
+    rows = Rows(code, table)
+    assert rows.shape == (N, D) and torch.equal(rows.dense(), table[code])
+    ref = mlp(z, torch.cat([h, table[code]], -1))
+    g = torch.randn_like(ref)
+    params = list(mlp.parameters())
+    want = torch.autograd.grad((ref * g).sum(), params)
+    out = mlp.forward_sparse(index, z, h, rows)
+    got = torch.autograd.grad((out * g).sum(), params)
+    assert torch.allclose(out, ref, atol=1e-5)
+    for a, b in zip(want, got):
+        assert torch.allclose(a, b, atol=1e-5)
+    assert torch.allclose(mlp.forward_onehot(index, h, rows.detach()), ref, atol=1e-5)
 
 
 @pytest.mark.parametrize("sizes", [[52], [40, 12], [44, 8]])

@@ -53,7 +53,7 @@ from s2hwm.nets.distributions import (
     straight_through,
     unimix_probs,
 )
-from s2hwm.nets.layers import MLP
+from s2hwm.nets.layers import MLP, Rows
 from s2hwm.world_model.heads import ScalarHead
 from s2hwm.world_model.world_model import WorldModel
 
@@ -317,7 +317,8 @@ class HierarchicalAgent(nn.Module):
 
         start: posterior states [N] -> time-major dict: feat [H+1, N, F], deter, stoch,
         stoch_index [H+1, N, S], context, gate [H+1, N, ...], goal [H+1, N, D], code [H+1, N]
-        long, update [H+1, N] bool (update[0] = True), action [H, N, A] (network input form).
+        long, update [H+1, N] bool (update[0] = True), action [H, N, A] (network input form),
+        goal_table [C, D] (goal = goal_table[code]).
         policy_grad: also keep the policies' raw outputs of the rollout with gradients, so the
         REINFORCE losses need no second pass through either policy: `worker_out` [H, N, .]
         (states 0..H-1) and, at the manager's decision points t < H only, `manager_out`
@@ -364,7 +365,9 @@ class HierarchicalAgent(nn.Module):
                 accept, mem["since"] = self.schedule(g, mem["since"])
             code, goal = switch(feat, index, accept, policy_grad, t)
             mem["code"], mem["goal"] = code, goal
-            w_out = self.worker.forward_sparse(index, feat[:, :Z], feat[:, Z:], goal)
+            w_out = self.worker.forward_sparse(
+                index, feat[:, :Z], feat[:, Z:], Rows(code, goal_table)
+            )
             if self.discrete:
                 probs = unimix_probs(w_out.detach(), unimix)
                 action = cdf_sample(probs, torch.rand(N, device=dev))
@@ -388,6 +391,7 @@ class HierarchicalAgent(nn.Module):
         goals.append(goal)
         updates.append(accept)
         traj.update(code=torch.stack(codes), goal=torch.stack(goals), update=torch.stack(updates))
+        traj["goal_table"] = goal_table
         if "gate" not in traj:
             traj["gate"] = torch.zeros(horizon + 1, N, 1, device=dev)
         if policy_grad:
@@ -468,17 +472,20 @@ class HierarchicalAgent(nn.Module):
             traj = self.imagine(start, hc.horizon, policy_grad=True)
             feat, deter, goal, update = traj["feat"], traj["deter"], traj["goal"], traj["update"]
             # Every head and critic reads z through its one-hot indices (MLP.forward_sparse):
-            # x = [z, rest], rest = [h, m], and the worker critic's x = [z, rest, goal].
+            # x = [z, rest], rest = [h, m], and the worker critic's x = [z, rest, goal], the
+            # goal as a row of the codebook's goal table (nets.layers.Rows).
             Z = self.wm.rssm.zsize
             index, z, rest = traj["stoch_index"], feat[..., :Z], feat[..., Z:]
             now = (index[:-1], z[:-1], rest[:-1])  # states 0..H-1
+            goals = Rows(traj["code"], traj["goal_table"])  # [H+1, N] codes into [C, D]
+            eta = Rows(goals.index[:-1], goals.table)  # the goal of states 0..H-1
             # One pass with gradients per critic on states 0..H-1; its mean is also the value.
-            dist_g = self.worker_critic.dist(*now, goal[:-1])
+            dist_g = self.worker_critic.dist(*now, eta)
             dist_m = self.manager_critic.dist(*now)
             dist_x = self.expl_critic.dist(*now)
             dist_e = None
             if hc.worker_extr_weight > 0:
-                dist_e = self.worker_extr_critic.dist(*now, goal[:-1])
+                dist_e = self.worker_extr_critic.dist(*now, eta)
             with torch.no_grad():
                 reward = self.wm.heads["reward"].forward_onehot(index[1:], rest[1:]).mean  # [H, N]
                 cont = self.wm.heads["cont"].forward_onehot(index[1:], rest[1:]).mean
@@ -493,14 +500,14 @@ class HierarchicalAgent(nn.Module):
                 # Worker: goal-reaching reward under the goal active during the transition, one
                 # critic per reward (Director), returns cut at goal switches.
                 r_g = maxcos(goal[:-1], deter[1:])
-                v_g_next = next_values(self.worker_critic, dist_g, index, rest, goal, update)
+                v_g_next = next_values(self.worker_critic, dist_g, index, rest, goals, update)
                 ret_g = worker_returns(r_g, icont, v_g_next, update[1:], ac.gamma, ac.lam)
                 v_g = dist_g.mean
                 adv_w = hc.worker_goal_weight * (ret_g - v_g) / self.worker_norm.update(ret_g)
                 ret_e = None
                 if dist_e is not None:
                     v_e_next = next_values(
-                        self.worker_extr_critic, dist_e, index, rest, goal, update
+                        self.worker_extr_critic, dist_e, index, rest, goals, update
                     )
                     ret_e = worker_returns(reward, cont, v_e_next, update[1:], ac.gamma, ac.lam)
                     scale = self.worker_extr_norm.update(ret_e)
@@ -543,14 +550,12 @@ class HierarchicalAgent(nn.Module):
         with self._autocast():  # the slow critics' forward passes
             states = (index[:-1], rest[:-1])
             loss_c = (
-                self.worker_critic.loss(dist_g, ret_g, weight, *states, goal[:-1])
+                self.worker_critic.loss(dist_g, ret_g, weight, *states, eta)
                 + self.manager_critic.loss(dist_m, ret_m, weight, *states)
                 + self.expl_critic.loss(dist_x, ret_x, weight, *states)
             )
             if dist_e is not None:
-                loss_c = loss_c + self.worker_extr_critic.loss(
-                    dist_e, ret_e, weight, *states, goal[:-1]
-                )
+                loss_c = loss_c + self.worker_extr_critic.loss(dist_e, ret_e, weight, *states, eta)
         self.critic_opt.zero_grad(set_to_none=True)
         loss_c.backward()
         params = [p for g in self.critic_opt.param_groups for p in g["params"]]
@@ -575,7 +580,7 @@ class HierarchicalAgent(nn.Module):
                 "manager/expl_reward": float(r_x.mean()),
                 "manager/entropy": float(ent_m.mean()),
                 "manager/actor_loss": float(loss_m),
-                "worker/goal_reward": float(maxcos(goal[:-1], deter[1:]).mean()),
+                "worker/goal_reward": float(r_g.mean()),
                 "worker/return": float(ret_g[0].mean()),
                 "worker/extr_return": float(ret_e[0].mean()) if ret_e is not None else 0.0,
                 "worker/entropy": float(ent_w.mean()),
@@ -632,20 +637,22 @@ class HierarchicalAgent(nn.Module):
 
 
 @torch.no_grad()
-def next_values(critic: Critic, dist, index: Tensor, rest: Tensor, goal: Tensor, update: Tensor):
+def next_values(critic: Critic, dist, index: Tensor, rest: Tensor, goal: Rows, update: Tensor):
     """V(x_next) = V([f_{t+1}, eta_t]) for t = 0..H-1, the worker critics' bootstrap. [H, N]
 
     dist: the critic's distribution on x_t = [f_t, eta_t], t < H; index [H+1, N, S], rest
-    [H+1, N, R] (f = [z, rest], z by index), goal [H+1, N, D], update [H+1, N] (goal switch).
-    Where the goal does not switch at t + 1 < H, x_next is x_{t+1} and its value is
-    dist.mean[t + 1]; the critic runs only at switches and at the horizon.
+    [H+1, N, R] (f = [z, rest], z by index), goal: Rows with index (codes) [H+1, N], update
+    [H+1, N] (goal switch). Where the goal does not switch at t + 1 < H, x_next is x_{t+1} and
+    its value is dist.mean[t + 1]; the critic runs only at switches and at the horizon.
     """
+    code, table = goal
     v = dist.mean.detach()
-    last = critic.value_onehot(index[-1], rest[-1], goal[-2]).to(v.dtype)
+    last = critic.value_onehot(index[-1], rest[-1], Rows(code[-2], table)).to(v.dtype)
     v_next = torch.cat([v[1:], last[None]], 0)
     t, n = update[1:-1].nonzero(as_tuple=True)  # switches at states 1..H-1
     if t.numel():
-        v_next[t, n] = critic.value_onehot(index[t + 1, n], rest[t + 1, n], goal[t, n]).to(v.dtype)
+        x = (index[t + 1, n], rest[t + 1, n], Rows(code[t, n], table))
+        v_next[t, n] = critic.value_onehot(*x).to(v.dtype)
     return v_next
 
 

@@ -19,7 +19,6 @@ from torch import Tensor, nn
 
 from s2hwm.events.acceptance import accept_etm
 from s2hwm.events.segments import etm_segments, gather_time
-from s2hwm.nets.layers import onehot_linear
 from s2hwm.nets.distributions import (
     categorical_kl,
     symexp,
@@ -28,6 +27,7 @@ from s2hwm.nets.distributions import (
     twohot_nll,
     unimix_logp,
 )
+from s2hwm.nets.layers import onehot_linear
 
 
 def mlp(inp: int, units: int, layers: int) -> nn.Sequential:

@@ -1,4 +1,5 @@
-"""Fused per-pixel LayerNorm + SiLU for the CPU conv stacks (a small C++ extension).
+"""Fused CPU kernels (a small C++ extension): per-pixel LayerNorm + SiLU for the conv stacks,
+the image loss, and the weight gradient of one-hot inputs.
 
 `layer_norm_act(x, weight, bias, eps, silu)` = silu(F.layer_norm(x, (C,), weight, bias, eps))
 (or the LayerNorm alone with silu=False) over the last axis of a contiguous [..., C] tensor.
@@ -137,3 +138,24 @@ def squared_error_sum(pred: Tensor, target: Tensor) -> Tensor:
     ):
         return _SquaredError.apply(pred, target)
     return F.mse_loss(pred.float(), target, reduction="sum")
+
+
+def onehot_weight_grad(index: Tensor, grad: Tensor, size: int) -> Tensor | None:
+    """z^T grad for z [N, size] made of one-hot blocks at `index` [N, S]: [size, O] float32.
+
+    out[index[n, s]] += grad[n] for every (n, s): N * S row additions instead of the dense
+    [size, N] x [N, O] product (~8 GFLOP for the critic's 15360 imagined states and z = 32
+    one-hots of 32). None where the kernel does not apply (the caller then runs the GEMM).
+    """
+    if (
+        index.device.type != "cpu"
+        or grad.dtype not in (torch.float32, torch.bfloat16)
+        or torch.compiler.is_compiling()
+        or extension() is None
+    ):
+        return None
+    return extension().onehot_weight_grad(
+        index.reshape(-1, index.shape[-1]).contiguous(),
+        grad.reshape(-1, grad.shape[-1]).contiguous(),
+        int(size),
+    )

@@ -11,12 +11,13 @@ from __future__ import annotations
 
 import math
 from collections.abc import Sequence
+from typing import NamedTuple
 
 import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
-from s2hwm.nets.fused import layer_norm_act
+from s2hwm.nets.fused import layer_norm_act, onehot_weight_grad
 
 
 def activation(name: str):
@@ -89,18 +90,46 @@ def onehot_linear(index: Tensor, weight: Tensor, z: Tensor | None = None) -> Ten
     return F.embedding_bag(index, weight.detach().t().contiguous(), mode="sum")
 
 
+class Rows(NamedTuple):
+    """An input made of rows of a small table: x = table[index], [..., R].
+
+    index: int64 [...] into table [K, R] (e.g. every imagined state's goal, one of the
+    codebook's K goals). `MLP.forward_sparse` reads it as (table W^T)[index]: K rows through the
+    weight instead of one per state, the same values, and the weight gradient through the
+    table (index_add of the output gradient, then one [K, R] product).
+    """
+
+    index: Tensor
+    table: Tensor
+
+    @property
+    def shape(self) -> tuple[int, ...]:
+        return (*self.index.shape, self.table.shape[-1])
+
+    def detach(self) -> Rows:
+        return Rows(self.index, self.table.detach())
+
+    def dense(self) -> Tensor:
+        """table[index] [..., R]"""
+        return self.table[self.index]
+
+
 class _OneHotLinear(torch.autograd.Function):
-    """Forward: the gather-sum of `onehot_linear`; backward: dW = g^T z (one GEMM)."""
+    """Forward: the gather-sum of `onehot_linear`; backward: dW = g^T z, as row additions at
+    the one-hot positions on CPU (`fused.onehot_weight_grad`), else one GEMM with the dense z."""
 
     @staticmethod
     def forward(ctx, index: Tensor, z: Tensor, weight: Tensor) -> Tensor:
-        ctx.save_for_backward(z)
+        ctx.save_for_backward(index, z)
         ctx.wdtype = weight.dtype
         return F.embedding_bag(index, weight.detach().t().contiguous(), mode="sum")
 
     @staticmethod
     def backward(ctx, grad: Tensor):
-        (z,) = ctx.saved_tensors
+        index, z = ctx.saved_tensors
+        grad_t = onehot_weight_grad(index, grad, z.shape[-1])  # [Z, out] or None
+        if grad_t is not None:
+            return None, None, grad_t.t().to(ctx.wdtype)
         return None, None, (grad.t().to(z.dtype) @ z).to(ctx.wdtype)
 
 
@@ -181,8 +210,8 @@ class MLP(nn.Module):
         parts, z read through its one-hot indices. With the dense z given (any strided view),
         gradients reach every weight, but no input (the inputs are data).
 
-        index: int64 [..., S]; z: [..., Z] or None; rest: [..., R_i], each inside one input
-        part of the first layer -> [..., out]
+        index: int64 [..., S]; z: [..., Z] or None; rest: [..., R_i] tensors or `Rows`, each
+        inside one input part of the first layer -> [..., out]
         """
         sizes, weights = self.first.in_sizes, self.first.weights
         Z = sum(sizes) - sum(r.shape[-1] for r in rest)
@@ -201,7 +230,8 @@ class MLP(nn.Module):
             width = r.shape[-1]
             if col + width > sizes[part]:
                 raise ValueError(f"input of size {width} crosses the parts {sizes}")
-            pre = pre + F.linear(r, weights[part][:, col : col + width])
+            w = weights[part][:, col : col + width]
+            pre = pre + (F.linear(r.table, w)[r.index] if isinstance(r, Rows) else F.linear(r, w))
             col += width
         return self._rest(pre)
 

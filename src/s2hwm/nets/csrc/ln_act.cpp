@@ -1,7 +1,8 @@
 // Fused per-row LayerNorm (+ SiLU) over the last axis of a contiguous [M, C] tensor, CPU.
 // y = act(LN(x) * w + b); statistics and arithmetic in fp32, x / y / gradients in the input
 // dtype (float or bfloat16). The backward recomputes LN(x) and the activation from x and the
-// saved per-row mean / rstd instead of storing them. See s2hwm/nets/fused.py.
+// saved per-row mean / rstd instead of storing them. Also: the image loss's sum of squared
+// errors and the weight gradient of one-hot inputs (below). See s2hwm/nets/fused.py.
 #include <torch/extension.h>
 #include <ATen/Parallel.h>
 #include <c10/util/BFloat16.h>
@@ -266,6 +267,59 @@ torch::Tensor sse_grad(torch::Tensor p, torch::Tensor t, double scale) {
   return g;
 }
 
+// Weight gradient of a linear layer on one-hot blocks: z [N, Z] with ones at index [N, S]
+// (nets.layers.onehot_linear). dW^T = z^T g is out[index[n, s]] += g[n] for every (n, s):
+// N * S row additions instead of a dense [Z, N] x [N, O] product. fp32 accumulation, one
+// [Z, O] buffer per chunk of rows (no write conflicts), summed at the end.
+template <typename T>
+void onehot_grad_rows(const int64_t* __restrict__ index, const T* __restrict__ g,
+                      float* __restrict__ out, int64_t begin, int64_t end, int64_t S, int64_t Z,
+                      int64_t O, bool* bad) {
+  for (int64_t n = begin; n < end; ++n) {
+    const T* __restrict__ src = g + n * O;
+    for (int64_t s = 0; s < S; ++s) {
+      const int64_t j = index[n * S + s];
+      if (j < 0 || j >= Z) {
+        *bad = true;
+        continue;
+      }
+      float* __restrict__ dst = out + j * O;
+      for (int64_t o = 0; o < O; ++o) dst[o] += static_cast<float>(src[o]);
+    }
+  }
+}
+
+torch::Tensor onehot_weight_grad(torch::Tensor index, torch::Tensor g, int64_t Z) {
+  TORCH_CHECK(index.device().is_cpu() && g.device().is_cpu(), "CPU tensors");
+  TORCH_CHECK(index.dim() == 2 && index.scalar_type() == at::kLong && index.is_contiguous(),
+              "index: contiguous int64 [N, S]");
+  TORCH_CHECK(g.dim() == 2 && g.size(0) == index.size(0) && g.is_contiguous() &&
+                  (g.scalar_type() == at::kFloat || g.scalar_type() == at::kBFloat16),
+              "g: contiguous float or bf16 [N, O]");
+  const int64_t N = index.size(0), S = index.size(1), O = g.size(1);
+  const int64_t chunks = std::max<int64_t>(1, std::min<int64_t>(at::get_num_threads(), N / 512));
+  const int64_t per = (N + chunks - 1) / chunks;
+  auto buf = torch::zeros({chunks, Z, O}, g.options().dtype(at::kFloat));
+  std::vector<char> bad(chunks, 0);
+  at::parallel_for(0, chunks, 1, [&](int64_t cb, int64_t ce) {
+    for (int64_t k = cb; k < ce; ++k) {
+      const int64_t begin = k * per, end = std::min(N, begin + per);
+      bool b = false;
+      float* out = buf.data_ptr<float>() + k * Z * O;
+      if (g.scalar_type() == at::kFloat) {
+        onehot_grad_rows<float>(index.data_ptr<int64_t>(), g.data_ptr<float>(), out, begin, end,
+                                S, Z, O, &b);
+      } else {
+        onehot_grad_rows<c10::BFloat16>(index.data_ptr<int64_t>(), g.data_ptr<c10::BFloat16>(),
+                                        out, begin, end, S, Z, O, &b);
+      }
+      bad[k] = b;
+    }
+  });
+  for (char b : bad) TORCH_CHECK(!b, "one-hot index outside [0, ", Z, ")");
+  return chunks == 1 ? buf[0] : buf.sum(0);
+}
+
 }  // namespace
 
 PYBIND11_MODULE(TORCH_EXTENSION_NAME, m) {
@@ -273,4 +327,5 @@ PYBIND11_MODULE(TORCH_EXTENSION_NAME, m) {
   m.def("backward", &backward, "LayerNorm(+SiLU) backward over rows of [M, C]");
   m.def("sse", &sse, "sum of squared errors, pred float/bf16 vs float target");
   m.def("sse_grad", &sse_grad, "scale * (pred - target) in pred's dtype");
+  m.def("onehot_weight_grad", &onehot_weight_grad, "z^T g for one-hot blocks z given by index");
 }

@@ -82,6 +82,7 @@ def main() -> None:
     p.add_argument("--device", default="cpu")
     p.add_argument("--batch", type=int, default=16)
     p.add_argument("--length", type=int, default=64)
+    p.add_argument("--hierarchy-horizon", type=int, default=15, help="s2hwm imagination horizon")
     p.add_argument("--profile", action="store_true", help="print a torch.profiler op table")
     p.add_argument("--no-flops", action="store_true", help="skip the FLOP count")
     p.add_argument(
@@ -101,6 +102,9 @@ def main() -> None:
             "cnn_depth": 16,
         },
         "actor_critic": {"horizon": 15},
+        # The configuration is horizon 15 for every method; S²-HWM's own default is
+        # Director's 16 (DESIGN.md 7), which `--hierarchy-horizon 16` measures.
+        "hierarchy": {"horizon": args.hierarchy_horizon},
         "train": {"device": args.device, "precision": args.precision},
     }
     cfg = make_config(args.method, "cpu", over)

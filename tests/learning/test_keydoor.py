@@ -1,9 +1,10 @@
 """Learning test: S²-HWM (debug preset) on the two-stage KeyDoor task (envs/toy.py).
 
-Two claims, both on the trained agent:
-1. the deterministic policy succeeds in >= 90% of evaluation episodes;
+Two claims on one trained agent (trained once per session, `trained` fixture):
+1. the deterministic policy succeeds in >= 90% of evaluation episodes (default suite, CI);
 2. accepted manager boundaries fall near the stage change (the key pickup) more often than
-   boundaries placed at random at the same rate.
+   boundaries placed at random at the same rate (marked slow: it does not hold at present, see
+   docs/paper_to_code.md, "Learning test settings").
 
 Alignment measure: for an episode whose key pickup happens at step k (first step whose phase is
 "door"), a hit is an accepted boundary at any step in [k - 2, k + 2]. Step 0 is excluded: an
@@ -12,22 +13,21 @@ the same number of boundaries (steps >= 1) placed uniformly at random among the 
 >= 1; the probability that at least one lands in the window is 1 - C(L - w, n) / C(L, n)
 (hypergeometric), averaged over episodes like the hits.
 
-The training run is marked slow (run with `pytest -m slow tests/learning`); the measure itself
-is tested on hand-made episodes in the default suite.
+Run the alignment claim with `pytest -m slow tests/learning -s`; the measure itself is tested on
+hand-made episodes in the default suite.
 """
 
 from __future__ import annotations
 
 import math
 import time
-from pathlib import Path
 
 import gymnasium as gym
 import numpy as np
 import pytest
 import torch
 
-from s2hwm.config import make_config
+from s2hwm.config import EventsConfig, make_config
 from s2hwm.events.acceptance import accept_etm
 from s2hwm.training.loop import Trainer
 
@@ -74,6 +74,11 @@ def test_alignment_measure_on_hand_made_episodes():
     only_start = np.zeros(10, bool)
     only_start[0] = True
     assert boundary_alignment([(ph, only_start), (["key"] * 10, at_pickup)]) == (0.0, 0.0, 1)
+    # ETM boundaries of one episode: its start, an open gate, then every etm_max_len steps.
+    gates = np.zeros((20, 2), np.float32)
+    gates[4, 1] = 1.0
+    ev = EventsConfig(etm_threshold=1.0, etm_max_len=8)
+    assert np.flatnonzero(etm_boundaries(gates, ev)).tolist() == [0, 4, 12]
 
 
 def _rollouts(agent, env_id: str, episodes: int, seed: int, mode: str):
@@ -163,32 +168,45 @@ OVERRIDES = {
 }
 
 
-@pytest.mark.slow
-def test_s2hwm_solves_keydoor_with_events_at_the_stage_change(tmp_path: Path):
+@pytest.fixture(scope="module")
+def trained(tmp_path_factory):
+    """(config, trained agent, training seconds): one run shared by the tests below."""
     torch.manual_seed(0)
     cfg = make_config("s2hwm", "debug", OVERRIDES)
     start = time.perf_counter()
-    trainer = Trainer(cfg, tmp_path / "run", progress=False)
+    trainer = Trainer(cfg, tmp_path_factory.mktemp("keydoor") / "run", progress=False)
     trainer.run()
-    train_s = time.perf_counter() - start
-    agent = trainer.agent
+    return cfg, trainer.agent, time.perf_counter() - start
 
+
+def test_s2hwm_solves_keydoor(trained):
+    cfg, agent, train_s = trained
     evals = _rollouts(agent, ENV_ID, 16, 1_000_000, mode="eval")
     success = float(np.mean([s for _, _, s, _ in evals]))
+    print(f"train {train_s:.0f}s, eval success {success:.2f}")
+    assert success >= 0.9, f"eval success {success:.2f} < 0.90 after {train_s:.0f}s"
+
+
+def etm_boundaries(gates, ev) -> np.ndarray:
+    """accept_etm on one episode's gates [L, d] (step 0 is the episode start). -> [L] bool"""
+    g = torch.as_tensor(gates)[None]
+    first = torch.zeros(1, len(gates), dtype=torch.bool)
+    first[0, 0] = True
+    return accept_etm(g, first, ev.etm_threshold, ev.etm_max_len)[0].numpy()
+
+
+@pytest.mark.slow
+def test_s2hwm_event_boundaries_align_with_the_stage_change(trained):
+    cfg, agent, train_s = trained
     rollouts = _rollouts(agent, ENV_ID, 48, 2_000_000, mode="train")
     hit, chance, n = boundary_alignment([(p, b) for p, b, _, _ in rollouts])
-    ev = cfg.events
-    etm = [
-        (p, accept_etm(torch.as_tensor(g)[None], None, ev.etm_threshold, ev.etm_max_len)[0])
-        for p, _, _, g in rollouts
-    ]
-    etm_hit, etm_chance, _ = boundary_alignment([(p, b.numpy()) for p, b in etm])
+    etm = [(p, etm_boundaries(g, cfg.events)) for p, _, _, g in rollouts]
+    etm_hit, etm_chance, _ = boundary_alignment(etm)
     open_frac = float(np.mean([g.mean() for *_, g in rollouts]))
     print(
-        f"train {train_s:.0f}s, eval success {success:.2f}, gate open {open_frac:.3f}; "
-        f"manager boundary within +/-{WINDOW} of the key pickup: {hit:.2f} vs chance "
-        f"{chance:.2f} over {n} episodes; ETM boundary: {etm_hit:.2f} vs chance {etm_chance:.2f}"
+        f"train {train_s:.0f}s, gate open {open_frac:.3f}; manager boundary within +/-{WINDOW} "
+        f"of the key pickup: {hit:.2f} vs chance {chance:.2f} over {n} episodes; ETM boundary: "
+        f"{etm_hit:.2f} vs chance {etm_chance:.2f}"
     )
-    assert success >= 0.9, f"eval success {success:.2f} < 0.90 after {train_s:.0f}s"
     assert n >= 10, f"only {n} rollouts picked up the key"
     assert hit > chance, f"boundary hit rate {hit:.2f} not above chance {chance:.2f}"

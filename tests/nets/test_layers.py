@@ -112,3 +112,20 @@ def test_forward_sparse_matches_dense_outputs_and_weight_gradients(sizes):
     assert torch.allclose(mlp.forward_onehot(index, *parts), ref, atol=1e-5)
     with pytest.raises(ValueError, match="crosses"):
         MLP([44, 8], 16, 1).forward_sparse(index, z, rest[:, :2], torch.randn(N, 10))
+
+
+@pytest.mark.parametrize("kernel", [True, False])
+def test_table_rows_gradient_is_a_scatter_add(kernel, monkeypatch):
+    """table_rows: proj[index]; d proj = sum of the output gradients of the rows that read it
+    (the C++ kernel, and the index_add fallback where it does not apply)."""
+    import s2hwm.nets.layers as layers
+
+    if not kernel:
+        monkeypatch.setattr(layers, "onehot_weight_grad", lambda *a: None)
+    torch.manual_seed(0)
+    proj = torch.randn(5, 7, requires_grad=True)
+    index = torch.randint(0, 5, (3, 4))
+    g = torch.randn(3, 4, 7)
+    (got,) = torch.autograd.grad((layers.table_rows(proj, index) * g).sum(), proj)
+    (want,) = torch.autograd.grad((proj[index] * g).sum(), proj)
+    assert torch.allclose(got, want, atol=1e-6)

@@ -333,28 +333,24 @@ class HierarchicalAgent(nn.Module):
         dev = self.device
         unimix = self.cfg.actor_critic.unimix
         Z = self.wm.rssm.zsize
-        mem = {"code": None, "goal": None, "since": torch.ones(N, dtype=torch.long, device=dev)}
-        codes, goals, updates, w_outs = [], [], [], []
+        mem = {"code": None, "since": torch.ones(N, dtype=torch.long, device=dev)}
+        codes, updates, w_outs = [], [], []
         m_outs, m_t, m_rows = [], [], []
         goal_table = self.goal_ae.goal_table().detach()  # [C, D]
 
-        def switch(feat, index, accept, keep_out: bool, t: int):
-            """New codes and goals on the accepting rows. -> code [N], goal [N, D]"""
+        def switch(feat, index, accept, keep_out: bool, t: int) -> Tensor:
+            """New codes on the accepting rows. -> code [N]"""
             rows = accept.nonzero().squeeze(-1)
             m_out = self.manager.forward_sparse(index[rows], feat[rows, :Z], feat[rows, Z:])
             u = torch.rand(rows.shape[0], device=dev)
             new_code = cdf_index(unimix_probs(m_out.detach(), unimix), u)
-            new_goal = goal_table[new_code]  # goals are worker inputs, not trained through it
-            if mem["code"] is None:  # t = 0: every row accepts
-                code, goal = new_code, new_goal
-            else:
-                code = mem["code"].index_put((rows,), new_code)
-                goal = mem["goal"].index_put((rows,), new_goal)
+            # t = 0: every row accepts
+            code = new_code if mem["code"] is None else mem["code"].index_put((rows,), new_code)
             if keep_out:
                 m_outs.append(m_out)
                 m_t.append(torch.full_like(rows, t))
                 m_rows.append(rows)
-            return code, goal
+            return code
 
         def policy(feat: Tensor, t: int, extra: dict[str, Tensor]) -> Tensor:
             index = extra["stoch_index"]
@@ -363,8 +359,8 @@ class HierarchicalAgent(nn.Module):
             else:
                 g = extra["gate"] if "gate" in extra else self._gate({"deter": feat})
                 accept, mem["since"] = self.schedule(g, mem["since"])
-            code, goal = switch(feat, index, accept, policy_grad, t)
-            mem["code"], mem["goal"] = code, goal
+            code = mem["code"] = switch(feat, index, accept, policy_grad, t)
+            # Goals are worker inputs, not trained through it: rows of the goal table.
             w_out = self.worker.forward_sparse(
                 index, feat[:, :Z], feat[:, Z:], Rows(code, goal_table)
             )
@@ -375,7 +371,6 @@ class HierarchicalAgent(nn.Module):
                 mean, std = w_out.detach().chunk(2, -1)
                 action = BoundedNormal(mean, std).sample().clamp(-1, 1)
             codes.append(code)
-            goals.append(goal)
             updates.append(accept)
             if policy_grad:
                 w_outs.append(w_out)
@@ -386,11 +381,10 @@ class HierarchicalAgent(nn.Module):
         feat_H = traj["feat"][-1]
         gate_H = traj["gate"][-1] if "gate" in traj else self._gate({"deter": feat_H})
         accept, _ = self.schedule(gate_H, mem["since"])
-        code, goal = switch(feat_H, traj["stoch_index"][-1], accept, False, horizon)
-        codes.append(code)
-        goals.append(goal)
+        codes.append(switch(feat_H, traj["stoch_index"][-1], accept, False, horizon))
         updates.append(accept)
-        traj.update(code=torch.stack(codes), goal=torch.stack(goals), update=torch.stack(updates))
+        code = torch.stack(codes)
+        traj.update(code=code, goal=goal_table[code], update=torch.stack(updates))
         traj["goal_table"] = goal_table
         if "gate" not in traj:
             traj["gate"] = torch.zeros(horizon + 1, N, 1, device=dev)

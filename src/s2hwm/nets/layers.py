@@ -114,6 +114,34 @@ class Rows(NamedTuple):
         return self.table[self.index]
 
 
+def table_rows(proj: Tensor, index: Tensor) -> Tensor:
+    """proj[index] ([K, U] rows by int64 index [...] -> [..., U]); its gradient into proj is
+    a row-wise scatter-add (`fused.onehot_weight_grad` on CPU: ATen's serial index_put with
+    accumulation is ~10x slower for 15360 rows)."""
+    if proj.requires_grad and torch.is_grad_enabled():
+        return _TableRows.apply(proj, index)
+    return proj[index]
+
+
+class _TableRows(torch.autograd.Function):
+    @staticmethod
+    def forward(ctx, proj: Tensor, index: Tensor) -> Tensor:
+        ctx.save_for_backward(index)
+        ctx.rows, ctx.pdtype = proj.shape[0], proj.dtype
+        return proj[index]
+
+    @staticmethod
+    @torch.autograd.function.once_differentiable
+    def backward(ctx, grad: Tensor):
+        (index,) = ctx.saved_tensors
+        flat_g = grad.reshape(-1, grad.shape[-1])
+        flat_i = index.reshape(-1, 1)
+        out = onehot_weight_grad(flat_i, flat_g, ctx.rows)
+        if out is None:
+            out = flat_g.new_zeros(ctx.rows, flat_g.shape[-1]).index_add_(0, flat_i[:, 0], flat_g)
+        return out.to(ctx.pdtype), None
+
+
 class _OneHotLinear(torch.autograd.Function):
     """Forward: the gather-sum of `onehot_linear`; backward: dW = g^T z, as row additions at
     the one-hot positions on CPU (`fused.onehot_weight_grad`), else one GEMM with the dense z."""
@@ -231,7 +259,10 @@ class MLP(nn.Module):
             if col + width > sizes[part]:
                 raise ValueError(f"input of size {width} crosses the parts {sizes}")
             w = weights[part][:, col : col + width]
-            pre = pre + (F.linear(r.table, w)[r.index] if isinstance(r, Rows) else F.linear(r, w))
+            if isinstance(r, Rows):
+                pre = pre + table_rows(F.linear(r.table, w), r.index)
+            else:
+                pre = pre + F.linear(r, w)
             col += width
         return self._rest(pre)
 

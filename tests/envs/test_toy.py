@@ -45,6 +45,22 @@ def test_keydoor_needs_key_first():
     assert rewards == [0, 0, 0, 0, 1.0]
 
 
+def test_keydoor_with_the_key_beyond_the_door():
+    env = KeyDoor(length=6, start=0, door=1, key=5)
+    env.reset(seed=0)
+    obs, r, term, _, info = env.step(1)  # the door cell, no key yet: an ordinary step
+    assert obs[1] == 1 and r == 0 and not term and info["phase"] == "key"
+    for _ in range(4):
+        obs, r, term, _, info = env.step(1)
+    assert obs[5] == 1 and obs[-1] == 1 and info["phase"] == "door"
+    rewards = [env.step(0)[1] for _ in range(4)]
+    assert rewards == [0, 0, 0, 1.0]
+    with pytest.raises(ValueError, match="door=1"):
+        KeyDoor(length=6, start=1, door=1, key=5)
+    with pytest.raises(ValueError, match="door=6"):
+        KeyDoor(length=6, door=6)
+
+
 def test_toy_bad_actions():
     with pytest.raises(ValueError, match="outside Discrete"):
         Corridor().step(3)

@@ -23,20 +23,7 @@ import torch
 
 sys.path.insert(0, str(Path(__file__).parent))
 from s2hwm.agents import make_agent  # noqa: E402
-from s2hwm.config import make_config  # noqa: E402
-from train_throughput import load, make_batch  # noqa: E402
-
-SIZES = {
-    "world_model": {
-        "deter": 256,
-        "hidden": 256,
-        "units": 256,
-        "stoch": 32,
-        "classes": 32,
-        "cnn_depth": 16,
-    },
-    "actor_critic": {"horizon": 15},
-}
+from train_throughput import bench_config, load, make_batch  # noqa: E402
 
 
 def main() -> None:
@@ -62,12 +49,8 @@ def main() -> None:
     agents = {}
     for m in methods:
         torch.manual_seed(0)
-        over = dict(
-            SIZES,
-            hierarchy={"horizon": args.hierarchy_horizon},
-            train={"device": "cpu", "precision": args.precision},
-        )
-        agents[m] = make_agent(make_config(m, "cpu", over), obs_space, act_space)
+        cfg = bench_config(m, "cpu", args.precision, args.hierarchy_horizon)
+        agents[m] = make_agent(cfg, obs_space, act_space)
     print(
         f"torch {torch.__version__}, threads {args.threads}, {args.precision}, hierarchy horizon "
         f"{args.hierarchy_horizon}; before: {load()}"

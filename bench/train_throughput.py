@@ -72,6 +72,26 @@ def make_batch(B: int, T: int, channels: int, actions: int, device: str) -> dict
     return {k: v.to(device) for k, v in batch.items()}
 
 
+def bench_config(method: str, device: str, precision: str, hierarchy_horizon: int = 15):
+    """The issue's configuration on the cpu preset: deter/hidden/units 256, stoch 32 x 32, CNN
+    depth 16, horizon 15. That is horizon 15 for every method; S²-HWM's own default is
+    Director's 16 (DESIGN.md 7), which hierarchy_horizon=16 measures."""
+    over = {
+        "world_model": {
+            "deter": 256,
+            "hidden": 256,
+            "units": 256,
+            "stoch": 32,
+            "classes": 32,
+            "cnn_depth": 16,
+        },
+        "actor_critic": {"horizon": 15},
+        "hierarchy": {"horizon": hierarchy_horizon},
+        "train": {"device": device, "precision": precision},
+    }
+    return make_config(method, "cpu", over)
+
+
 def main() -> None:
     p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     p.add_argument("--method", default="gas_dreamerv3")
@@ -92,22 +112,7 @@ def main() -> None:
 
     torch.set_num_threads(args.threads)
     torch.manual_seed(0)
-    over = {
-        "world_model": {
-            "deter": 256,
-            "hidden": 256,
-            "units": 256,
-            "stoch": 32,
-            "classes": 32,
-            "cnn_depth": 16,
-        },
-        "actor_critic": {"horizon": 15},
-        # The issue's configuration is horizon 15 for every method; S²-HWM's own default is
-        # Director's 16 (DESIGN.md 7), which `--hierarchy-horizon 16` measures.
-        "hierarchy": {"horizon": args.hierarchy_horizon},
-        "train": {"device": args.device, "precision": args.precision},
-    }
-    cfg = make_config(args.method, "cpu", over)
+    cfg = bench_config(args.method, args.device, args.precision, args.hierarchy_horizon)
     obs_space = gym.spaces.Box(0, 255, (3, 64, 64), "uint8")
     act_space = gym.spaces.Discrete(9)
     agent = make_agent(cfg, obs_space, act_space)

@@ -72,6 +72,11 @@ class WorldModelConfig:
     # THICK has a coarse image decoder; off by default: the image decoder is the costliest head
     # on CPU (vector observations always get a coarse decoder).
     coarse_image: bool = False
+    # What the coarse heads read besides m: "stoch" = z_t (THICK, DESIGN.md 4) or "embed" = the
+    # observation's embedding e_t, which holds no memory, so what the observation does not show
+    # (a held key) must come from m (docs/paper_to_code.md: with "stoch" the posterior z copies
+    # the stage from h and the context is never needed on KeyDoor).
+    coarse_input: str = "stoch"
 
 
 @dataclass
@@ -376,6 +381,7 @@ def _validate(cfg: Config) -> None:
         "env.action_mode": (cfg.env.action_mode, ("discrete", "continuous")),
         "world_model.act": (cfg.world_model.act, ("silu", "elu")),
         "world_model.norm": (cfg.world_model.norm, ("layer", "none")),
+        "world_model.coarse_input": (cfg.world_model.coarse_input, ("stoch", "embed")),
         "actor_critic.actor_grad": (cfg.actor_critic.actor_grad, ("auto", "reinforce", "dynamics")),
         "train.precision": (cfg.train.precision, ("fp32", "bf16")),
         "method": (cfg.method, tuple(METHODS)),

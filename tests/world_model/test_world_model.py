@@ -2,7 +2,7 @@ import gymnasium as gym
 import pytest
 import torch
 
-from s2hwm.config import make_config
+from s2hwm.config import ConfigError, make_config
 from s2hwm.nets.distributions import MSE, TwoHot
 from s2hwm.world_model import WorldModel
 
@@ -74,6 +74,22 @@ def test_dreamerv2_config_switches_behaviour():
 def test_context_flag_changes_the_model():
     assert not hasattr(make("gas_dreamerv3").rssm, "ctx")
     assert hasattr(make("s2hwm_flat").rssm, "ctx")
+
+
+def test_coarse_heads_can_read_the_observation_embedding():
+    """coarse_input="embed": the coarse heads see [e_t, m_t] instead of [z_t, m_t]."""
+    wm = make("s2hwm_flat", VEC, coarse_input="embed", units=48)
+    e, m = wm.encoder.out_size, wm.rssm.msize
+    assert e != wm.rssm.zsize
+    assert wm.heads["coarse_reward"].net.first.in_sizes == [e + m]
+    thick = make("s2hwm_flat", VEC, units=48)
+    assert thick.heads["coarse_reward"].net.first.in_sizes == [wm.rssm.zsize + m]
+    _, _, metrics, loss = wm.loss(batch(VEC))
+    assert torch.isfinite(loss) and "wm/coarse_reward_loss" in metrics
+    loss.backward()
+    assert wm.heads["coarse_reward"].net.out.weights[0].grad.abs().sum() > 0  # zero-init out
+    with pytest.raises(ConfigError, match="coarse_input"):
+        make_config("s2hwm", "debug", {"world_model": {"coarse_input": "h"}})
 
 
 def test_bf16_autocast_close_to_fp32():

@@ -74,7 +74,9 @@ class WorldModel(nn.Module):
             "cont": ContHead(fs, cfg),
         }
         if cfg.context:
-            cs = self.rssm.zsize + self.rssm.msize  # coarse heads see [z, m] (THICK)
+            # coarse heads see [z, m] (THICK) or [e, m] (world_model.coarse_input)
+            first = self.rssm.zsize if cfg.coarse_input == "stoch" else self.encoder.out_size
+            cs = first + self.rssm.msize
             heads.update(coarse_reward=ScalarHead(cs, cfg), coarse_cont=ContHead(cs, cfg))
             if not self.image or cfg.coarse_image:
                 heads["coarse_decoder"] = self._decoder(cs)
@@ -175,7 +177,8 @@ class WorldModel(nn.Module):
         metrics: dict[str, Tensor] = {}
         if cfg.context:
             c = cfg.coarse_scale
-            coarse_feat = torch.cat([post["stoch"], post["context"]], -1)
+            first = post["stoch"] if cfg.coarse_input == "stoch" else embed.float()
+            coarse_feat = torch.cat([first, post["context"]], -1)
             ckl, cdyn, _ = kl_loss(post["logits"], prior["coarse_logits"], cfg)
             terms["coarse_kl"] = (ckl, c)
             terms["coarse_reward"] = (-self.heads["coarse_reward"](coarse_feat).log_prob(reward), c)

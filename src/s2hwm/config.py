@@ -77,6 +77,9 @@ class WorldModelConfig:
     # (a held key) must come from m (docs/paper_to_code.md: with "stoch" the posterior z copies
     # the stage from h and the context is never needed on KeyDoor).
     coarse_input: str = "stoch"
+    # Gradient of the gate rho = ReLU(tanh(pre)): "relu" (THICK/GateL0RD: none while closed) or
+    # "through" (tanh's gradient also where closed; same forward values).
+    gate_grad: str = "relu"
 
 
 @dataclass
@@ -382,6 +385,7 @@ def _validate(cfg: Config) -> None:
         "world_model.act": (cfg.world_model.act, ("silu", "elu")),
         "world_model.norm": (cfg.world_model.norm, ("layer", "none")),
         "world_model.coarse_input": (cfg.world_model.coarse_input, ("stoch", "embed")),
+        "world_model.gate_grad": (cfg.world_model.gate_grad, ("relu", "through")),
         "actor_critic.actor_grad": (cfg.actor_critic.actor_grad, ("auto", "reinforce", "dynamics")),
         "train.precision": (cfg.train.precision, ("fp32", "bf16")),
         "method": (cfg.method, tuple(METHODS)),

@@ -75,6 +75,26 @@ def test_context_update_equation():
     assert torch.allclose(grad_rho, weights)  # straight-through: d g / d rho = 1
 
 
+def test_gate_grad_through_keeps_values_and_reaches_closed_gates():
+    """gate_grad="through": the same m, rho and g; a closed gate gets tanh's gradient."""
+    torch.manual_seed(0)
+    x = torch.randn(64, model(True).rssm.img_in.out)
+    m_prev = torch.randn(64, model(True).rssm.msize).tanh()
+    outs = {}
+    for kind in ("relu", "through"):
+        r = model(True, gate_grad=kind).rssm.eval()
+        m, rho, gate = r._context(x, m_prev, None)
+        closed = (r.ctx(x, m_prev)[:, r.msize :] < 0).float()
+        assert 0 < closed.mean() < 1
+        (g_closed,) = torch.autograd.grad((rho * closed).sum(), r.ctx.weights[0])
+        outs[kind] = (m.detach(), rho.detach(), gate.detach(), g_closed.abs().sum())
+    (m0, r0, g0, c0), (m1, r1, g1, c1) = outs["relu"], outs["through"]
+    assert torch.equal(m0, m1) and torch.equal(r0, r1) and torch.equal(g0, g1)
+    assert c0 == 0 and c1 > 0  # only "through" passes gradient into closed gates
+    with pytest.raises(Exception, match="gate_grad"):
+        make_config("s2hwm", "debug", {"world_model": {"gate_grad": "open"}})
+
+
 @pytest.mark.parametrize("context", [False, True])
 def test_observe_matches_repeated_obs_step(context):
     wm = model(context).eval()  # eval: no gate noise

@@ -53,6 +53,7 @@ class RSSM(nn.Module):
         self.context = cfg.context
         self.unimix = cfg.unimix
         self.gate_noise = cfg.gate_noise
+        self.gate_grad = cfg.gate_grad
         self.action_size = action_size
         self.act = activation(cfg.act)
         bias = cfg.norm == "none"
@@ -127,7 +128,12 @@ class RSSM(nn.Module):
         M = self.msize
         cand = torch.tanh(y[:, :M])
         pre = y[:, M:] if noise is None else y[:, M:] + noise
-        rho = torch.relu(torch.tanh(pre))
+        t = torch.tanh(pre)
+        rho = torch.relu(t)
+        if self.gate_grad == "through" and torch.is_grad_enabled():
+            # Same values; where the gate is closed the gradient of tanh passes (a
+            # straight-through ReLU), so a closed gate still learns whether opening would help.
+            rho = rho + torch.where(t > 0, 0.0, t - t.detach())
         m = torch.lerp(m_prev, cand, rho)
         return m, rho, binary_gate(rho)
 

@@ -27,7 +27,7 @@ from s2hwm.nets.distributions import (
     twohot_nll,
     unimix_logp,
 )
-from s2hwm.nets.layers import onehot_linear
+from s2hwm.nets.layers import sparse_linear
 
 
 def mlp(inp: int, units: int, layers: int) -> nn.Sequential:
@@ -95,16 +95,9 @@ class ETM(nn.Module):
         """linear([x, *more]); with `index`, the z part of x [..., Z] is read by its indices."""
         if index is None:
             return linear(torch.cat([x, *more], -1) if more else x)
-        Z, W = self.stoch * self.classes, linear.weight
-        lead = x.shape[:-1]
-        pre = onehot_linear(index.reshape(-1, self.stoch), W[:, :Z], x[..., :Z].reshape(-1, Z))
-        pre = pre.view(*lead, -1) + linear.bias
-        col = Z
-        for part in (x[..., Z:], *more):
-            if part.shape[-1]:
-                pre = pre + F.linear(part, W[:, col : col + part.shape[-1]])
-            col += part.shape[-1]
-        return pre
+        Z = self.zdim
+        rest = (x[..., Z:], *more)
+        return sparse_linear(index, x[..., :Z], rest, [linear.weight], linear.bias)
 
     def prior_logits(self, x: Tensor, index: Tensor | None = None) -> Tensor:
         """x [..., X] (index: z's one-hot positions [..., S], optional) -> log p(u | x) [..., U]"""

@@ -241,30 +241,50 @@ class MLP(nn.Module):
         index: int64 [..., S]; z: [..., Z] or None; rest: [..., R_i] tensors or `Rows`, each
         inside one input part of the first layer -> [..., out]
         """
-        sizes, weights = self.first.in_sizes, self.first.weights
-        Z = sum(sizes) - sum(r.shape[-1] for r in rest)
-        if not 0 < Z <= sizes[0]:
-            raise ValueError(f"one-hot part of size {Z} does not fit input sizes {sizes}")
-        lead = rest[0].shape[:-1] if rest else index.shape[:-1]
-        flat_z = z.reshape(-1, Z) if z is not None else None
-        pre = onehot_linear(index.reshape(-1, index.shape[-1]), weights[0][:, :Z], flat_z)
-        pre = pre.view(*lead, self.first.out)
-        if self.first.bias is not None:
-            pre = pre + self.first.bias
-        part, col = 0, Z
-        for r in rest:
-            while col >= sizes[part]:
-                col, part = col - sizes[part], part + 1
-            width = r.shape[-1]
-            if col + width > sizes[part]:
-                raise ValueError(f"input of size {width} crosses the parts {sizes}")
-            w = weights[part][:, col : col + width]
-            if isinstance(r, Rows):
-                pre = pre + table_rows(F.linear(r.table, w), r.index)
-            else:
-                pre = pre + F.linear(r, w)
-            col += width
-        return self._rest(pre)
+        weights = list(self.first.weights)
+        return self._rest(sparse_linear(index, z, rest, weights, self.first.bias))
+
+
+def sparse_linear(
+    index: Tensor,
+    z: Tensor | None,
+    rest: Sequence[Tensor | Rows],
+    weights: Sequence[Tensor],
+    bias: Tensor | None = None,
+) -> Tensor:
+    """sum_i W_i x_i (+ b) for the inputs [z, *rest] laid end to end over the weight parts W_i
+    [out, in_i] (a SplitLinear's, or one nn.Linear's [weight]), z read through its one-hot
+    indices (`onehot_linear`; with the dense z given, its weight gets the exact gradient).
+
+    index: int64 [..., S]; z: [..., Z] or None; rest: [..., R_i] tensors or `Rows`, each
+    inside one part -> [..., out]
+    """
+    sizes = [w.shape[1] for w in weights]
+    Z = sum(sizes) - sum(r.shape[-1] for r in rest)
+    if not 0 < Z <= sizes[0]:
+        raise ValueError(f"one-hot part of size {Z} does not fit input sizes {sizes}")
+    lead = rest[0].shape[:-1] if rest else index.shape[:-1]
+    flat_z = z.reshape(-1, Z) if z is not None else None
+    pre = onehot_linear(index.reshape(-1, index.shape[-1]), weights[0][:, :Z], flat_z)
+    pre = pre.view(*lead, weights[0].shape[0])
+    if bias is not None:
+        pre = pre + bias
+    part, col = 0, Z
+    for r in rest:
+        width = r.shape[-1]
+        if width == 0:
+            continue
+        while col >= sizes[part]:
+            col, part = col - sizes[part], part + 1
+        if col + width > sizes[part]:
+            raise ValueError(f"input of size {width} crosses the parts {sizes}")
+        w = weights[part][:, col : col + width]
+        if isinstance(r, Rows):
+            pre = pre + table_rows(F.linear(r.table, w), r.index)
+        else:
+            pre = pre + F.linear(r, w)
+        col += width
+    return pre
 
 
 class ChannelNorm(nn.Module):

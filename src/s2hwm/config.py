@@ -68,6 +68,12 @@ class WorldModelConfig:
     # Weight of mean(g) (L0 sparsity). THICK uses 1, 10 or 25 by task; 3 from bench/gate_probe.py:
     # sparse and above-chance events on KeyDoor (10 closes every gate), 4.5% open on PegTransfer.
     lambda_sparse: float = 3.0
+    # World-model updates over which the sparsity weight ramps linearly from 0 to lambda_sparse
+    # (0: full weight from the first update).
+    sparse_warmup: int = 0
+    # Context changes per replayed sequence that the sparsity loss does not charge (one change of
+    # every context dim at one step counts 1; 0: every change is charged).
+    sparse_free: float = 0.0
     coarse_scale: float = 1.0  # weight of coarse prior KL and coarse heads
     # THICK has a coarse image decoder; off by default: the image decoder is the costliest head
     # on CPU (vector observations always get a coarse decoder).
@@ -415,6 +421,10 @@ def _validate(cfg: Config) -> None:
             f"config key 'world_model.deter' = {cfg.world_model.deter} must be divisible by "
             f"world_model.gru_blocks = {cfg.world_model.gru_blocks}"
         )
+    for key in ("sparse_warmup", "sparse_free"):
+        value = getattr(cfg.world_model, key)
+        if value < 0:
+            raise ConfigError(f"config key 'world_model.{key}' must be >= 0, got {value}")
     if not 0.0 <= cfg.etm.omega <= 1.0:
         raise ConfigError(f"config key 'etm.omega' must be in [0, 1], got {cfg.etm.omega}")
     if not 0.0 < cfg.actor_critic.gamma <= 1.0:

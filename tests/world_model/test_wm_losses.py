@@ -56,3 +56,17 @@ def test_dreamerv2_balancing_value():
 
 def test_sparsity_is_mean_gate():
     assert sparsity_loss(torch.tensor([[1.0, 0.0], [1.0, 1.0]])).item() == 0.75
+
+
+def test_sparsity_free_changes_per_sequence():
+    # g [T=4, B=2, M=2]: sequence 0 opens one dim at one step (0.5 changes), sequence 1 opens
+    # both dims at two steps (2 changes).
+    g = torch.zeros(4, 2, 2)
+    g[1, 0, 0] = 1.0
+    g[0, 1] = g[3, 1] = 1.0
+    assert sparsity_loss(g, free=0.0).item() == pytest.approx(g.mean().item())
+    # free 1: sequence 0 is charged the free amount (1, no gradient), sequence 1 its 2 changes.
+    assert sparsity_loss(g, free=1.0).item() == pytest.approx((1.0 + 2.0) / 2 / 4)
+    gg = g.clone().requires_grad_(True)
+    sparsity_loss(gg, free=1.0).backward()
+    assert gg.grad[:, 0].abs().sum() == 0 and (gg.grad[:, 1] > 0).all()

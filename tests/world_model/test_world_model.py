@@ -92,6 +92,43 @@ def test_coarse_heads_can_read_the_observation_embedding():
         make_config("s2hwm", "debug", {"world_model": {"coarse_input": "h"}})
 
 
+def test_sparse_warmup_ramps_the_sparsity_weight_over_training_calls():
+    """sparse_warmup=N: lambda_sparse * min(1, n / N) at the n-th training call; eval calls and
+    the default (0) leave it alone; the call count is a buffer, so a resumed run continues."""
+    wm = make("s2hwm_flat", VEC, sparse_warmup=4, lambda_sparse=2.0)
+    assert [wm.sparse_weight() for _ in range(3)] == [0.0, 0.5, 1.0]
+    wm.eval()
+    assert wm.sparse_weight() == 1.5 and wm.sparse_weight() == 1.5  # eval: no advance
+    wm.train()
+    assert [wm.sparse_weight() for _ in range(3)] == [1.5, 2.0, 2.0]
+    resumed = make("s2hwm_flat", VEC, sparse_warmup=4, lambda_sparse=2.0)
+    resumed.load_state_dict(wm.state_dict())
+    assert int(resumed.sparse_calls) == 6 and resumed.sparse_weight() == 2.0
+    assert make("s2hwm_flat", VEC, lambda_sparse=2.0).sparse_weight() == 2.0
+    assert "sparse_calls" not in make("s2hwm_flat", VEC).state_dict()
+    # The first training call's loss carries no sparsity term: it equals lambda_sparse = 0's.
+    b = batch(VEC)
+    torch.manual_seed(5)
+    warm = make("s2hwm_flat", VEC, sparse_warmup=10).loss(b)[3]
+    torch.manual_seed(5)
+    zero = make("s2hwm_flat", VEC, lambda_sparse=0.0).loss(b)[3]
+    assert warm.item() == pytest.approx(zero.item(), rel=1e-6)
+    with pytest.raises(ConfigError, match="sparse_warmup"):
+        make_config("s2hwm", "debug", {"world_model": {"sparse_warmup": -1}})
+
+
+def test_sparse_free_changes_are_not_charged_in_the_loss():
+    """sparse_free above every sequence's changes: the sparsity term is lambda * free / T."""
+    b = batch(VEC)  # T = 5
+    torch.manual_seed(5)
+    free = make("s2hwm_flat", VEC, sparse_free=50.0, lambda_sparse=2.0).loss(b)[3]
+    torch.manual_seed(5)
+    zero = make("s2hwm_flat", VEC, lambda_sparse=0.0).loss(b)[3]
+    assert free.item() - zero.item() == pytest.approx(2.0 * 50.0 / 5, rel=1e-5)
+    with pytest.raises(ConfigError, match="sparse_free"):
+        make_config("s2hwm", "debug", {"world_model": {"sparse_free": -0.5}})
+
+
 def test_bf16_autocast_close_to_fp32():
     wm = make("s2hwm_flat", IMG)
     b = batch(IMG)

@@ -57,6 +57,14 @@ def kl_loss(post_logp: Tensor, prior_logp: Tensor, cfg) -> tuple[Tensor, Tensor,
     return kl_dyn_rep(post_logp, prior_logp, cfg.free_bits, cfg.dyn_scale, cfg.rep_scale)
 
 
-def sparsity_loss(gate: Tensor) -> Tensor:
-    """L0 penalty mean(g) over everything (THICK; paper Eq. sparse-context-update). [...] -> []"""
-    return gate.mean()
+def sparsity_loss(gate: Tensor, free: float = 0.0) -> Tensor:
+    """L0 penalty on the gates g [T, B, M] (THICK; paper Eq. sparse-context-update). -> []
+
+    free = 0: mean(g) over everything. free > 0: per sequence, the summed mean(g) over dims
+    (a change of every dim at one step counts 1) is free up to `free`:
+    mean_B(max(sum_T mean_M g, free)) / T, so that many context changes per sequence cost nothing.
+    """
+    if free <= 0:
+        return gate.mean()
+    per_seq = gate.mean(-1).sum(0).clamp(min=free)  # [B]
+    return per_seq.mean() / gate.shape[0]

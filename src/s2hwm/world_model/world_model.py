@@ -81,6 +81,8 @@ class WorldModel(nn.Module):
             if not self.image or cfg.coarse_image:
                 heads["coarse_decoder"] = self._decoder(cs)
         self.heads = nn.ModuleDict(heads)
+        if cfg.context and cfg.sparse_warmup > 0:  # a buffer: checkpointed, so resume is exact
+            self.register_buffer("sparse_calls", torch.zeros((), dtype=torch.long))
 
     def _decoder(self, in_size: int) -> nn.Module:
         if self.image:
@@ -136,6 +138,16 @@ class WorldModel(nn.Module):
         prev = torch.cat([torch.zeros_like(a[:1]), a[:-1]], 0)
         return prev * (~is_first.bool()).unsqueeze(-1).float()
 
+    def sparse_weight(self) -> float:
+        """lambda_sparse, ramped linearly over the first `sparse_warmup` training calls of loss."""
+        cfg = self.cfg
+        if cfg.sparse_warmup <= 0:
+            return cfg.lambda_sparse
+        done = int(self.sparse_calls)
+        if self.training:
+            self.sparse_calls += 1
+        return cfg.lambda_sparse * min(1.0, done / cfg.sparse_warmup)
+
     def loss(
         self, batch: dict[str, Tensor], start: State | None = None
     ) -> tuple[State, State, dict[str, Tensor], Tensor]:
@@ -188,7 +200,7 @@ class WorldModel(nn.Module):
                 nll = self.heads["coarse_decoder"].nll(cflat, target)
                 terms[f"coarse_{recon}"] = (_steps(nll, T, B), c)
             gate = post["gate"]
-            metrics["wm/sparsity_loss"] = sparsity_loss(gate)
+            metrics["wm/sparsity_loss"] = sparsity_loss(gate, cfg.sparse_free)
             metrics["wm/gate_open"] = (gate > 0).float().mean()
             metrics["wm/gate_any"] = (gate > 0).any(-1).float().mean()  # steps with an event
             metrics["wm/rho_mean"] = post["rho"].mean()
@@ -196,7 +208,7 @@ class WorldModel(nn.Module):
 
         total = sum(scale * value for value, scale in terms.values()).mean()
         if cfg.context:
-            total = total + cfg.lambda_sparse * metrics["wm/sparsity_loss"]
+            total = total + self.sparse_weight() * metrics["wm/sparsity_loss"]
         for name, (value, _) in terms.items():
             metrics[f"wm/{name}_loss"] = value.mean()
         metrics["wm/kl"] = dyn.mean()

@@ -8,7 +8,9 @@ probability-`eps` random actions (PegTransfer) and reports, per lambda_sparse, o
 episodes: the gate open fraction (mean of g over dimensions and steps), the fraction of steps
 with any open gate (event steps), and how event steps line up with the post-hoc phase changes
 of `info["phase"]`: the fraction of phase changes with an event step within +/-2 steps, next
-to the chance level of that measure (1 - (1 - p_event)^5 for the observed event density).
+to the chance level of that measure (1 - (1 - p_event)^w, w the window's steps, for the
+observed event density). Episode starts (step 0, where the context is always written) count
+in neither (before 2026-12-14 they did, which inflated KeyDoor's hits: its pickup is at step 2).
 One JSON line per lambda. A tuning aid for `world_model.lambda_sparse` (THICK: "tune until
 context changes are sparse"); not part of the tests.
 """
@@ -97,13 +99,22 @@ def sample(data: dict[str, np.ndarray], batch: int, length: int, rng) -> dict[st
     return {k: torch.as_tensor(data[k][idx]) for k in keys}
 
 
-def phase_alignment(event: np.ndarray, phase: np.ndarray, width: int = 2) -> tuple[float, int]:
-    """Fraction of phase changes with an event step within +/- width; number of changes."""
+def phase_alignment(
+    event: np.ndarray, phase: np.ndarray, p_event: float, width: int = 2
+) -> tuple[list[float], list[float]]:
+    """Per phase change of one episode: (hit, chance), hit = an event step within +/- width.
+
+    Step 0 (the episode start, where the context is written afresh) is left out of both, as in
+    tests/learning/test_keydoor.py; chance = 1 - (1 - p_event)^w for the w steps >= 1 in the
+    window, p_event the event density over steps >= 1.
+    """
     changes = np.nonzero(phase[1:] != phase[:-1])[0] + 1
-    if len(changes) == 0:
-        return float("nan"), 0
-    hits = [event[max(0, c - width) : c + width + 1].any() for c in changes]
-    return float(np.mean(hits)), len(changes)
+    hits, chance = [], []
+    for c in changes:
+        lo, hi = max(1, c - width), min(len(event), c + width + 1)
+        hits.append(float(event[lo:hi].any()))
+        chance.append(1.0 - (1.0 - p_event) ** (hi - lo))
+    return hits, chance
 
 
 def main() -> None:
@@ -148,7 +159,7 @@ def main() -> None:
             opt.step()
         train_s = time.perf_counter() - t1
         wm.eval()
-        opens, events, hits, changes = [], [], [], 0
+        opens, events = [], []
         with torch.no_grad():
             for ep in held:
                 batch = {
@@ -157,14 +168,14 @@ def main() -> None:
                 }
                 post, *_ = wm.loss(batch)
                 gate = post["gate"][0].numpy()  # [T, M] (post is batch-major)
-                event = gate.any(-1)
                 opens.append(gate.mean())
-                events.append(event)
-                hit, n = phase_alignment(event, ep["phase"])
-                if n:
-                    hits.append(hit * n)
-                    changes += n
-        p_event = float(np.concatenate(events).mean())
+                events.append(gate.any(-1))
+        p_event = float(np.concatenate([e[1:] for e in events]).mean())  # steps >= 1
+        hits, chance = [], []
+        for event, ep in zip(events, held):
+            h, c = phase_alignment(event, ep["phase"], p_event)
+            hits += h
+            chance += c
         print(
             json.dumps(
                 {
@@ -172,9 +183,9 @@ def main() -> None:
                     "updates": args.updates,
                     "gate_open": round(float(np.mean(opens)), 4),
                     "event_steps": round(p_event, 4),
-                    "phase_change_hit": round(sum(hits) / max(changes, 1), 3),
-                    "chance_hit": round(1 - (1 - p_event) ** 5, 3),
-                    "phase_changes": changes,
+                    "phase_change_hit": round(float(np.mean(hits)) if hits else 0.0, 3),
+                    "chance_hit": round(float(np.mean(chance)) if chance else 0.0, 3),
+                    "phase_changes": len(hits),
                     "final_loss": round(float(loss.detach()), 3),
                     "kl": round(float(metrics["wm/kl"]), 3),
                     "train_s": round(train_s, 1),

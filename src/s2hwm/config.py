@@ -66,7 +66,8 @@ class WorldModelConfig:
     context_size: int = 16
     gate_noise: float = 0.1  # std of gate pre-activation noise, training only
     # Weight of mean(g) (L0 sparsity). THICK uses 1, 10 or 25 by task; 3 from bench/gate_probe.py:
-    # sparse and above-chance events on KeyDoor (10 closes every gate), 4.5% open on PegTransfer.
+    # sparse events on KeyDoor (10 closes every gate), 4.5% open on PegTransfer. (Its KeyDoor
+    # "above chance" counted episode starts; corrected, no value aligns: bench/README.md.)
     lambda_sparse: float = 3.0
     # World-model updates over which the sparsity weight ramps linearly from 0 to lambda_sparse
     # (0: full weight from the first update).
@@ -84,7 +85,8 @@ class WorldModelConfig:
     # the stage from h and the context is never needed on KeyDoor).
     coarse_input: str = "stoch"
     # Gradient of the gate rho = ReLU(tanh(pre)): "relu" (THICK/GateL0RD: none while closed) or
-    # "through" (tanh's gradient also where closed; same forward values).
+    # "through" (tanh's gradient also where closed; same forward values) or "through_candidate"
+    # ("through", and the candidate m~ gets the gradient of an open gate, d m / d m~ = 1).
     gate_grad: str = "relu"
 
 
@@ -391,7 +393,10 @@ def _validate(cfg: Config) -> None:
         "world_model.act": (cfg.world_model.act, ("silu", "elu")),
         "world_model.norm": (cfg.world_model.norm, ("layer", "none")),
         "world_model.coarse_input": (cfg.world_model.coarse_input, ("stoch", "embed")),
-        "world_model.gate_grad": (cfg.world_model.gate_grad, ("relu", "through")),
+        "world_model.gate_grad": (
+            cfg.world_model.gate_grad,
+            ("relu", "through", "through_candidate"),
+        ),
         "actor_critic.actor_grad": (cfg.actor_critic.actor_grad, ("auto", "reinforce", "dynamics")),
         "train.precision": (cfg.train.precision, ("fp32", "bf16")),
         "method": (cfg.method, tuple(METHODS)),

@@ -95,6 +95,33 @@ def test_gate_grad_through_keeps_values_and_reaches_closed_gates():
         make_config("s2hwm", "debug", {"world_model": {"gate_grad": "open"}})
 
 
+def test_gate_grad_through_candidate_teaches_the_candidate_behind_a_shut_gate():
+    """gate_grad="through_candidate": the same values as "through"; d m / d m~ is 1, not rho."""
+    torch.manual_seed(0)
+    base = model(True).rssm
+    x = torch.randn(64, base.img_in.out, requires_grad=True)
+    m_prev = torch.randn(64, base.msize).tanh()
+    grads = {}
+    for kind in ("through", "through_candidate"):
+        r = model(True, gate_grad=kind).rssm.eval()
+        m, rho, gate = r._context(x, m_prev, None)
+        w = r.ctx.weights[0]  # the x part of the layer: candidate rows [:M], gate rows [M:]
+        (gm,) = torch.autograd.grad(m.sum(), w)
+        grads[kind] = (m.detach(), rho.detach(), gate.detach(), gm)
+    (m0, r0, g0, gm0), (m1, r1, g1, gm1) = grads["through"], grads["through_candidate"]
+    assert torch.equal(m0, m1) and torch.equal(r0, r1) and torch.equal(g0, g1)
+    M = base.msize
+    assert torch.allclose(gm0[M:], gm1[M:])  # the gate's gradient is unchanged
+    # Candidate rows: "through" scales by rho (0 where shut); "through_candidate" by 1.
+    r = model(True, gate_grad="through_candidate").rssm.eval()
+    y = r.ctx(x, m_prev).detach()
+    cand_pre = y[:, :M]
+    dcand = 1 - torch.tanh(cand_pre) ** 2  # d m~ / d pre, per row and dim
+    expected = dcand.T @ x.detach()  # d sum(m) / d W_cand (the x part) with d m / d m~ = 1
+    assert torch.allclose(gm1[:M], expected, atol=1e-4)
+    assert not torch.allclose(gm0[:M], expected, atol=1e-4)
+
+
 @pytest.mark.parametrize("context", [False, True])
 def test_observe_matches_repeated_obs_step(context):
     wm = model(context).eval()  # eval: no gate noise

@@ -130,11 +130,16 @@ class RSSM(nn.Module):
         pre = y[:, M:] if noise is None else y[:, M:] + noise
         t = torch.tanh(pre)
         rho = torch.relu(t)
-        if self.gate_grad == "through" and torch.is_grad_enabled():
+        through = self.gate_grad in ("through", "through_candidate") and torch.is_grad_enabled()
+        if through:
             # Same values; where the gate is closed the gradient of tanh passes (a
             # straight-through ReLU), so a closed gate still learns whether opening would help.
             rho = rho + torch.where(t > 0, 0.0, t - t.detach())
         m = torch.lerp(m_prev, cand, rho)
+        if through and self.gate_grad == "through_candidate":
+            # Same values; the candidate gets the gradient it would get with the gate open
+            # (d m / d m~ = 1 instead of rho), so it learns what to write while its gate is shut.
+            m = m + (cand - cand.detach()) * (1.0 - rho.detach())
         return m, rho, binary_gate(rho)
 
     def _core(

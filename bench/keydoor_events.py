@@ -17,7 +17,6 @@ docs/paper_to_code.md ("Learning test settings", session 4) were made with this 
 
 from __future__ import annotations
 
-import copy
 import json
 import sys
 import tempfile
@@ -31,7 +30,7 @@ import torch
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tests" / "learning"))
 import test_keydoor as tk  # noqa: E402  (the test's settings, rollouts and measure)
 
-from s2hwm.config import make_config  # noqa: E402
+from s2hwm.config import make_config, merge_overrides  # noqa: E402
 from s2hwm.training.loop import Trainer  # noqa: E402
 
 FLASH_ID = "s2hwm-bench/FlashKeyDoor-v0"
@@ -66,21 +65,12 @@ if FLASH_ID not in gym.registry:
     gym.register(FLASH_ID, entry_point=_make_flash)
 
 
-def merge(base: dict, extra: dict) -> dict:
-    for key, value in extra.items():
-        if isinstance(value, dict) and isinstance(base.get(key), dict):
-            merge(base[key], value)
-        else:
-            base[key] = value
-    return base
-
-
 def main() -> None:
     label, extra = sys.argv[1], json.loads(sys.argv[2] if len(sys.argv) > 2 else "{}")
     flash = extra.pop("flash", False)
     if flash:
         extra.setdefault("env", {})["name"] = FLASH_ID
-    over = merge(copy.deepcopy(tk.OVERRIDES), extra)
+    over = merge_overrides(tk.OVERRIDES, extra)
     torch.manual_seed(int(over.get("seed", 0)))
     cfg = make_config("s2hwm", "debug", over)
     run_dir = Path(tempfile.mkdtemp()) / "run"

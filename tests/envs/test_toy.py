@@ -66,3 +66,33 @@ def test_toy_bad_actions():
         Corridor().step(3)
     with pytest.raises(ValueError, match="not an integer"):
         KeyDoor().step(0.5)
+
+
+@pytest.mark.parametrize(
+    "layout",
+    [
+        {},
+        {"length": 6, "start": 0, "door": 1, "key": 5},
+        {"length": 9, "key": 8, "start": 4, "door": 0},
+    ],
+)
+def test_keydoor_oracle_solves_the_layout_in_the_fewest_steps(layout):
+    env = KeyDoor(**layout)
+    env.reset(seed=0)
+    shortest = abs(env.key - env.start) + abs(env.door - env.key)
+    phases = []
+    for _ in range(env.max_steps):
+        _, r, term, trunc, info = env.step(env.oracle_action())
+        phases.append(info["phase"])
+        if term or trunc:
+            break
+    assert term and r == 1.0 and info["is_success"]
+    assert len(phases) == shortest
+    assert phases.index("door") == abs(env.key - env.start) - 1  # the pickup step
+
+
+def test_corridor_oracle_reaches_the_end():
+    env = Corridor(length=5)
+    env.reset(seed=0)
+    rewards = [env.step(env.oracle_action())[1] for _ in range(4)]
+    assert rewards == [0.0, 0.0, 0.0, 1.0]

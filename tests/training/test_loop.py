@@ -228,3 +228,37 @@ def test_eval_step_checkpoints_can_be_kept_for_reports(tmp_path):
         progress=False,
     )
     assert out["env_steps"] == 600
+
+
+def test_oracle_prefill_uses_an_envs_oracle_action(tmp_path):
+    # KeyDoor has oracle_action(): every prefill episode is the expert's (shortest, successful).
+    cfg = make_config(
+        "gas_dreamerv3",
+        "debug",
+        {
+            "env": {"name": "s2hwm/KeyDoor-v0", "obs": "state", "num_envs": 2},
+            "train": {
+                "steps": 120,
+                "prefill_random": 0,
+                "prefill_oracle": 120,
+                "eval_every": 10_000,
+                "eval_episodes": 0,
+                "checkpoint_every": 10_000,
+                "log_every": 10,
+                "replay_chunk": 64,
+            },
+        },
+    )
+    train(cfg, tmp_path, agent_factory=FakeAgent, progress=False)
+    lines = read_metrics(tmp_path / "metrics.jsonl")
+    lengths = [x["episode/length"] for x in lines if "episode/length" in x]
+    success = [x["episode/success"] for x in lines if "episode/success" in x]
+    assert len(lengths) >= 10
+    assert set(lengths) == {7} and set(success) == {1.0}  # key 0, start 2, door 5: 2 + 5 steps
+
+
+def test_oracle_prefill_without_an_oracle_warns_and_acts_randomly(tmp_path, capsys):
+    cfg = _cfg(steps=150, prefill_random=0, prefill_oracle=150)
+    train(cfg, tmp_path, agent_factory=FakeAgent, progress=False)
+    err = capsys.readouterr().err
+    assert "has no oracle_action()" in err and "150 oracle prefill steps" in err

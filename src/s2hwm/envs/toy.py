@@ -4,6 +4,9 @@ Corridor: walk to the far end of a 1-D corridor (reward 1 there, then terminate)
 KeyDoor: two stages on a 1-D corridor: first visit the key cell, then the door cell; reward 1
 at the door with the key held. info["phase"] is "key" before the key is picked up, "door"
 after, so hierarchical agents can be checked against the two stages.
+
+Both have a scripted expert, `oracle_action()` (the protocol `train.prefill_oracle` uses for
+any environment, see `s2hwm.training.prefill`).
 """
 
 from __future__ import annotations
@@ -66,6 +69,10 @@ class Corridor(gym.Env):
             (not done) and self.t >= self.max_steps,
             {"phase": "goal", "is_success": done},
         )
+
+    def oracle_action(self) -> int:
+        """The scripted expert's next action: always right."""
+        return 2
 
 
 class KeyDoor(gym.Env):
@@ -131,3 +138,8 @@ class KeyDoor(gym.Env):
         done = self.has_key and self.pos == self.door
         truncated = (not done) and self.t >= self.max_steps
         return self._obs(), 1.0 if done else 0.0, done, truncated, self._info(done)
+
+    def oracle_action(self) -> int:
+        """The scripted expert's next action: towards the key, then towards the door."""
+        goal = self.door if self.has_key else self.key
+        return 1 if goal > self.pos else 0

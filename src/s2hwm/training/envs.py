@@ -18,7 +18,7 @@ import gymnasium as gym
 import numpy as np
 from gymnasium import spaces
 
-from s2hwm.training.prefill import OracleHook
+from s2hwm.training.prefill import OracleHook, has_oracle_action
 
 
 class EnvSpaceError(ValueError):
@@ -67,6 +67,10 @@ class ToAgentObs(gym.ObservationWrapper):
                 f"observation space {space} is not supported: non-uint8 observations must be "
                 "1-D vectors"
             )
+
+    def has_oracle(self) -> bool:
+        """Whether the wrapped env has a scripted expert (`training.prefill` protocol)."""
+        return has_oracle_action(self.env)
 
     def observation(self, observation):
         obs = np.asarray(observation)

@@ -175,9 +175,13 @@ class Trainer:
         )
         self.action_rng = np.random.default_rng([cfg.seed, 2])
         self.random_policy = RandomPolicy(self.act_space, cfg.env.num_envs, self.action_rng)
-        self.oracle_policy = OraclePolicy(self.envs)
-        if not oracle_available(cfg.env.name, cfg.env.action_mode):
-            self.oracle_policy = None
+        self.oracle_policy = OraclePolicy(self.envs) if oracle_available(self.envs) else None
+        if self.oracle_policy is None and cfg.train.prefill_oracle > 0:
+            print(
+                f"warning: env {cfg.env.name!r} has no oracle_action(); its "
+                f"{cfg.train.prefill_oracle} oracle prefill steps use random actions",
+                file=sys.stderr,
+            )
 
         if loaded is None:
             self.replay.drop_after(0)  # files of a start that died before its first checkpoint

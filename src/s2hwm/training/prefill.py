@@ -1,7 +1,13 @@
-"""Prefill policies: uniform random actions and, on PegTransfer, the scripted oracle.
+"""Prefill policies: uniform random actions and a scripted oracle.
 
 GAS prefilled 7k random + 3k oracle steps (reference/gas.md); the counts are
 `train.prefill_random` and `train.prefill_oracle`, the same for every method.
+
+Oracle protocol: an environment (or one of its wrappers) with a method `oracle_action()` that
+returns the scripted expert's next action for the current state. PegTransfer gets one from
+`OracleHook` (discrete actions), the toy tasks (`s2hwm.envs.toy`) have one, and a user's own
+environment can define it to be prefilled with demonstrations. Without it, oracle prefill
+steps fall back to random actions (with a warning from the trainer).
 """
 
 from __future__ import annotations
@@ -49,7 +55,7 @@ class OracleHook(gym.Wrapper):
 
 
 class OraclePolicy:
-    """The scripted PegTransfer expert of every sub-env (`OracleHook`), via `VectorEnv.call`."""
+    """The scripted expert of every sub-env (`oracle_action()`), via `VectorEnv.call`."""
 
     def __init__(self, envs: gym.vector.VectorEnv):
         self.envs = envs
@@ -58,7 +64,15 @@ class OraclePolicy:
         return np.asarray(self.envs.call("oracle_action"), dtype=np.int64)
 
 
-def oracle_available(env_name: str, action_mode: str) -> bool:
-    """PegTransfer with discrete actions: `make_env` gives it an `OracleHook`."""
-    peg = env_name == "peg_transfer" or env_name.startswith("s2hwm/PegTransfer")
-    return peg and action_mode == "discrete"
+def oracle_available(envs: gym.vector.VectorEnv) -> bool:
+    """Whether every sub-env has `oracle_action()` (asked through the agents' outer wrapper,
+    `ToAgentObs.has_oracle`, so it works in subprocesses too)."""
+    return all(bool(x) for x in envs.call("has_oracle"))
+
+
+def has_oracle_action(env: gym.Env) -> bool:
+    """Whether env or a wrapper of it defines `oracle_action()`."""
+    try:
+        return callable(env.get_wrapper_attr("oracle_action"))
+    except AttributeError:
+        return False

@@ -8,9 +8,11 @@ probability-`eps` random actions (PegTransfer) and reports, per lambda_sparse, o
 episodes: the gate open fraction (mean of g over dimensions and steps), the fraction of steps
 with any open gate (event steps), and how event steps line up with the post-hoc phase changes
 of `info["phase"]`: the fraction of phase changes with an event step within +/-2 steps, next
-to the chance level of that measure (1 - (1 - p_event)^w, w the window's steps, for the
-observed event density). Episode starts (step 0, where the context is always written) count
-in neither (before 2026-12-14 they did, which inflated KeyDoor's hits: its pickup is at step 2).
+to its chance level (`s2hwm.analysis.alignment`, the KeyDoor test's measure: each episode's
+event steps placed at random, hypergeometric; until session 5 this script used the binomial
+1 - (1 - p_event)^w at the pooled event density). Episode starts (step 0, where the context is
+always written) count in neither (before 2026-12-14 they did, which inflated KeyDoor's hits:
+its pickup is at step 2).
 One JSON line per lambda. A tuning aid for `world_model.lambda_sparse` (THICK: "tune until
 context changes are sparse"); not part of the tests.
 """
@@ -25,6 +27,7 @@ import time
 import numpy as np
 import torch
 
+from s2hwm.analysis.alignment import boundary_alignment
 from s2hwm.config import make_config
 from s2hwm.envs.oracle import Oracle
 from s2hwm.envs.registration import make_env
@@ -99,24 +102,6 @@ def sample(data: dict[str, np.ndarray], batch: int, length: int, rng) -> dict[st
     return {k: torch.as_tensor(data[k][idx]) for k in keys}
 
 
-def phase_alignment(
-    event: np.ndarray, phase: np.ndarray, p_event: float, width: int = 2
-) -> tuple[list[float], list[float]]:
-    """Per phase change of one episode: (hit, chance), hit = an event step within +/- width.
-
-    Step 0 (the episode start, where the context is written afresh) is left out of both, as in
-    tests/learning/test_keydoor.py; chance = 1 - (1 - p_event)^w for the w steps >= 1 in the
-    window, p_event the event density over steps >= 1.
-    """
-    changes = np.nonzero(phase[1:] != phase[:-1])[0] + 1
-    hits, chance = [], []
-    for c in changes:
-        lo, hi = max(1, c - width), min(len(event), c + width + 1)
-        hits.append(float(event[lo:hi].any()))
-        chance.append(1.0 - (1.0 - p_event) ** (hi - lo))
-    return hits, chance
-
-
 def main() -> None:
     p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     p.add_argument("--env", default="peg_transfer")
@@ -171,11 +156,7 @@ def main() -> None:
                 opens.append(gate.mean())
                 events.append(gate.any(-1))
         p_event = float(np.concatenate([e[1:] for e in events]).mean())  # steps >= 1
-        hits, chance = [], []
-        for event, ep in zip(events, held):
-            h, c = phase_alignment(event, ep["phase"], p_event)
-            hits += h
-            chance += c
+        align = boundary_alignment([(ep["phase"], event) for event, ep in zip(events, held)])
         print(
             json.dumps(
                 {
@@ -183,9 +164,9 @@ def main() -> None:
                     "updates": args.updates,
                     "gate_open": round(float(np.mean(opens)), 4),
                     "event_steps": round(p_event, 4),
-                    "phase_change_hit": round(float(np.mean(hits)) if hits else 0.0, 3),
-                    "chance_hit": round(float(np.mean(chance)) if chance else 0.0, 3),
-                    "phase_changes": len(hits),
+                    "phase_change_hit": round(align.hit, 3),
+                    "chance_hit": round(align.chance, 3),
+                    "phase_changes": align.changes,
                     "final_loss": round(float(loss.detach()), 3),
                     "kl": round(float(metrics["wm/kl"]), 3),
                     "train_s": round(train_s, 1),

@@ -30,6 +30,7 @@ import torch
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tests" / "learning"))
 import test_keydoor as tk  # noqa: E402  (the test's settings, rollouts and measure)
 
+from s2hwm.analysis.alignment import boundary_alignment  # noqa: E402
 from s2hwm.config import make_config, merge_overrides  # noqa: E402
 from s2hwm.training.loop import Trainer  # noqa: E402
 
@@ -87,9 +88,14 @@ def main() -> None:
     rolls = tk._rollouts(agent, env_id, 48, 2_000_000, mode="train")
     manager = [(p, b) for p, b, _, _ in rolls]
     etm = [(p, tk.etm_boundaries(g, cfg.events)) for p, _, _, g in rolls]
-    hit, chance, n = tk.boundary_alignment(manager)
-    hit1, chance1, _ = tk.boundary_alignment(manager, window=1)
-    etm_hit, etm_chance, _ = tk.boundary_alignment(etm)
+    m2, m1, e2 = (
+        boundary_alignment(manager, 2),
+        boundary_alignment(manager, 1),
+        boundary_alignment(etm),
+    )
+    hit, chance, n = m2.hit, m2.chance, m2.changes
+    hit1, chance1 = m1.hit, m1.chance
+    etm_hit, etm_chance = e2.hit, e2.chance
     offsets = []
     for phases, _, _, gates in rolls:
         k = tk.key_pickup_step(phases)

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import math
 import re
 from html.parser import HTMLParser
 
@@ -69,8 +70,21 @@ def test_report_writes_all_outputs(tmp_path, fake_run):
         "curves_ablations.pdf",
         "code_action_s2hwm_s0.md",
         "code_action_s2hwm_s0.png",
+        "event_alignment.md",
     ):
         assert (out / name).stat().st_size > 0, name
+    # Event alignment: the fake records' boundaries sit on every phase change (steps 12, 24, 36,
+    # 48 of 60-step episodes); only the hierarchical runs have boundaries.
+    rows = content.alignment
+    assert {(r.method, r.seed) for r in rows} == {
+        (m, s) for m in ("s2hwm", "s2hwm_no_etm") for s in range(3)
+    }
+    for r in rows:
+        assert (r.episodes, r.manager.changes, r.manager.hit) == (3, 12, 1.0)
+        # 4 boundaries among 59 steps, 5-step windows
+        assert r.manager.chance == pytest.approx(1 - math.comb(54, 4) / math.comb(59, 4))
+        assert r.gate is not None and r.gate.hit == 1.0 and r.gate.chance > r.manager.chance
+    assert "| s2hwm | 0 | single | 3 | 12 | 1.00 |" in (out / "event_alignment.md").read_text()
     # 4 methods x 3 seeds, 1 of 3 episodes each.
     assert len(list((out / "timelines").glob("*.png"))) == 12
     assert "| S²-HWM | **92.0 ± 4.0** |" in (out / "table1.md").read_text()
@@ -80,6 +94,7 @@ def test_report_writes_all_outputs(tmp_path, fake_run):
     for src in images:
         assert (out / src).is_file(), src
     assert "Table 1" in page and "92.0 ± 4.0" in page
+    assert "<h2>Event alignment</h2>" in page and "event_alignment.md" in page
     checker = _TagBalance()
     checker.feed(page)
     assert checker.stack == []

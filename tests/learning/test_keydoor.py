@@ -6,11 +6,12 @@ Two claims on one trained agent (trained once per session, `trained` fixture):
    boundaries placed at random at the same rate (marked slow: it does not hold at present, see
    docs/paper_to_code.md, "Learning test settings").
 
-Alignment measure: for an episode whose key pickup happens at step k (first step whose phase is
-"door"), a hit is an accepted boundary at any step in [k - 2, k + 2]. Step 0 is excluded: an
-episode start is always a boundary by rule, so it says nothing about the event evidence. Chance:
-the same number of boundaries (steps >= 1) placed uniformly at random among the episode's steps
->= 1; the probability that at least one lands in the window is 1 - C(L - w, n) / C(L, n)
+Alignment measure (`s2hwm.analysis.alignment`, shared with `s2hwm report`): for an episode whose
+key pickup happens at step k (first step whose phase is "door", KeyDoor's only phase change), a
+hit is an accepted boundary at any step in [k - 2, k + 2]. Step 0 is excluded: an episode start
+is always a boundary by rule, so it says nothing about the event evidence. Chance: the same
+number of boundaries (steps >= 1) placed uniformly at random among the episode's steps >= 1; the
+probability that at least one lands in the window is 1 - C(L - w, n) / C(L, n)
 (hypergeometric), averaged over episodes like the hits.
 
 Run the alignment claim with `pytest -m slow tests/learning -s`; the measure itself is tested on
@@ -19,7 +20,6 @@ hand-made episodes in the default suite.
 
 from __future__ import annotations
 
-import math
 import time
 
 import gymnasium as gym
@@ -27,6 +27,7 @@ import numpy as np
 import pytest
 import torch
 
+from s2hwm.analysis.alignment import boundary_alignment
 from s2hwm.config import EventsConfig, make_config
 from s2hwm.events.acceptance import accept_etm
 from s2hwm.training.loop import Trainer
@@ -42,38 +43,7 @@ def key_pickup_step(phases) -> int | None:
     return None
 
 
-def boundary_alignment(episodes, window: int = WINDOW) -> tuple[float, float, int]:
-    """episodes: iterable of (phases [L], boundary [L] bool) -> (hit rate, chance rate, count)."""
-    hits, chance = [], []
-    for phases, boundary in episodes:
-        k = key_pickup_step(phases)
-        if k is None:
-            continue
-        b = np.asarray(boundary, bool)[1:]  # steps 1..L-1
-        lo, hi = max(1, k - window) - 1, min(len(b), k + window)  # window in b's indices
-        w, L, n = hi - lo, len(b), int(b.sum())
-        hits.append(float(b[lo:hi].any()))
-        chance.append(1.0 - math.comb(L - w, n) / math.comb(L, n) if n <= L else 1.0)
-    if not hits:
-        return 0.0, 0.0, 0
-    return float(np.mean(hits)), float(np.mean(chance)), len(hits)
-
-
-def test_alignment_measure_on_hand_made_episodes():
-    ph = ["key"] * 3 + ["door"] * 7  # pickup at step 3, 10 steps
-    at_pickup = np.zeros(10, bool)
-    at_pickup[[0, 3]] = True
-    far = np.zeros(10, bool)
-    far[[0, 9]] = True
-    hit, chance, n = boundary_alignment([(ph, at_pickup)])
-    # One boundary among steps 1..9, window [1, 5] holds 5 of the 9 steps.
-    assert (hit, n) == (1.0, 1) and chance == pytest.approx(5 / 9)
-    hit, chance, _ = boundary_alignment([(ph, far)])
-    assert hit == 0.0 and chance == pytest.approx(5 / 9)
-    # Episode starts alone never count, and episodes without a pickup are skipped.
-    only_start = np.zeros(10, bool)
-    only_start[0] = True
-    assert boundary_alignment([(ph, only_start), (["key"] * 10, at_pickup)]) == (0.0, 0.0, 1)
+def test_etm_boundaries_of_one_episode():
     # ETM boundaries of one episode: its start, an open gate, then every etm_max_len steps.
     gates = np.zeros((20, 2), np.float32)
     gates[4, 1] = 1.0
@@ -199,9 +169,10 @@ def etm_boundaries(gates, ev) -> np.ndarray:
 def test_s2hwm_event_boundaries_align_with_the_stage_change(trained):
     cfg, agent, train_s = trained
     rollouts = _rollouts(agent, ENV_ID, 48, 2_000_000, mode="train")
-    hit, chance, n = boundary_alignment([(p, b) for p, b, _, _ in rollouts])
-    etm = [(p, etm_boundaries(g, cfg.events)) for p, _, _, g in rollouts]
-    etm_hit, etm_chance, _ = boundary_alignment(etm)
+    manager = boundary_alignment([(p, b) for p, b, _, _ in rollouts], WINDOW)
+    hit, chance, n = manager.hit, manager.chance, manager.changes
+    etm = boundary_alignment([(p, etm_boundaries(g, cfg.events)) for p, _, _, g in rollouts])
+    etm_hit, etm_chance = etm.hit, etm.chance
     open_frac = float(np.mean([g.mean() for *_, g in rollouts]))
     print(
         f"train {train_s:.0f}s, gate open {open_frac:.3f}; manager boundary within +/-{WINDOW} "

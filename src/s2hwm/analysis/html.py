@@ -33,6 +33,9 @@ class ReportContent:
     event_prediction_message: str = ""
     code_action: list[CodeActionSection] = field(default_factory=list)
     code_action_message: str = ""
+    alignment: list = field(default_factory=list)  # analysis.alignment.AlignmentRow
+    alignment_file: Path | None = None
+    alignment_message: str = ""
     timelines: list[tuple[str, Path]] = field(default_factory=list)
     timeline_message: str = ""
     runs: list[tuple[str, str, int, str]] = field(default_factory=list)  # name, method, seed, info
@@ -145,6 +148,31 @@ def write_index(content: ReportContent, out_dir: str | Path) -> Path:
         parts.append(f"<h3>{esc(sec.title)}</h3><table>{''.join(rows)}</table>")
         parts.append(f"<img src='{_rel(sec.heatmap, out_dir)}' alt='code-action heatmap'>")
         parts.append(f"<p>{_links([sec.markdown, sec.heatmap], out_dir)}</p>")
+    parts.append("<h2>Event alignment</h2>")
+    if content.alignment_message:
+        parts.append(f"<p class='note'>{esc(content.alignment_message)}</p>")
+    if content.alignment:
+        parts.append(
+            "<p>Fraction of post-hoc phase changes (steps &ge; 1) with an accepted manager "
+            "boundary (or a step with an open gate) within &plusmn;2 steps, next to the same "
+            "number of boundaries placed at random in each episode.</p>"
+        )
+        rows = [
+            "<tr><th>method</th><th>seed</th><th>setting</th><th>episodes</th>"
+            "<th>phase changes</th><th>manager hit</th><th>chance</th>"
+            "<th>gate-event hit</th><th>chance</th></tr>"
+        ]
+        for r in content.alignment:
+            g = r.gate
+            gate = f"<td>{g.hit:.2f}</td><td>{g.chance:.2f}</td>" if g else "<td>-</td><td>-</td>"
+            rows.append(
+                f"<tr><td>{esc(method_label(r.method))}</td><td>{r.seed}</td>"
+                f"<td>{esc(r.setting)}</td><td>{r.episodes}</td><td>{r.manager.changes}</td>"
+                f"<td>{r.manager.hit:.2f}</td><td>{r.manager.chance:.2f}</td>{gate}</tr>"
+            )
+        parts.append(f"<table>{''.join(rows)}</table>")
+        if content.alignment_file is not None:
+            parts.append(f"<p>{_links([content.alignment_file], out_dir)}</p>")
     parts.append("<h2>Event timelines</h2>")
     if content.timeline_message:
         parts.append(f"<p class='note'>{esc(content.timeline_message)}</p>")

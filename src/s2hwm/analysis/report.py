@@ -13,7 +13,7 @@ from pathlib import Path
 
 import numpy as np
 
-from s2hwm.analysis import code_action, curves, event_prediction, tables, timeline
+from s2hwm.analysis import alignment, code_action, curves, event_prediction, tables, timeline
 from s2hwm.analysis.episodes import ACTIONS, field
 from s2hwm.analysis.html import CodeActionSection, ReportContent, write_index
 from s2hwm.analysis.rundirs import (
@@ -140,6 +140,7 @@ def build_report(
     records = {r.name: _episodes_at(r, step) for r in runs}
     _timelines(content, runs, records, out_dir / "timelines", max_timelines)
     _code_action(content, runs, records, out_dir)
+    _event_alignment(content, runs, records, out_dir)
     _event_prediction(content, runs, out_dir, evaluator is not None, event_episodes)
     write_index(content, out_dir)
     log(f"report written to {out_dir / 'index.html'}")
@@ -208,6 +209,32 @@ def _code_action(content, runs, records, out_dir: Path) -> None:
             "No run has episode records with manager codes, phases and discrete actions at the "
             "matched step (needs a hierarchical method evaluated with episode records)."
         )
+
+
+def _event_alignment(content, runs, records, out_dir: Path) -> None:
+    """Manager boundaries (and gate events) vs post-hoc phase changes, per run and setting."""
+    rows = []
+    for run in sorted(runs, key=lambda r: (r.method, r.seed)):
+        for setting, eps in records[run.name]:
+            masks = [m for m in map(alignment.episode_masks, eps) if m is not None]
+            if not masks:
+                continue
+            manager = alignment.boundary_alignment([(p, b) for p, b, _ in masks])
+            gates = [(p, g) for p, _, g in masks if g is not None]
+            gate = alignment.boundary_alignment(gates) if len(gates) == len(masks) else None
+            rows.append(
+                alignment.AlignmentRow(run.method, run.seed, setting, len(masks), manager, gate)
+            )
+    if not rows:
+        content.alignment_message = (
+            "No episode records with phases and manager boundaries at the matched step "
+            "(needs a hierarchical method evaluated with episode records)."
+        )
+        return
+    path = out_dir / "event_alignment.md"
+    path.write_text(alignment.to_markdown(rows, title=f"Event alignment, step {content.step}"))
+    content.alignment = rows
+    content.alignment_file = path
 
 
 def _event_prediction(content, runs, out_dir: Path, compute: bool, episodes: int) -> None:

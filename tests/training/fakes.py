@@ -109,3 +109,19 @@ class ShiftedLine(Line):
     def step(self, action):
         assert int(action) in (5, 6)
         return super().step(int(action) - 5)
+
+
+class BoxLineWithOracle(Line):
+    """Line with a 1-D Box action (> 0 steps right) and a scripted expert: always +0.5."""
+
+    def __init__(self, **kwargs):
+        super().__init__(**kwargs)
+        self.action_space = spaces.Box(-1.0, 1.0, (1,), np.float32)
+
+    def step(self, action):
+        a = np.asarray(action, np.float32)
+        assert a.shape == (1,) and a.dtype == np.float32, (a.shape, a.dtype)
+        return super().step(1 if a[0] > 0 else 0)
+
+    def oracle_action(self) -> np.ndarray:
+        return np.array([0.5], np.float32)

@@ -262,3 +262,13 @@ def test_oracle_prefill_without_an_oracle_warns_and_acts_randomly(tmp_path, caps
     train(cfg, tmp_path, agent_factory=FakeAgent, progress=False)
     err = capsys.readouterr().err
     assert "has no oracle_action()" in err and "150 oracle prefill steps" in err
+
+
+def test_oracle_prefill_with_box_actions(tmp_path):
+    # A user's continuous-action env with its own oracle_action(): arrays pass through as float.
+    cfg = _cfg(
+        env="training.fakes:BoxLineWithOracle", steps=60, prefill_random=0, prefill_oracle=60
+    )
+    train(cfg, tmp_path, agent_factory=FakeAgent, progress=False)
+    lines = read_metrics(tmp_path / "metrics.jsonl")
+    assert {x["episode/success"] for x in lines if "episode/success" in x} == {1.0}

@@ -61,7 +61,8 @@ class OraclePolicy:
         self.envs = envs
 
     def __call__(self, obs: np.ndarray, is_first: np.ndarray) -> np.ndarray:
-        return np.asarray(self.envs.call("oracle_action"), dtype=np.int64)
+        discrete = isinstance(self.envs.single_action_space, spaces.Discrete)
+        return np.asarray(self.envs.call("oracle_action"), np.int64 if discrete else np.float32)
 
 
 def oracle_available(envs: gym.vector.VectorEnv) -> bool:

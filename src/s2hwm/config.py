@@ -88,6 +88,9 @@ class WorldModelConfig:
     # "through" (tanh's gradient also where closed; same forward values) or "through_candidate"
     # ("through", and the candidate m~ gets the gradient of an open gate, d m / d m~ = 1).
     gate_grad: str = "relu"
+    # World-model training calls with `relu` gate gradients before `gate_grad` applies (0: from
+    # the start). An experiment knob (docs/paper_to_code.md, session 5), not in the paper.
+    gate_grad_after: int = 0
 
 
 @dataclass
@@ -426,7 +429,7 @@ def _validate(cfg: Config) -> None:
             f"config key 'world_model.deter' = {cfg.world_model.deter} must be divisible by "
             f"world_model.gru_blocks = {cfg.world_model.gru_blocks}"
         )
-    for key in ("sparse_warmup", "sparse_free"):
+    for key in ("sparse_warmup", "sparse_free", "gate_grad_after"):
         value = getattr(cfg.world_model, key)
         if value < 0:
             raise ConfigError(f"config key 'world_model.{key}' must be >= 0, got {value}")

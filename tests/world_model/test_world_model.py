@@ -93,19 +93,22 @@ def test_coarse_heads_can_read_the_observation_embedding():
 
 
 def test_sparse_warmup_ramps_the_sparsity_weight_over_training_calls():
-    """sparse_warmup=N: lambda_sparse * min(1, n / N) at the n-th training call; eval calls and
-    the default (0) leave it alone; the call count is a buffer, so a resumed run continues."""
+    """sparse_warmup=N: lambda_sparse * min(1, n / N) after n training calls of loss; eval
+    calls do not count; the count is a buffer, so a resumed run continues."""
     wm = make("s2hwm_flat", VEC, sparse_warmup=4, lambda_sparse=2.0)
-    assert [wm.sparse_weight() for _ in range(3)] == [0.0, 0.5, 1.0]
+    assert [wm.sparse_weight(n) for n in (0, 1, 2, 4, 9)] == [0.0, 0.5, 1.0, 2.0, 2.0]
+    b = batch(VEC)
+    for _ in range(3):
+        wm.loss(b)
     wm.eval()
-    assert wm.sparse_weight() == 1.5 and wm.sparse_weight() == 1.5  # eval: no advance
+    wm.loss(b)  # eval: not counted
     wm.train()
-    assert [wm.sparse_weight() for _ in range(3)] == [1.5, 2.0, 2.0]
+    assert int(wm.train_calls) == 3
     resumed = make("s2hwm_flat", VEC, sparse_warmup=4, lambda_sparse=2.0)
     resumed.load_state_dict(wm.state_dict())
-    assert int(resumed.sparse_calls) == 6 and resumed.sparse_weight() == 2.0
-    assert make("s2hwm_flat", VEC, lambda_sparse=2.0).sparse_weight() == 2.0
-    assert "sparse_calls" not in make("s2hwm_flat", VEC).state_dict()
+    assert int(resumed.train_calls) == 3
+    assert make("s2hwm_flat", VEC, lambda_sparse=2.0).sparse_weight(0) == 2.0
+    assert "train_calls" not in make("s2hwm_flat", VEC).state_dict()
     # The first training call's loss carries no sparsity term: it equals lambda_sparse = 0's.
     b = batch(VEC)
     torch.manual_seed(5)
@@ -115,6 +118,29 @@ def test_sparse_warmup_ramps_the_sparsity_weight_over_training_calls():
     assert warm.item() == pytest.approx(zero.item(), rel=1e-6)
     with pytest.raises(ConfigError, match="sparse_warmup"):
         make_config("s2hwm", "debug", {"world_model": {"sparse_warmup": -1}})
+
+
+def test_gate_grad_after_switches_from_relu_after_n_training_calls():
+    """gate_grad_after=N: the RSSM runs `relu` gate gradients for the first N training calls of
+    loss, then `gate_grad`; the switch survives a resume (the call count is a buffer)."""
+    wm = make("s2hwm_flat", VEC, gate_grad="through_candidate", gate_grad_after=2)
+    assert [wm.gate_grad(n) for n in (0, 1, 2, 5)] == ["relu"] * 2 + ["through_candidate"] * 2
+    b = batch(VEC)
+    seen = []
+    for _ in range(3):
+        wm.loss(b)
+        seen.append(wm.rssm.gate_grad)
+    assert seen == ["relu", "relu", "through_candidate"]
+    resumed = make("s2hwm_flat", VEC, gate_grad="through_candidate", gate_grad_after=2)
+    resumed.load_state_dict(wm.state_dict())
+    resumed.loss(b)
+    assert resumed.rssm.gate_grad == "through_candidate"
+    # Without the knob the RSSM keeps its configured gradient from the first call.
+    plain = make("s2hwm_flat", VEC, gate_grad="through")
+    plain.loss(b)
+    assert plain.rssm.gate_grad == "through"
+    with pytest.raises(ConfigError, match="gate_grad_after"):
+        make_config("s2hwm", "debug", {"world_model": {"gate_grad_after": -3}})
 
 
 def test_sparse_free_changes_are_not_charged_in_the_loss():

@@ -81,8 +81,9 @@ class WorldModel(nn.Module):
             if not self.image or cfg.coarse_image:
                 heads["coarse_decoder"] = self._decoder(cs)
         self.heads = nn.ModuleDict(heads)
-        if cfg.context and cfg.sparse_warmup > 0:  # a buffer: checkpointed, so resume is exact
-            self.register_buffer("sparse_calls", torch.zeros((), dtype=torch.long))
+        if cfg.context and (cfg.sparse_warmup > 0 or cfg.gate_grad_after > 0):
+            # Training calls of `loss` so far; a buffer: checkpointed, so resume is exact.
+            self.register_buffer("train_calls", torch.zeros((), dtype=torch.long))
 
     def _decoder(self, in_size: int) -> nn.Module:
         if self.image:
@@ -138,15 +139,27 @@ class WorldModel(nn.Module):
         prev = torch.cat([torch.zeros_like(a[:1]), a[:-1]], 0)
         return prev * (~is_first.bool()).unsqueeze(-1).float()
 
-    def sparse_weight(self) -> float:
-        """lambda_sparse, ramped linearly over the first `sparse_warmup` training calls of loss."""
+    def _tick(self) -> int:
+        """Training calls of `loss` before this one; counts this one in training mode."""
+        if not hasattr(self, "train_calls"):
+            return 0
+        done = int(self.train_calls)
+        if self.training:
+            self.train_calls += 1
+        return done
+
+    def sparse_weight(self, calls: int) -> float:
+        """lambda_sparse after `calls` training calls: ramped linearly over `sparse_warmup`."""
         cfg = self.cfg
         if cfg.sparse_warmup <= 0:
             return cfg.lambda_sparse
-        done = int(self.sparse_calls)
-        if self.training:
-            self.sparse_calls += 1
-        return cfg.lambda_sparse * min(1.0, done / cfg.sparse_warmup)
+        return cfg.lambda_sparse * min(1.0, calls / cfg.sparse_warmup)
+
+    def gate_grad(self, calls: int) -> str:
+        """The gate gradient after `calls` training calls: `relu` for the first
+        `gate_grad_after`, then `gate_grad`."""
+        cfg = self.cfg
+        return cfg.gate_grad if calls >= cfg.gate_grad_after else "relu"
 
     def loss(
         self, batch: dict[str, Tensor], start: State | None = None
@@ -164,6 +177,9 @@ class WorldModel(nn.Module):
         cont = 1.0 - batch["is_terminal"].transpose(0, 1).float()
         prev_action = self.prev_actions(batch["action"].transpose(0, 1), is_first)
         T, B = is_first.shape
+        calls = self._tick() if cfg.context else 0
+        if cfg.context:
+            self.rssm.gate_grad = self.gate_grad(calls)
 
         if self.image:  # one preprocessing pass serves as encoder input and decoder target
             target = image_target(obs.reshape(T * B, *self.obs_shape))
@@ -208,7 +224,7 @@ class WorldModel(nn.Module):
 
         total = sum(scale * value for value, scale in terms.values()).mean()
         if cfg.context:
-            total = total + self.sparse_weight() * metrics["wm/sparsity_loss"]
+            total = total + self.sparse_weight(calls) * metrics["wm/sparsity_loss"]
         for name, (value, _) in terms.items():
             metrics[f"wm/{name}_loss"] = value.mean()
         metrics["wm/kl"] = dyn.mean()

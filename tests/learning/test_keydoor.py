@@ -1,10 +1,21 @@
 """Learning test: S²-HWM (debug preset) on the two-stage KeyDoor task (envs/toy.py).
 
-Two claims on one trained agent (trained once per session, `trained` fixture):
-1. the deterministic policy succeeds in >= 90% of evaluation episodes (default suite, CI);
+Two claims on one trained agent (trained once per session, `trained` fixture), both in the
+default suite (CI):
+1. the deterministic policy succeeds in >= 90% of evaluation episodes;
 2. accepted manager boundaries fall near the stage change (the key pickup) more often than
-   boundaries placed at random at the same rate (marked slow: it does not hold at present, see
-   docs/paper_to_code.md, "Learning test settings").
+   boundaries placed at random at the same rate.
+
+Task: KeyDoor with the key beyond the door (length 6, start 0, door 1, key 5) and the key flag
+hidden, so the way to the key passes the door without it and the stage is held only in memory.
+Settings beyond the debug preset are in OVERRIDES, each with its reason. Two are not the
+defaults of the method (docs/paper_to_code.md, "Learning test settings", sessions 3-5):
+`world_model.gate_grad: through_candidate` (the same forward values as THICK's gate; the
+candidate context and a closed gate also get gradients) and `events.manager_min_gap` 4. With the
+default `relu` gate gradient the context is written at the episode start only and claim 2 fails
+(0.00-0.06 hit vs ~0.5 chance, four seeds). With these settings, seeds 0-5 (seed 0 is this
+test's): both claims on seeds 0, 2, 4, 5; seed 1 succeeds but opens no gate after the start;
+seed 3 does not solve the task in 2000 env steps.
 
 Alignment measure (`s2hwm.analysis.alignment`, shared with `s2hwm report`): for an episode whose
 key pickup happens at step k (first step whose phase is "door", KeyDoor's only phase change), a
@@ -14,8 +25,8 @@ number of boundaries (steps >= 1) placed uniformly at random among the episode's
 probability that at least one lands in the window is 1 - C(L - w, n) / C(L, n)
 (hypergeometric), averaged over episodes like the hits.
 
-Run the alignment claim with `pytest -m slow tests/learning -s`; the measure itself is tested on
-hand-made episodes in the default suite.
+The measure itself is tested on hand-made episodes in tests/analysis/test_alignment.py;
+`bench/keydoor_events.py` reruns this training for other seeds and settings.
 """
 
 from __future__ import annotations
@@ -108,15 +119,17 @@ def _make_hidden(**kwargs):
     return HiddenKeyDoor(KeyDoor(**kwargs))
 
 
+# The key beyond the door: start 0, door 1, key 5 (the agent passes the door without the key).
+LAYOUT = {"length": 6, "start": 0, "door": 1, "key": 5}
 ENV_ID = "s2hwm-test/HiddenKeyDoor-v0"
 if ENV_ID not in gym.registry:
-    gym.register(ENV_ID, entry_point=_make_hidden)
+    gym.register(ENV_ID, entry_point=_make_hidden, kwargs=LAYOUT)
 
 # Debug preset plus the settings this 7-24 step task needs (each with its reason):
 OVERRIDES = {
-    "env": {"name": ENV_ID, "obs": "state"},
+    "env": {"name": ENV_ID, "obs": "state", "kwargs": LAYOUT},
     "train": {
-        "steps": 1500,  # >= 90% train success from ~1250 steps in the tuning runs
+        "steps": 2000,  # the tuning runs solved this layout by 1500-2000 steps
         "train_ratio": 256.0,  # updates are the budget; env steps are cheap here
         "eval_every": 100_000,  # evaluated once at the end, below
         "eval_episodes": 0,
@@ -129,10 +142,14 @@ OVERRIDES = {
     "actor_critic": {"actor_lr": 3e-4, "critic_lr": 3e-4},
     # lambda_sparse: the default 3 (bench/gate_probe.py: at 10 every gate closes, at 1 they open on
     # most steps).
-    "world_model": {"lr": 1e-3},
-    # Episodes are 7-24 steps: DESIGN.md's min/max gaps (4, 32) and ETM max length (32) are
-    # sized for 300-step PegTransfer episodes.
-    "events": {"manager_min_gap": 2, "manager_max_gap": 8, "etm_max_len": 8},
+    # gate_grad through_candidate: with THICK's relu gradient a closed gate and the candidate
+    # behind it get none, and on this task the context is never written after the episode
+    # start (module docstring).
+    "world_model": {"lr": 1e-3, "gate_grad": "through_candidate"},
+    # Episodes are 9-24 steps: DESIGN.md's max gap (32) and ETM max length (32) are sized for
+    # 300-step PegTransfer episodes. The min gap is DESIGN.md's 4: with a live context, events
+    # every 2 steps made the manager drop its goals before the key was found.
+    "events": {"manager_min_gap": 4, "manager_max_gap": 8, "etm_max_len": 8},
     # The worker also sees the task reward (Director: helps where the task reward is usable).
     "hierarchy": {"worker_extr_weight": 1.0},
 }
@@ -165,7 +182,6 @@ def etm_boundaries(gates, ev) -> np.ndarray:
     return accept_etm(g, first, ev.etm_threshold, ev.etm_max_len)[0].numpy()
 
 
-@pytest.mark.slow
 def test_s2hwm_event_boundaries_align_with_the_stage_change(trained):
     cfg, agent, train_s = trained
     rollouts = _rollouts(agent, ENV_ID, 48, 2_000_000, mode="train")

@@ -1,8 +1,9 @@
 """Where S²-HWM's event boundaries land on KeyDoor, for one config and seed.
 
-    python bench/keydoor_events.py LABEL '{"seed": 1, "world_model": {"gate_grad": "through"}}'
-    python bench/keydoor_events.py kbd '{"env": {"kwargs": {"length": 6, "start": 0, "door": 1,
-        "key": 5}}, "train": {"steps": 2000}, "flash": false}'
+    python bench/keydoor_events.py LABEL '{"seed": 1}'          # the test's settings, seed 1
+    python bench/keydoor_events.py relu '{"world_model": {"gate_grad": "relu"}}'
+    python bench/keydoor_events.py default_layout '{"env": {"kwargs": {"length": 6, "start": 2,
+        "door": 5, "key": 0}}, "train": {"steps": 1500}, "flash": false}'
 
 Trains `s2hwm` (debug preset) with the learning test's settings (tests/learning/
 test_keydoor.py: OVERRIDES, hidden key flag) plus the JSON overrides given, then prints one

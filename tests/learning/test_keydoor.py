@@ -13,9 +13,10 @@ defaults of the method (docs/paper_to_code.md, "Learning test settings", session
 `world_model.gate_grad: through_candidate` (the same forward values as THICK's gate; the
 candidate context and a closed gate also get gradients) and `events.manager_min_gap` 4. With the
 default `relu` gate gradient the context is written at the episode start only and claim 2 fails
-(0.00-0.06 hit vs ~0.5 chance, four seeds). With these settings, seeds 0-5 (seed 0 is this
-test's): both claims on seeds 0, 2, 4, 5; seed 1 succeeds but opens no gate after the start;
-seed 3 does not solve the task in 2000 env steps.
+(0.00-0.06 hit vs ~0.5 chance, four seeds). With these settings, seeds 0-7 (seed 0 is this
+test's): both claims on seeds 0, 2, 4, 5; seeds 6 and 7 succeed with their event on the way
+back to the door or at it (below chance at the pickup); seed 1 succeeds but opens no gate after
+the start; seed 3 does not solve the task in 2000 env steps.
 
 Alignment measure (`s2hwm.analysis.alignment`, shared with `s2hwm report`): for an episode whose
 key pickup happens at step k (first step whose phase is "door", KeyDoor's only phase change), a

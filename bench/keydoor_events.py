@@ -31,7 +31,7 @@ import torch
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tests" / "learning"))
 import test_keydoor as tk  # noqa: E402  (the test's settings, rollouts and measure)
 
-from s2hwm.analysis.alignment import boundary_alignment  # noqa: E402
+from s2hwm.analysis.alignment import boundary_alignment, phase_changes  # noqa: E402
 from s2hwm.config import make_config, merge_overrides  # noqa: E402
 from s2hwm.training.loop import Trainer  # noqa: E402
 
@@ -94,13 +94,11 @@ def main() -> None:
         boundary_alignment(manager, 1),
         boundary_alignment(etm),
     )
-    hit, chance, n = m2.hit, m2.chance, m2.changes
-    hit1, chance1 = m1.hit, m1.chance
-    etm_hit, etm_chance = e2.hit, e2.chance
     offsets = []
     for phases, _, _, gates in rolls:
-        k = tk.key_pickup_step(phases)
-        if k is not None:
+        changes = phase_changes(phases)  # KeyDoor: the key pickup only
+        if len(changes):
+            k = int(changes[0])
             opened = np.flatnonzero(gates.sum(-1) > 0)
             offsets.append([int(t - k) for t in opened if t >= 1][:4])
     curve = []
@@ -115,13 +113,13 @@ def main() -> None:
         "seed": cfg.seed,
         "train_s": round(train_s),
         "success": float(np.mean([s for _, _, s, _ in evals])),
-        "hit": round(hit, 2),
-        "chance": round(chance, 2),
-        "n": n,
-        "hit1": round(hit1, 2),
-        "chance1": round(chance1, 2),
-        "etm_hit": round(etm_hit, 2),
-        "etm_chance": round(etm_chance, 2),
+        "hit": round(m2.hit, 2),
+        "chance": round(m2.chance, 2),
+        "n": m2.changes,
+        "hit1": round(m1.hit, 2),
+        "chance1": round(m1.chance, 2),
+        "etm_hit": round(e2.hit, 2),
+        "etm_chance": round(e2.chance, 2),
         "gate_open": round(float(np.mean([g.mean() for *_, g in rolls])), 4),
         "gate_offsets": offsets[:8],
     }

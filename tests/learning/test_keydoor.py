@@ -47,14 +47,6 @@ from s2hwm.training.loop import Trainer
 WINDOW = 2
 
 
-def key_pickup_step(phases) -> int | None:
-    """First step whose phase is "door" (the key is held from then on)."""
-    for t in range(1, len(phases)):
-        if phases[t] == "door" and phases[t - 1] == "key":
-            return t
-    return None
-
-
 def test_etm_boundaries_of_one_episode():
     # ETM boundaries of one episode: its start, an open gate, then every etm_max_len steps.
     gates = np.zeros((20, 2), np.float32)
@@ -126,7 +118,7 @@ ENV_ID = "s2hwm-test/HiddenKeyDoor-v0"
 if ENV_ID not in gym.registry:
     gym.register(ENV_ID, entry_point=_make_hidden, kwargs=LAYOUT)
 
-# Debug preset plus the settings this 7-24 step task needs (each with its reason):
+# Debug preset plus the settings this 9-24 step task needs (each with its reason):
 OVERRIDES = {
     "env": {"name": ENV_ID, "obs": "state", "kwargs": LAYOUT},
     "train": {

@@ -59,10 +59,11 @@ class OraclePolicy:
 
     def __init__(self, envs: gym.vector.VectorEnv):
         self.envs = envs
+        discrete = isinstance(envs.single_action_space, spaces.Discrete)
+        self.dtype = np.int64 if discrete else np.float32
 
     def __call__(self, obs: np.ndarray, is_first: np.ndarray) -> np.ndarray:
-        discrete = isinstance(self.envs.single_action_space, spaces.Discrete)
-        return np.asarray(self.envs.call("oracle_action"), np.int64 if discrete else np.float32)
+        return np.asarray(self.envs.call("oracle_action"), self.dtype)
 
 
 def oracle_available(envs: gym.vector.VectorEnv) -> bool:

@@ -177,7 +177,7 @@ class WorldModel(nn.Module):
         cont = 1.0 - batch["is_terminal"].transpose(0, 1).float()
         prev_action = self.prev_actions(batch["action"].transpose(0, 1), is_first)
         T, B = is_first.shape
-        calls = self._tick() if cfg.context else 0
+        calls = self._tick()  # 0 without the buffer (no context, or neither knob set)
         if cfg.context:
             self.rssm.gate_grad = self.gate_grad(calls)
 

@@ -94,3 +94,32 @@ def test_squared_error_sum_matches_mse_loss(dtype):
     torch.testing.assert_close(loss_f, loss_a, rtol=1e-5, atol=0)
     assert grad_f.dtype == dtype and grad_f.stride() == grad_a.stride()
     torch.testing.assert_close(grad_f.float(), grad_a.float(), rtol=1e-6, atol=1e-7)
+
+
+@pytest.mark.parametrize("rows", [16, 2048])
+def test_mlp_norm_act_fused_above_threshold_same_maths(rows, monkeypatch):
+    """MLP hidden layers (Norm.act): the fused kernel from FUSE_MIN_ROWS rows, ATen below;
+    both give what the ATen ops give, forward and gradients."""
+    from s2hwm.nets import layers
+    from s2hwm.nets.layers import MLP
+
+    torch.manual_seed(0)
+    mlp = MLP([40], 256, 2, out=5)
+    x = torch.randn(rows, 40)
+    calls = []
+    real = layers.layer_norm_act
+    monkeypatch.setattr(layers, "layer_norm_act", lambda *a: calls.append(1) or real(*a))
+
+    def run():
+        mlp.zero_grad(set_to_none=True)
+        y = mlp(x)
+        y.square().sum().backward()
+        return y.detach(), [p.grad.clone() for p in mlp.parameters()]
+
+    y_f, g_f = run()
+    assert len(calls) == (2 if rows >= layers.FUSE_MIN_ROWS else 0)
+    monkeypatch.setattr(layers, "FUSE_MIN_ROWS", 10**9)  # ATen path
+    y_a, g_a = run()
+    torch.testing.assert_close(y_f, y_a, rtol=1e-5, atol=1e-5)
+    for a, e in zip(g_f, g_a):
+        assert ((a - e).norm() / e.norm()).item() < 1e-5

@@ -58,7 +58,7 @@ def test_dreamerv2_config_switches_behaviour():
     assert isinstance(v3.heads["reward"](feat), TwoHot)
     assert isinstance(v2.heads["reward"](feat), MSE)
     assert v3.encoder.symlog and not v2.encoder.symlog
-    assert v2.rssm.act is torch.nn.functional.elu and v2.rssm.unimix == 0.0
+    assert v2.rssm.act_name == "elu" and v2.rssm.unimix == 0.0
     # KL balancing changes the KL term: same model, two KL configs.
     b = batch(VEC)
     wm = make("gas_dreamerv3", free_bits=0.0)

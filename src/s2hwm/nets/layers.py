@@ -186,6 +186,28 @@ class Norm(nn.Module):
             return x
         return F.layer_norm(x, (x.shape[-1],), self.weight, self.bias, self.eps)
 
+    def act(self, x: Tensor, act: str) -> Tensor:
+        """activation(act)(self(x)), same maths. [..., C] -> [..., C]
+
+        LayerNorm + SiLU of at least `FUSE_MIN_ROWS` rows run as one fused kernel on CPU
+        (`nets.fused.layer_norm_act`: one pass forward, one backward, instead of four). Fewer
+        rows (the posterior loop's B = 16) stay on ATen, whose per-call overhead is lower.
+        """
+        if (
+            self.kind == "layer"
+            and act == "silu"
+            and not self.fp32
+            and x.numel() >= FUSE_MIN_ROWS * x.shape[-1]
+        ):
+            return layer_norm_act(x.contiguous(), self.weight, self.bias, self.eps, True)
+        return activation(act)(self(x))
+
+
+# Rows from which `Norm.act` uses the fused kernel: measured per call, fwd + bwd, 256 units,
+# 2 threads (bench/README.md, Session 6): 16-256 rows ATen 58-139 us vs fused 87-218 us;
+# 1024 rows fp32 0.41 vs 0.35 ms, bf16 0.60 vs 0.35 ms; 15360 rows fp32 6.3 vs 3.5 ms.
+FUSE_MIN_ROWS = 1024
+
 
 class MLP(nn.Module):
     """Hidden layers Linear -> Norm -> act; optional output layer (zero-init for twohot heads).
@@ -204,7 +226,7 @@ class MLP(nn.Module):
         zero_out: bool = False,
     ):
         super().__init__()
-        self.act = activation(act)
+        self.act, self.act_name = activation(act), act
         use_bias = norm == "none"
         self.first = SplitLinear(in_sizes, units, bias=use_bias)
         self.hidden = nn.ModuleList(
@@ -218,9 +240,9 @@ class MLP(nn.Module):
         return self._rest(self.first(*xs))
 
     def _rest(self, pre: Tensor) -> Tensor:
-        x = self.act(self.norms[0](pre))
+        x = self.norms[0].act(pre, self.act_name)
         for layer, norm in zip(self.hidden, self.norms[1:]):
-            x = self.act(norm(layer(x)))
+            x = norm.act(layer(x), self.act_name)
         return self.out(x) if self.out is not None else x
 
     @torch.no_grad()

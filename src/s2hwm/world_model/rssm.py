@@ -34,7 +34,7 @@ from s2hwm.nets.distributions import (
     unimix_logp,
     unimix_probs,
 )
-from s2hwm.nets.layers import MLP, BlockGRU, Norm, SplitLinear, activation, onehot_linear
+from s2hwm.nets.layers import MLP, BlockGRU, Norm, SplitLinear, onehot_linear
 
 State = dict[str, Tensor]
 
@@ -55,7 +55,7 @@ class RSSM(nn.Module):
         self.gate_noise = cfg.gate_noise
         self.gate_grad = cfg.gate_grad
         self.action_size = action_size
-        self.act = activation(cfg.act)
+        self.act_name = cfg.act
         bias = cfg.norm == "none"
         Z, A, M, D, H = self.zsize, action_size, self.msize, cfg.deter, cfg.hidden
         self.img_in = SplitLinear([Z, A], H, bias=bias)
@@ -162,7 +162,7 @@ class RSSM(nn.Module):
             pre = a_proj + onehot_linear(z_index, self.img_in.weights[0])
         else:
             pre = self.img_in.accumulate(a_proj, 0, z)
-        x = self.act(self.img_in_norm(pre))
+        x = self.img_in_norm.act(pre, self.act_name)
         rho = gate = None
         if self.context:
             m, rho, gate = self._context(x, m, gate_noise)
@@ -174,14 +174,14 @@ class RSSM(nn.Module):
     def _prior_raw(self, h: Tensor, m: Tensor | None) -> Tensor:
         """Raw prior logits from [h, m]. [..., D], [..., M] -> [..., Z]"""
         pre = self.prior_hid(h, m) if self.context else self.prior_hid.part(0, h, bias=True)
-        return self.prior_out(self.act(self.prior_norm(pre)))
+        return self.prior_out(self.prior_norm.act(pre, self.act_name))
 
     def _post_raw(self, h: Tensor, m: Tensor | None, e_proj: Tensor) -> Tensor:
         """Raw posterior logits; e_proj = W_e e_t (+ bias) precomputed. -> [N, Z]"""
         pre = self.post_hid.accumulate(e_proj, 0, h)
         if self.context:
             pre = self.post_hid.accumulate(pre, 1, m)
-        return self.post_out(self.act(self.post_norm(pre)))
+        return self.post_out(self.post_norm.act(pre, self.act_name))
 
     def _proj_action(self, action: Tensor) -> Tensor:
         return self.img_in.part(1, action, bias=True)

@@ -123,3 +123,111 @@ def test_mlp_norm_act_fused_above_threshold_same_maths(rows, monkeypatch):
     torch.testing.assert_close(y_f, y_a, rtol=1e-5, atol=1e-5)
     for a, e in zip(g_f, g_a):
         assert ((a - e).norm() / e.norm()).item() < 1e-5
+
+
+@pytest.mark.parametrize("channels", [3, 4, 2])
+def test_decoder_phases_loss_equals_transposed_conv_loss(channels):
+    """ConvDecoder.phases + squared_error_phases = decoder image + MSE sum: same loss and the
+    same gradients for every decoder parameter (float rounding only)."""
+    from s2hwm.nets.layers import pixels
+
+    torch.manual_seed(channels)
+    dec = ConvDecoder(64, channels, 8)
+    with torch.no_grad():
+        dec.deconvs[3].bias.normal_()  # a non-zero bias, so its 4-fold use is checked
+    feat = torch.randn(5, 64)
+    target = pixels(torch.randint(0, 256, (5, channels, 64, 64), dtype=torch.uint8))
+
+    def run(loss_fn):
+        dec.zero_grad(set_to_none=True)
+        loss = loss_fn()
+        loss.backward()
+        return loss.detach(), [p.grad.clone() for p in dec.parameters()]
+
+    loss_p, grads_p = run(lambda: fused.squared_error_phases(dec.phases(feat), target))
+    loss_d, grads_d = run(lambda: F.mse_loss(dec(feat), target, reduction="sum"))
+    torch.testing.assert_close(loss_p, loss_d, rtol=1e-5, atol=0)
+    for a, e in zip(grads_p, grads_d):
+        assert ((a - e).norm() / e.norm()).item() < 1e-5
+
+
+def test_decoder_phases_hold_the_image_pixels():
+    """The layout contract: pixel (2i+a, 2j+b, c) at phases[n, (2a+b)C + c, i+a, j+b]."""
+    torch.manual_seed(3)
+    dec = ConvDecoder(32, 3, 4)
+    feat = torch.randn(2, 32)
+    with torch.no_grad():
+        image, ph = dec(feat), dec.phases(feat)
+    assert ph.shape == (2, 12, 33, 33) and ph.is_contiguous(memory_format=torch.channels_last)
+    for a in (0, 1):
+        for b in (0, 1):
+            got = ph[:, (2 * a + b) * 3 : (2 * a + b + 1) * 3, a : a + 32, b : b + 32]
+            torch.testing.assert_close(got, image[:, :, a::2, b::2], rtol=1e-5, atol=1e-6)
+
+
+def test_squared_error_phases_bf16_gradient_layout_and_zeros():
+    from s2hwm.nets.layers import pixels
+
+    torch.manual_seed(4)
+    target = pixels(torch.randint(0, 256, (3, 3, 64, 64), dtype=torch.uint8))
+    ph = torch.randn(3, 12, 33, 33).contiguous(memory_format=torch.channels_last)
+    ph = ph.bfloat16().requires_grad_()
+    loss = fused.squared_error_phases(ph, target)
+    loss.backward()
+    g = ph.grad
+    assert g.dtype == torch.bfloat16 and g.is_contiguous(memory_format=torch.channels_last)
+    # reference: the pixels these phases hold, in fp32 from the same bf16 values
+    ref = torch.zeros(3, 3, 64, 64)
+    for a in (0, 1):
+        for b in (0, 1):
+            ref[:, :, a::2, b::2] = ph.detach().float()[
+                :, (2 * a + b) * 3 : (2 * a + b + 1) * 3, a : a + 32, b : b + 32
+            ]
+    torch.testing.assert_close(loss, F.mse_loss(ref, target, reduction="sum"), rtol=1e-5, atol=0)
+    used = torch.zeros(3, 12, 33, 33, dtype=torch.bool)
+    for a in (0, 1):
+        for b in (0, 1):
+            used[:, (2 * a + b) * 3 : (2 * a + b + 1) * 3, a : a + 32, b : b + 32] = True
+    assert (g[~used] == 0).all()
+    want = 2 * (ph.detach().float() - _phase_target(target))
+    torch.testing.assert_close(g.float()[used], want[used], rtol=1e-2, atol=1e-2)
+
+
+def _phase_target(target):
+    n, c = target.shape[:2]
+    out = torch.zeros(n, 4 * c, 33, 33)
+    for a in (0, 1):
+        for b in (0, 1):
+            out[:, (2 * a + b) * c : (2 * a + b + 1) * c, a : a + 32, b : b + 32] = target[
+                :, :, a::2, b::2
+            ]
+    return out
+
+
+def test_squared_error_phases_rejects_mismatched_shapes():
+    from s2hwm.nets.layers import pixels
+
+    target = pixels(torch.zeros(2, 3, 64, 64, dtype=torch.uint8))
+    with pytest.raises(ValueError, match=r"expected float32 or bf16 \(2, 12, 33, 33\)"):
+        fused.squared_error_phases(torch.zeros(2, 12, 32, 32), target)
+    with pytest.raises(ValueError, match="not a float32 channels-last CPU image"):
+        fused.squared_error_phases(torch.zeros(2, 12, 33, 33), target.contiguous())
+
+
+def test_image_head_uses_phases_on_cpu_and_matches_the_fallback(monkeypatch):
+    from s2hwm.config import WorldModelConfig
+    from s2hwm.world_model import heads
+
+    torch.manual_seed(5)
+    head = heads.ImageHead(48, 3, WorldModelConfig(cnn_depth=4))
+    feat = torch.randn(4, 48)
+    target = heads.image_target(torch.randint(0, 256, (4, 3, 64, 64), dtype=torch.uint8))
+    calls = []
+    real = head.net.phases
+    monkeypatch.setattr(head.net, "phases", lambda f: calls.append(1) or real(f))
+    fast = head.nll(feat, target)
+    assert calls == [1]
+    monkeypatch.setattr(heads, "can_fuse_phases", lambda t: False)
+    slow = head.nll(feat, target)
+    assert calls == [1]
+    torch.testing.assert_close(fast, slow, rtol=1e-5, atol=0)

@@ -1,5 +1,6 @@
-"""Fused CPU kernels (a small C++ extension): per-pixel LayerNorm + SiLU for the conv stacks,
-the image loss, and the weight gradient of one-hot inputs.
+"""Fused CPU kernels (a small C++ extension): LayerNorm + SiLU (conv stacks, MLP layers from
+1024 rows), the image loss (also on the decoder's phase layout), and the weight gradient of
+one-hot inputs.
 
 `layer_norm_act(x, weight, bias, eps, silu)` = silu(F.layer_norm(x, (C,), weight, bias, eps))
 (or the LayerNorm alone with silu=False) over the last axis of a contiguous [..., C] tensor.
@@ -138,6 +139,58 @@ def squared_error_sum(pred: Tensor, target: Tensor) -> Tensor:
     ):
         return _SquaredError.apply(pred, target)
     return F.mse_loss(pred.float(), target, reduction="sum")
+
+
+class _SquaredErrorPhases(torch.autograd.Function):
+    @staticmethod
+    def forward(ctx, phases: Tensor, target: Tensor):
+        ctx.save_for_backward(phases, target)
+        return extension().sse_phases(phases, target)
+
+    @staticmethod
+    @torch.autograd.function.once_differentiable
+    def backward(ctx, g: Tensor):
+        phases, target = ctx.saved_tensors
+        return extension().sse_phases_grad(phases, target, 2.0 * float(g)), None
+
+
+def can_fuse_phases(target: Tensor) -> bool:
+    """Whether `squared_error_phases` can run for this image target: float32 channels-last on
+    CPU, with the extension built (callers then compute the decoder's phases, not its image)."""
+    return (
+        target.device.type == "cpu"
+        and target.dtype == torch.float32
+        and target.dim() == 4
+        and not target.requires_grad
+        and target.is_contiguous(memory_format=torch.channels_last)
+        and not torch.compiler.is_compiling()
+        and extension() is not None
+    )
+
+
+def squared_error_phases(phases: Tensor, target: Tensor) -> Tensor:
+    """Sum of squared errors of a decoder output given in phase layout against the image.
+
+    phases: [N, 4C, H+1, W+1] channels-last, float32 or bf16, holding output pixel
+    (2i+a, 2j+b, c) at [n, (2a+b)C + c, i+a, j+b] (`ConvDecoder.phases`); target: float32
+    [N, C, 2H, 2W] channels-last. -> fp32 scalar, = F.mse_loss(image, target, reduction="sum")
+    for the image those phases hold. One pass forward, one backward (the gradient in the
+    phases' layout, zero where no pixel reads). CPU only: callers check `can_fuse_phases`.
+    """
+    n, c, h, w = target.shape
+    want = (n, 4 * c, h // 2 + 1, w // 2 + 1)
+    if not can_fuse_phases(target):
+        raise ValueError(
+            f"squared_error_phases: target {tuple(target.shape)} {target.dtype} on "
+            f"{target.device} is not a float32 channels-last CPU image, or the extension is off"
+        )
+    if tuple(phases.shape) != want or phases.dtype not in (torch.float32, torch.bfloat16):
+        raise ValueError(
+            f"squared_error_phases: phases {tuple(phases.shape)} {phases.dtype} do not fit "
+            f"target {tuple(target.shape)}: expected float32 or bf16 {want}"
+        )
+    phases = phases.contiguous(memory_format=torch.channels_last)  # no copy when it already is
+    return _SquaredErrorPhases.apply(phases, target)
 
 
 def onehot_weight_grad(index: Tensor, grad: Tensor, size: int) -> Tensor | None:

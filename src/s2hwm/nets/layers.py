@@ -410,6 +410,26 @@ class ConvDecoder(nn.Module):
 
     def forward(self, feat: Tensor, fp32: bool = True) -> Tensor:
         """[N, F] -> [N, C, 64, 64] (channels-last); fp32=False keeps the autocast dtype."""
+        x = self.deconvs[3](self._hidden(feat))
+        return x.float() if fp32 else x
+
+    def phases(self, feat: Tensor) -> Tensor:
+        """The last layer as one k2 s1 conv (padding 1) that writes the four output phases as
+        channels: [N, F] -> [N, 4C, 33, 33] channels-last, in the autocast dtype, holding
+        pixel (2i+a, 2j+b, c) of `forward`'s image at [n, (2a+b)C + c, i+a, j+b].
+
+        Same maths as the transposed conv (each output pixel sums the same four products, and
+        the weights are the same parameters, rearranged), with ~6% more products (the [33, 33]
+        border) but a faster kernel: 16 -> 3 channels at 64 x 64 is the slowest conv of the
+        update as a transposed conv (bench/README.md, Session 6). Read by
+        `fused.squared_error_phases` (the image loss needs no pixel shuffle).
+        """
+        dc = self.deconvs[3]
+        bias = dc.bias.repeat(4) if dc.bias is not None else None
+        return F.conv2d(self._hidden(feat), phase_weight(dc.weight), bias, 1, 1)
+
+    def _hidden(self, feat: Tensor) -> Tensor:
+        """[N, F] -> the last deconv's input [N, depth, 32, 32] (channels-last)."""
         n = feat.shape[0]
         x = self.linear(feat).view(n, 4, 4, 8 * self.depth)  # NHWC
         n0 = self.norm0
@@ -418,11 +438,26 @@ class ConvDecoder(nn.Module):
         else:
             x = self.act(n0(x))
         x = x.permute(0, 3, 1, 2)  # channels-last NCHW view
-        for i, dc in enumerate(self.deconvs):
-            x = dc(x)
-            if i < 3:
-                x = self.norms[i].norm_act(x, self.act_name)
-        return x.float() if fp32 else x
+        for dc, norm in zip(self.deconvs[:3], self.norms):
+            x = norm.norm_act(dc(x), self.act_name)
+        return x
+
+
+# Kernel taps of a k4 s2 p1 transposed conv in the order (phase a, tap t) of its k2 phase conv:
+# output row 2i+a reads input rows i+a-1+t (t = 0, 1) of the 1-padded input through kernel rows
+# 3, 1 (a = 0) and 2, 0 (a = 1).
+_PHASE_TAPS = (3, 1, 2, 0)
+
+
+def phase_weight(weight: Tensor) -> Tensor:
+    """A k4 s2 p1 transposed conv's weight [Cin, C, 4, 4] as the weight of the equivalent k2 s1
+    p1 conv with the four output phases as channels: [4C, Cin, 2, 2], channel (2a+b)C + c.
+    A permutation of the entries (each tap serves one phase), differentiable."""
+    cin, c = weight.shape[:2]
+    taps = torch.tensor(_PHASE_TAPS, device=weight.device)
+    w = weight.index_select(2, taps).index_select(3, taps)  # [Cin, C, (a, ty), (b, tx)]
+    w = w.view(cin, c, 2, 2, 2, 2).permute(2, 4, 1, 0, 3, 5)  # [a, b, C, Cin, ty, tx]
+    return w.reshape(4 * c, cin, 2, 2)
 
 
 class BlockGRU(nn.Module):

@@ -9,7 +9,7 @@ from torch import Tensor, nn
 
 from s2hwm.config import WorldModelConfig
 from s2hwm.nets.distributions import MSE, Bernoulli, TwoHot, symlog
-from s2hwm.nets.fused import squared_error_sum
+from s2hwm.nets.fused import can_fuse_phases, squared_error_phases, squared_error_sum
 from s2hwm.nets.layers import MLP, ConvDecoder, ConvEncoder, pixels
 
 
@@ -48,10 +48,14 @@ class ImageHead(nn.Module):
     def nll(self, feat: Tensor, target: Tensor) -> Tensor:
         """Mean over samples of -log_prob: sum over C, H, W of squared errors, averaged over N.
 
-        One fused pass forward and one backward over the 12.6 M pixels of an update
-        (`nets.fused.squared_error_sum`: reads the bf16 prediction directly under autocast, no
-        fp32 copy, no zero-filled gradient buffer). feat: [N, F]; target: [N, C, H, W] -> []
+        One fused pass forward and one backward over the 12.6 M pixels of an update, reading
+        the bf16 prediction directly under autocast (no fp32 copy, no zero-filled gradient
+        buffer). On CPU the decoder's last layer runs as a phase conv
+        (`ConvDecoder.phases`, `fused.squared_error_phases`), else as the transposed conv
+        (`fused.squared_error_sum`). feat: [N, F]; target: [N, C, H, W] -> []
         """
+        if can_fuse_phases(target):  # CPU: the last layer as a phase conv, no pixel shuffle
+            return squared_error_phases(self.net.phases(feat), target) / feat.shape[0]
         pred = self.net(feat, fp32=False)
         return squared_error_sum(pred, target) / pred.shape[0]
 

@@ -267,6 +267,124 @@ torch::Tensor sse_grad(torch::Tensor p, torch::Tensor t, double scale) {
   return g;
 }
 
+// The same sum of squared errors for a decoder whose last layer is a k4 s2 p1 transposed conv
+// computed as one k2 s1 p1 conv (nets.layers.ConvDecoder.phases): its output Y [N, 4C, H+1,
+// W+1] (channels-last: memory [N, H+1, W+1, 4C]) holds output pixel (2i+a, 2j+b, c) at
+// Y[n, i+a, j+b, (2a+b)C + c], i < H, j < W. Target: float [N, C, 2H, 2W], channels-last.
+// The sum over every pixel is order-free, so no pixel shuffle is needed; the gradient is
+// written in Y's layout, zero at the positions no pixel reads.
+template <typename T, bool GRAD, int64_t CC>
+double sse_phases_impl(const T* __restrict__ y, const float* __restrict__ t, T* __restrict__ g,
+                       float scale, int64_t N, int64_t C_, int64_t H, int64_t W) {
+  const int64_t C = CC > 0 ? CC : C_;
+  const int64_t chunks = std::max<int64_t>(1, std::min<int64_t>(at::get_num_threads(), N));
+  const int64_t per = (N + chunks - 1) / chunks;
+  std::vector<double> parts(chunks, 0.0);
+  const int64_t P = H + 1, Q = W + 1, C4 = 4 * C, C2 = 2 * C;
+  at::parallel_for(0, chunks, 1, [&](int64_t cb, int64_t ce) {
+    // For phase row a, pixel pair j of a target row (pixels 2j, 2j+1: 2C contiguous floats)
+    // sits in Y's row at j * 4C + off[a][k], k < 2C: b = k / C, c = k % C.
+    std::vector<int64_t> off(2 * C2);
+    for (int64_t a = 0; a < 2; ++a)
+      for (int64_t k = 0; k < C2; ++k) {
+        const int64_t b = k / C, c = k % C;
+        off[a * C2 + k] = b * C4 + (2 * a + b) * C + c;
+      }
+    for (int64_t k = cb; k < ce; ++k) {
+      double acc = 0.0;
+      for (int64_t n = k * per; n < std::min(N, (k + 1) * per); ++n) {
+        for (int64_t i = 0; i < H; ++i) {
+          for (int64_t a = 0; a < 2; ++a) {
+            const int64_t yoff = (n * P + i + a) * Q * C4;
+            const T* __restrict__ yr = y + yoff;
+            const float* __restrict__ tr = t + (n * 2 * H + 2 * i + a) * 2 * W * C;
+            const int64_t* __restrict__ o = off.data() + a * C2;
+            float s = 0.0f;
+            for (int64_t j = 0; j < W; ++j) {
+              const T* __restrict__ yj = yr + j * C4;
+              const float* __restrict__ tj = tr + j * C2;
+              if constexpr (GRAD) {
+                T* __restrict__ gj = g + yoff + j * C4;
+                for (int64_t q = 0; q < C2; ++q)
+                  gj[o[q]] = static_cast<T>(scale * (static_cast<float>(yj[o[q]]) - tj[q]));
+              } else {
+                for (int64_t q = 0; q < C2; ++q) {
+                  const float d = static_cast<float>(yj[o[q]]) - tj[q];
+                  s += d * d;
+                }
+              }
+            }
+            acc += s;
+          }
+        }
+        if constexpr (GRAD) {  // zeros where no pixel reads: phase a's unused row, b's column
+          T* __restrict__ gn = g + n * P * Q * C4;
+          for (int64_t a = 0; a < 2; ++a)
+            for (int64_t b = 0; b < 2; ++b) {
+              const int64_t ch = (2 * a + b) * C, prow = a == 0 ? H : 0, qcol = b == 0 ? W : 0;
+              for (int64_t q = 0; q < Q; ++q)
+                for (int64_t c = 0; c < C; ++c) gn[(prow * Q + q) * C4 + ch + c] = static_cast<T>(0.0f);
+              for (int64_t p = 0; p < P; ++p)
+                for (int64_t c = 0; c < C; ++c) gn[(p * Q + qcol) * C4 + ch + c] = static_cast<T>(0.0f);
+            }
+        }
+      }
+      parts[k] = acc;
+    }
+  });
+  double total = 0.0;
+  for (double v : parts) total += v;
+  return total;
+}
+
+template <typename T, bool GRAD>
+double sse_phases_run(const T* y, const float* t, T* g, float scale, int64_t N, int64_t C,
+                      int64_t H, int64_t W) {
+  switch (C) {  // RGB and RGB + depth (DSA4) unrolled; other channel counts at run time
+    case 3: return sse_phases_impl<T, GRAD, 3>(y, t, g, scale, N, C, H, W);
+    case 4: return sse_phases_impl<T, GRAD, 4>(y, t, g, scale, N, C, H, W);
+    default: return sse_phases_impl<T, GRAD, 0>(y, t, g, scale, N, C, H, W);
+  }
+}
+
+void check_phases(const torch::Tensor& y, const torch::Tensor& t) {
+  TORCH_CHECK(y.device().is_cpu() && t.device().is_cpu(), "CPU tensors");
+  TORCH_CHECK(y.scalar_type() == at::kFloat || y.scalar_type() == at::kBFloat16, "phases: float or bf16");
+  TORCH_CHECK(t.scalar_type() == at::kFloat, "target: float");
+  TORCH_CHECK(y.dim() == 4 && t.dim() == 4 && y.size(0) == t.size(0) && y.size(1) == 4 * t.size(1) &&
+                  y.size(2) * 2 == t.size(2) + 2 && y.size(3) * 2 == t.size(3) + 2,
+              "phases [N, 4C, H+1, W+1] for a target [N, C, 2H, 2W]");
+  TORCH_CHECK(y.is_contiguous(at::MemoryFormat::ChannelsLast) && t.is_contiguous(at::MemoryFormat::ChannelsLast),
+              "phases, target: channels-last");
+}
+
+torch::Tensor sse_phases(torch::Tensor y, torch::Tensor t) {
+  check_phases(y, t);
+  const int64_t N = t.size(0), C = t.size(1), H = t.size(2) / 2, W = t.size(3) / 2;
+  double v;
+  if (y.scalar_type() == at::kFloat) {
+    v = sse_phases_run<float, false>(y.data_ptr<float>(), t.data_ptr<float>(), nullptr, 0.0f, N, C, H, W);
+  } else {
+    v = sse_phases_run<c10::BFloat16, false>(y.data_ptr<c10::BFloat16>(), t.data_ptr<float>(), nullptr,
+                                       0.0f, N, C, H, W);
+  }
+  return torch::full({}, v, t.options());
+}
+
+torch::Tensor sse_phases_grad(torch::Tensor y, torch::Tensor t, double scale) {
+  check_phases(y, t);
+  const int64_t N = t.size(0), C = t.size(1), H = t.size(2) / 2, W = t.size(3) / 2;
+  auto g = torch::empty_like(y, at::MemoryFormat::ChannelsLast);
+  if (y.scalar_type() == at::kFloat) {
+    sse_phases_run<float, true>(y.data_ptr<float>(), t.data_ptr<float>(), g.data_ptr<float>(),
+                           static_cast<float>(scale), N, C, H, W);
+  } else {
+    sse_phases_run<c10::BFloat16, true>(y.data_ptr<c10::BFloat16>(), t.data_ptr<float>(),
+                                   g.data_ptr<c10::BFloat16>(), static_cast<float>(scale), N, C, H, W);
+  }
+  return g;
+}
+
 // Weight gradient of a linear layer on one-hot blocks: z [N, Z] with ones at index [N, S]
 // (nets.layers.onehot_linear). dW^T = z^T g is out[index[n, s]] += g[n] for every (n, s):
 // N * S row additions instead of a dense [Z, N] x [N, O] product. fp32 accumulation, one
@@ -327,5 +445,7 @@ PYBIND11_MODULE(TORCH_EXTENSION_NAME, m) {
   m.def("backward", &backward, "LayerNorm(+SiLU) backward over rows of [M, C]");
   m.def("sse", &sse, "sum of squared errors, pred float/bf16 vs float target");
   m.def("sse_grad", &sse_grad, "scale * (pred - target) in pred's dtype");
+  m.def("sse_phases", &sse_phases, "sum of squared errors of a phase-layout decoder output");
+  m.def("sse_phases_grad", &sse_phases_grad, "its gradient, in the phases' layout");
   m.def("onehot_weight_grad", &onehot_weight_grad, "z^T g for one-hot blocks z given by index");
 }

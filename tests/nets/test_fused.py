@@ -231,3 +231,18 @@ def test_image_head_uses_phases_on_cpu_and_matches_the_fallback(monkeypatch):
     slow = head.nll(feat, target)
     assert calls == [1]
     torch.testing.assert_close(fast, slow, rtol=1e-5, atol=0)
+
+
+@pytest.mark.parametrize("channels", [3, 4])
+def test_pixels_time_major_equals_pixels_and_its_bf16_cast(channels):
+    from s2hwm.nets.layers import pixels
+
+    obs = torch.randint(0, 256, (5, 7, channels, 64, 64), dtype=torch.uint8)  # [B, T, ...]
+    tm = obs.transpose(0, 1)  # time-major view, as the world model reads a batch
+    want = pixels(tm.reshape(35, channels, 64, 64))
+    got, got16 = fused.pixels_time_major(tm, bf16=True)
+    assert torch.equal(got, want) and got.stride() == want.stride()
+    assert torch.equal(got16, want.bfloat16()) and got16.stride() == want.stride()
+    only, same = fused.pixels_time_major(tm, bf16=False)
+    assert torch.equal(only, want) and same is only
+    assert fused.pixels_time_major(tm.float(), bf16=False) is None  # not uint8: ATen path

@@ -188,3 +188,30 @@ def test_fused_image_nll_equals_mean_negative_log_prob():
     head = wm.heads["decoder"]
     expected = -head(feat).log_prob(target).mean()
     assert head.nll(feat, target).item() == pytest.approx(expected.item(), rel=1e-5)
+
+
+@pytest.mark.parametrize("method", ["gas_dreamerv3", "s2hwm_flat"])
+def test_cpu_fused_paths_give_the_aten_loss_and_gradients(method, monkeypatch):
+    """The C++ fast paths (pixels, fused LayerNorm + SiLU, phase-layout image loss) change no
+    maths: the image world model's loss and gradients equal the plain ATen ops' (fp32)."""
+    from s2hwm.nets import fused, layers
+
+    if fused.extension() is None:
+        pytest.skip("extension not built")
+    monkeypatch.setattr(layers, "FUSE_MIN_ROWS", 8)  # this small batch's rows take the kernel
+
+    def run():
+        wm = make(method, IMG)
+        torch.manual_seed(1)
+        _, _, _, loss = wm.loss(batch(IMG, B=4, T=6))
+        loss.backward()
+        return loss.detach(), {n: p.grad for n, p in wm.named_parameters() if p.grad is not None}
+
+    loss_f, grads_f = run()
+    monkeypatch.setattr(fused, "_EXT", None)  # every fused path falls back to ATen
+    loss_a, grads_a = run()
+    torch.testing.assert_close(loss_f, loss_a, rtol=1e-5, atol=1e-5)
+    assert grads_f.keys() == grads_a.keys()
+    for name in grads_a:
+        err = ((grads_f[name] - grads_a[name]).norm() / (grads_a[name].norm() + 1e-12)).item()
+        assert err < 1e-4, (name, err)

@@ -193,6 +193,41 @@ def squared_error_phases(phases: Tensor, target: Tensor) -> Tensor:
     return _SquaredErrorPhases.apply(phases, target)
 
 
+_PIXEL_TABLES: dict[str, Tensor] = {}
+
+
+def _pixel_table(dtype: torch.dtype) -> Tensor:
+    """The 256 values of `nets.layers.pixels` for each byte, computed with its ATen ops."""
+    key = str(dtype)
+    if key not in _PIXEL_TABLES:
+        lut = torch.arange(256, dtype=torch.uint8).to(torch.float32).mul_(1.0 / 255.0).sub_(0.5)
+        _PIXEL_TABLES[key] = lut.to(dtype)
+    return _PIXEL_TABLES[key]
+
+
+def pixels_time_major(obs: Tensor, bf16: bool) -> tuple[Tensor, Tensor] | None:
+    """`nets.layers.pixels` of a replayed batch in one pass, plus its bf16 copy if asked.
+
+    obs: uint8 [T, B, C, H, W] (e.g. a transposed [B, T, ...] batch; each image contiguous)
+    -> (float32 [T * B, C, H, W] channels-last, the same in bf16 if `bf16` else the float32
+    tensor again), values identical to `pixels(obs.reshape(T * B, C, H, W))` and its bf16 cast.
+    None where the kernel does not apply (the caller then runs the ATen ops).
+    """
+    if (
+        obs.device.type != "cpu"
+        or obs.dtype != torch.uint8
+        or obs.dim() != 5
+        or obs[0, 0].stride() != (obs.shape[3] * obs.shape[4], obs.shape[4], 1)
+        or torch.compiler.is_compiling()
+        or extension() is None
+    ):
+        return None
+    empty = torch.empty(0, dtype=torch.bfloat16)
+    lut16 = _pixel_table(torch.bfloat16) if bf16 else empty
+    out, out16 = extension().pixels_cl(obs, _pixel_table(torch.float32), lut16)
+    return out, out16
+
+
 def onehot_weight_grad(index: Tensor, grad: Tensor, size: int) -> Tensor | None:
     """z^T grad for z [N, size] made of one-hot blocks at `index` [N, S]: [size, O] float32.
 

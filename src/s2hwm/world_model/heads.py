@@ -5,11 +5,17 @@ Heads map features [..., F] to distributions with `.mean`, `.mode` and `.log_pro
 
 from __future__ import annotations
 
+import torch
 from torch import Tensor, nn
 
 from s2hwm.config import WorldModelConfig
 from s2hwm.nets.distributions import MSE, Bernoulli, TwoHot, symlog
-from s2hwm.nets.fused import can_fuse_phases, squared_error_phases, squared_error_sum
+from s2hwm.nets.fused import (
+    can_fuse_phases,
+    pixels_time_major,
+    squared_error_phases,
+    squared_error_sum,
+)
 from s2hwm.nets.layers import MLP, ConvDecoder, ConvEncoder, pixels
 
 
@@ -63,6 +69,22 @@ class ImageHead(nn.Module):
 def image_target(obs: Tensor) -> Tensor:
     """uint8 pixels -> float targets in [-0.5, 0.5], channels-last. [N, C, H, W] -> same"""
     return pixels(obs)
+
+
+def image_inputs(obs: Tensor) -> tuple[Tensor, Tensor]:
+    """Decoder target and encoder input of a time-major uint8 batch [T, B, C, H, W].
+
+    -> target float32 [T * B, C, H, W] channels-last (`image_target`), and the encoder input:
+    the same pixels, in bf16 under CPU bf16 autocast (the cast the first conv would make).
+    One fused pass on CPU (`fused.pixels_time_major`), else the ATen ops.
+    """
+    dev = obs.device.type
+    bf16 = torch.is_autocast_enabled(dev) and torch.get_autocast_dtype(dev) == torch.bfloat16
+    out = pixels_time_major(obs, bf16)
+    if out is not None:
+        return out
+    target = image_target(obs.reshape(-1, *obs.shape[2:]))
+    return target, target
 
 
 class VectorHead(nn.Module):

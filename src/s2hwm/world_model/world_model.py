@@ -29,7 +29,7 @@ from s2hwm.world_model.heads import (
     ImageHead,
     ScalarHead,
     VectorHead,
-    image_target,
+    image_inputs,
     make_encoder,
 )
 from s2hwm.world_model.losses import kl_loss, sparsity_loss
@@ -181,9 +181,9 @@ class WorldModel(nn.Module):
         if cfg.context:
             self.rssm.gate_grad = self.gate_grad(calls)
 
-        if self.image:  # one preprocessing pass serves as encoder input and decoder target
-            target = image_target(obs.reshape(T * B, *self.obs_shape))
-            embed = self.encoder.encode_pixels(target).view(T, B, -1)
+        if self.image:  # one preprocessing pass gives the decoder target and encoder input
+            target, pixels_in = image_inputs(obs)
+            embed = self.encoder.encode_pixels(pixels_in).view(T, B, -1)
         else:
             target = obs.float().reshape(T * B, *self.obs_shape)
             embed = self.embed(obs)

@@ -385,6 +385,51 @@ torch::Tensor sse_phases_grad(torch::Tensor y, torch::Tensor t, double scale) {
   return g;
 }
 
+// Image preprocessing: uint8 observations [T, B, C, H, W] (any strides for T and B, each
+// image's C x H x W block contiguous) -> float32 [T * B, C, H, W] channels-last through a
+// 256-entry table (computed by the caller with the ATen ops it replaces, so the values are
+// identical), and optionally the same pixels in bf16 (the encoder's input under autocast)
+// from a second table: one pass instead of a permuting cast, two in-place passes and a cast.
+std::vector<torch::Tensor> pixels_cl(torch::Tensor obs, torch::Tensor lut, torch::Tensor lut16) {
+  TORCH_CHECK(obs.device().is_cpu() && obs.scalar_type() == at::kByte && obs.dim() == 5,
+              "obs: uint8 CPU [T, B, C, H, W]");
+  const int64_t T = obs.size(0), B = obs.size(1), C = obs.size(2), H = obs.size(3), W = obs.size(4);
+  TORCH_CHECK(obs.stride(4) == 1 && obs.stride(3) == W && obs.stride(2) == H * W,
+              "obs: each image's C x H x W block contiguous");
+  TORCH_CHECK(lut.scalar_type() == at::kFloat && lut.numel() == 256 && lut.is_contiguous(), "lut: float [256]");
+  const bool want16 = lut16.numel() > 0;
+  TORCH_CHECK(!want16 || (lut16.scalar_type() == at::kBFloat16 && lut16.numel() == 256 && lut16.is_contiguous()),
+              "lut16: bf16 [256] or empty");
+  auto opts = obs.options().dtype(at::kFloat).memory_format(at::MemoryFormat::ChannelsLast);
+  auto out = torch::empty({T * B, C, H, W}, opts);
+  torch::Tensor out16 = want16 ? torch::empty({T * B, C, H, W}, opts.dtype(at::kBFloat16)) : torch::Tensor();
+  const uint8_t* src = obs.data_ptr<uint8_t>();
+  const int64_t st = obs.stride(0), sb = obs.stride(1), HW = H * W;
+  const float* lt = lut.data_ptr<float>();
+  const c10::BFloat16* lt16 = want16 ? lut16.data_ptr<c10::BFloat16>() : nullptr;
+  float* dst = out.data_ptr<float>();
+  c10::BFloat16* dst16 = want16 ? out16.data_ptr<c10::BFloat16>() : nullptr;
+  at::parallel_for(0, T * B, 16, [&](int64_t begin, int64_t end) {
+    for (int64_t n = begin; n < end; ++n) {
+      const uint8_t* img = src + (n / B) * st + (n % B) * sb;
+      float* o = dst + n * HW * C;
+      if (want16) {
+        c10::BFloat16* o16 = dst16 + n * HW * C;
+        for (int64_t p = 0; p < HW; ++p)
+          for (int64_t c = 0; c < C; ++c) {
+            const uint8_t v = img[c * HW + p];
+            o[p * C + c] = lt[v];
+            o16[p * C + c] = lt16[v];
+          }
+      } else {
+        for (int64_t p = 0; p < HW; ++p)
+          for (int64_t c = 0; c < C; ++c) o[p * C + c] = lt[img[c * HW + p]];
+      }
+    }
+  });
+  return {out, want16 ? out16 : out};
+}
+
 // Weight gradient of a linear layer on one-hot blocks: z [N, Z] with ones at index [N, S]
 // (nets.layers.onehot_linear). dW^T = z^T g is out[index[n, s]] += g[n] for every (n, s):
 // N * S row additions instead of a dense [Z, N] x [N, O] product. fp32 accumulation, one
@@ -447,5 +492,6 @@ PYBIND11_MODULE(TORCH_EXTENSION_NAME, m) {
   m.def("sse_grad", &sse_grad, "scale * (pred - target) in pred's dtype");
   m.def("sse_phases", &sse_phases, "sum of squared errors of a phase-layout decoder output");
   m.def("sse_phases_grad", &sse_phases_grad, "its gradient, in the phases' layout");
+  m.def("pixels_cl", &pixels_cl, "uint8 [T, B, C, H, W] -> float (and bf16) channels-last pixels");
   m.def("onehot_weight_grad", &onehot_weight_grad, "z^T g for one-hot blocks z given by index");
 }

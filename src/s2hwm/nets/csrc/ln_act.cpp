@@ -282,14 +282,8 @@ double sse_phases_impl(const T* __restrict__ y, const float* __restrict__ t, T* 
   std::vector<double> parts(chunks, 0.0);
   const int64_t P = H + 1, Q = W + 1, C4 = 4 * C, C2 = 2 * C;
   at::parallel_for(0, chunks, 1, [&](int64_t cb, int64_t ce) {
-    // For phase row a, pixel pair j of a target row (pixels 2j, 2j+1: 2C contiguous floats)
-    // sits in Y's row at j * 4C + off[a][k], k < 2C: b = k / C, c = k % C.
-    std::vector<int64_t> off(2 * C2);
-    for (int64_t a = 0; a < 2; ++a)
-      for (int64_t k = 0; k < C2; ++k) {
-        const int64_t b = k / C, c = k % C;
-        off[a * C2 + k] = b * C4 + (2 * a + b) * C + c;
-      }
+    // Phase row a: target pixels (2i+a, 2j+b, c) (2C contiguous floats per j) sit in Y's row
+    // i+a at (j+b) * 4C + (2a+b) C + c.
     for (int64_t k = cb; k < ce; ++k) {
       double acc = 0.0;
       for (int64_t n = k * per; n < std::min(N, (k + 1) * per); ++n) {
@@ -298,19 +292,22 @@ double sse_phases_impl(const T* __restrict__ y, const float* __restrict__ t, T* 
             const int64_t yoff = (n * P + i + a) * Q * C4;
             const T* __restrict__ yr = y + yoff;
             const float* __restrict__ tr = t + (n * 2 * H + 2 * i + a) * 2 * W * C;
-            const int64_t* __restrict__ o = off.data() + a * C2;
+            const int64_t o0 = 2 * a * C, o1 = C4 + (2 * a + 1) * C;  // b = 0, 1
             float s = 0.0f;
             for (int64_t j = 0; j < W; ++j) {
               const T* __restrict__ yj = yr + j * C4;
               const float* __restrict__ tj = tr + j * C2;
               if constexpr (GRAD) {
                 T* __restrict__ gj = g + yoff + j * C4;
-                for (int64_t q = 0; q < C2; ++q)
-                  gj[o[q]] = static_cast<T>(scale * (static_cast<float>(yj[o[q]]) - tj[q]));
+                for (int64_t c = 0; c < C; ++c) {
+                  gj[o0 + c] = static_cast<T>(scale * (static_cast<float>(yj[o0 + c]) - tj[c]));
+                  gj[o1 + c] = static_cast<T>(scale * (static_cast<float>(yj[o1 + c]) - tj[C + c]));
+                }
               } else {
-                for (int64_t q = 0; q < C2; ++q) {
-                  const float d = static_cast<float>(yj[o[q]]) - tj[q];
-                  s += d * d;
+                for (int64_t c = 0; c < C; ++c) {
+                  const float d0 = static_cast<float>(yj[o0 + c]) - tj[c];
+                  const float d1 = static_cast<float>(yj[o1 + c]) - tj[C + c];
+                  s += d0 * d0 + d1 * d1;
                 }
               }
             }

@@ -17,6 +17,7 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
+from s2hwm.nets import patch_grad
 from s2hwm.nets.fused import layer_norm_act, onehot_weight_grad
 
 
@@ -370,8 +371,12 @@ class ConvEncoder(nn.Module):
         """Preprocessed pixels (`pixels(obs)`) [N, C, 64, 64] -> [N, E]"""
         if x.shape[-2:] != (64, 64):
             raise ValueError(f"ConvEncoder expects 64x64 images, got {tuple(x.shape)}")
-        for conv, norm in zip(self.convs, self.norms):
-            x = norm.norm_act(conv(x), self.act_name)
+        for i, (conv, norm) in enumerate(zip(self.convs, self.norms)):
+            if i == 3 and conv.bias is None and patch_grad.applies(x):  # 8x8 -> 4x4 (bf16)
+                y = patch_grad.conv(x, conv.weight, transposed=False)
+            else:
+                y = conv(x)
+            x = norm.norm_act(y, self.act_name)
         return x.permute(0, 2, 3, 1).reshape(x.shape[0], -1)  # NHWC flatten: no copy
 
 
@@ -438,8 +443,12 @@ class ConvDecoder(nn.Module):
         else:
             x = self.act(n0(x))
         x = x.permute(0, 3, 1, 2)  # channels-last NCHW view
-        for dc, norm in zip(self.deconvs[:3], self.norms):
-            x = norm.norm_act(dc(x), self.act_name)
+        for i, (dc, norm) in enumerate(zip(self.deconvs[:3], self.norms)):
+            if i == 0 and dc.bias is None and patch_grad.applies(x):  # 4x4 -> 8x8 (bf16)
+                y = patch_grad.conv(x, dc.weight, transposed=True)
+            else:
+                y = dc(x)
+            x = norm.norm_act(y, self.act_name)
         return x
 
 

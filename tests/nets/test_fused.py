@@ -97,9 +97,11 @@ def test_squared_error_sum_matches_mse_loss(dtype):
 
 
 @pytest.mark.parametrize("rows", [16, 2048])
-def test_mlp_norm_act_fused_above_threshold_same_maths(rows, monkeypatch):
-    """MLP hidden layers (Norm.act): the fused kernel from FUSE_MIN_ROWS rows, ATen below;
-    both give what the ATen ops give, forward and gradients."""
+@pytest.mark.parametrize("dtype", [torch.bfloat16, torch.float32])
+def test_mlp_norm_act_fused_for_bf16_above_threshold(rows, dtype, monkeypatch):
+    """MLP hidden layers (Norm.act): the fused kernel for bf16 from FUSE_MIN_ROWS rows, ATen
+    below and for fp32. Under bf16 its outputs and gradients are as close to the fp32 values
+    as ATen's (closer for the norm parameters: fp64 sums instead of bf16 ones)."""
     from s2hwm.nets import layers
     from s2hwm.nets.layers import MLP
 
@@ -110,19 +112,25 @@ def test_mlp_norm_act_fused_above_threshold_same_maths(rows, monkeypatch):
     real = layers.layer_norm_act
     monkeypatch.setattr(layers, "layer_norm_act", lambda *a: calls.append(1) or real(*a))
 
-    def run():
+    def run(bf16):
         mlp.zero_grad(set_to_none=True)
-        y = mlp(x)
-        y.square().sum().backward()
-        return y.detach(), [p.grad.clone() for p in mlp.parameters()]
+        with torch.autocast("cpu", dtype=torch.bfloat16, enabled=bf16):
+            y = mlp(x)
+        y.float().square().sum().backward()
+        return [y.detach().float()] + [p.grad.clone() for p in mlp.parameters()]
 
-    y_f, g_f = run()
-    assert len(calls) == (2 if rows >= layers.FUSE_MIN_ROWS else 0)
+    got = run(dtype == torch.bfloat16)
+    fused_on = rows >= layers.FUSE_MIN_ROWS and dtype == torch.bfloat16
+    assert len(calls) == (2 if fused_on else 0)
     monkeypatch.setattr(layers, "FUSE_MIN_ROWS", 10**9)  # ATen path
-    y_a, g_a = run()
-    torch.testing.assert_close(y_f, y_a, rtol=1e-5, atol=1e-5)
-    for a, e in zip(g_f, g_a):
-        assert ((a - e).norm() / e.norm()).item() < 1e-5
+    aten = run(dtype == torch.bfloat16)
+    exact = run(False)
+    for g, a, e in zip(got, aten, exact):
+        err_g, err_a = ((g - e).norm() / e.norm()).item(), ((a - e).norm() / e.norm()).item()
+        if dtype == torch.float32:
+            assert err_g == err_a == 0.0  # fp32: the same ATen ops
+        else:
+            assert err_g < 0.01 and err_g <= err_a * 1.2 + 1e-3
 
 
 @pytest.mark.parametrize("channels", [3, 4, 2])

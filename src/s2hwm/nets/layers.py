@@ -190,23 +190,26 @@ class Norm(nn.Module):
     def act(self, x: Tensor, act: str) -> Tensor:
         """activation(act)(self(x)), same maths. [..., C] -> [..., C]
 
-        LayerNorm + SiLU of at least `FUSE_MIN_ROWS` rows run as one fused kernel on CPU
+        bf16 LayerNorm + SiLU of at least `FUSE_MIN_ROWS` rows run as one fused kernel on CPU
         (`nets.fused.layer_norm_act`: one pass forward, one backward, instead of four). Fewer
-        rows (the posterior loop's B = 16) stay on ATen, whose per-call overhead is lower.
+        rows (the posterior loop's B = 16) stay on ATen, whose per-call overhead is lower, and
+        so does fp32: no gain over a whole update there (bench/README.md, Session 6), and fp32
+        results stay bitwise those of ATen.
         """
         if (
             self.kind == "layer"
             and act == "silu"
             and not self.fp32
+            and x.dtype == torch.bfloat16
             and x.numel() >= FUSE_MIN_ROWS * x.shape[-1]
         ):
             return layer_norm_act(x.contiguous(), self.weight, self.bias, self.eps, True)
         return activation(act)(self(x))
 
 
-# Rows from which `Norm.act` uses the fused kernel: measured per call, fwd + bwd, 256 units,
-# 2 threads (bench/README.md, Session 6): 16-256 rows ATen 58-139 us vs fused 87-218 us;
-# 1024 rows fp32 0.41 vs 0.35 ms, bf16 0.60 vs 0.35 ms; 15360 rows fp32 6.3 vs 3.5 ms.
+# Rows from which `Norm.act` uses the fused kernel (bf16): measured per call, fwd + bwd, 256
+# units, 2 threads (bench/README.md, Session 6): 16-256 rows (fp32) ATen 58-139 us vs fused
+# 87-218 us; 1024 rows bf16 0.60 vs 0.35 ms; 15360 rows bf16 7.5 vs 3.7 ms.
 FUSE_MIN_ROWS = 1024
 
 

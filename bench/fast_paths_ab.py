@@ -1,0 +1,101 @@
+"""Before / after of the session-6 CPU fast paths in one process, alternating per update.
+
+    python bench/fast_paths_ab.py [--precision bf16|fp32] [--threads 2] [--pairs 10]
+        [--paths all|norm_act|phases|pixels|patch_grad] [--method gas_dreamerv3]
+
+This machine's speed drifts by up to 1.5x within minutes (bench/README.md), more than these
+changes; runs minutes apart cannot compare them. Here each pair of updates runs the same
+agent and batch once with the paths off (A: the code before them) and once on (B), in
+alternating order, so both see the same machine phase; the paired ratio B / A is the figure.
+The paths (all on by default in the package):
+- norm_act: MLP / RSSM LayerNorm + SiLU through the fused kernel from 1024 rows (Norm.act);
+- phases: the decoder's last transposed conv as a phase conv + phase-layout image loss;
+- pixels: the image target and bf16 encoder input in one pass (fused.pixels_time_major);
+- patch_grad: bf16 weight gradients of the conv stacks' 4x4 side as one GEMM (nets/patch_grad).
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import statistics
+import sys
+import time
+from pathlib import Path
+
+import gymnasium as gym
+import torch
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from s2hwm.agents import make_agent  # noqa: E402
+from s2hwm.nets import fused, layers, patch_grad  # noqa: E402
+from s2hwm.world_model import heads  # noqa: E402
+from train_throughput import bench_config, make_batch  # noqa: E402
+
+ON = {
+    "norm_act": (layers, "FUSE_MIN_ROWS", layers.FUSE_MIN_ROWS),
+    "phases": (heads, "can_fuse_phases", fused.can_fuse_phases),
+    "pixels": (heads, "pixels_time_major", heads.pixels_time_major),
+    "patch_grad": (patch_grad, "applies", patch_grad.applies),
+}
+OFF = {
+    "norm_act": 10**12,
+    "phases": lambda target: False,
+    "pixels": lambda obs, bf16: None,
+    "patch_grad": lambda x: False,
+}
+
+
+def switch(paths: list[str], on: bool) -> None:
+    for name in paths:
+        module, attr, value = ON[name]
+        setattr(module, attr, value if on else OFF[name])
+
+
+def main() -> None:
+    p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    p.add_argument("--method", default="gas_dreamerv3")
+    p.add_argument("--precision", default="bf16", choices=["fp32", "bf16"])
+    p.add_argument("--threads", type=int, default=2)
+    p.add_argument("--pairs", type=int, default=10)
+    p.add_argument("--paths", default="all", choices=["all", *ON])
+    args = p.parse_args()
+    paths = list(ON) if args.paths == "all" else [args.paths]
+
+    torch.set_num_threads(args.threads)
+    torch.manual_seed(0)
+    cfg = bench_config(args.method, "cpu", args.precision)
+    agent = make_agent(cfg, gym.spaces.Box(0, 255, (3, 64, 64), "uint8"), gym.spaces.Discrete(9))
+    batch = make_batch(16, 64, 3, 9, "cpu")
+    for on in (False, True):  # warm-up of both variants (extension build, allocator)
+        switch(paths, on)
+        agent.train_step(batch)
+        agent.train_step(batch)
+    times: dict[bool, list[float]] = {False: [], True: []}
+    load0 = os.getloadavg()[0]
+    for i in range(args.pairs):
+        for on in (False, True) if i % 2 == 0 else (True, False):
+            switch(paths, on)
+            t = time.perf_counter()
+            agent.train_step(batch)
+            times[on].append(time.perf_counter() - t)
+    switch(paths, True)
+    print(
+        f"{args.method} {args.precision}, {args.threads} threads, paths {'+'.join(paths)}, "
+        f"load {load0:.2f} -> {os.getloadavg()[0]:.2f}"
+    )
+    for on, name in ((False, "A (off)"), (True, "B (on) ")):
+        v = times[on]
+        print(
+            f"  {name}: median {statistics.median(v):.3f} s, best {min(v):.3f} s  "
+            + " ".join(f"{x:.2f}" for x in v)
+        )
+    ratios = [b / a for a, b in zip(times[False], times[True])]
+    print(
+        f"  paired ratio B / A: median {statistics.median(ratios):.3f} "
+        f"(range {min(ratios):.3f}-{max(ratios):.3f})"
+    )
+
+
+if __name__ == "__main__":
+    main()

@@ -1,6 +1,6 @@
-"""Fused CPU kernels (a small C++ extension): LayerNorm + SiLU (conv stacks, MLP layers from
-1024 rows), the image loss (also on the decoder's phase layout), and the weight gradient of
-one-hot inputs.
+"""Fused CPU kernels (a small C++ extension): LayerNorm + SiLU (conv stacks; bf16 MLP layers
+from 1024 rows), the image loss (also on the decoder's phase layout), image preprocessing, and
+the weight gradient of one-hot inputs.
 
 `layer_norm_act(x, weight, bias, eps, silu)` = silu(F.layer_norm(x, (C,), weight, bias, eps))
 (or the LayerNorm alone with silu=False) over the last axis of a contiguous [..., C] tensor.

@@ -107,16 +107,23 @@ def layer_norm_act(x: Tensor, weight: Tensor, bias: Tensor, eps: float, silu: bo
 
 
 class _SquaredError(torch.autograd.Function):
+    """Sum of squared errors by the extension; `phases`: pred in the decoder's phase layout
+    (`squared_error_phases`), else in the target's layout (`squared_error_sum`)."""
+
     @staticmethod
-    def forward(ctx, pred: Tensor, target: Tensor):
+    def forward(ctx, pred: Tensor, target: Tensor, phases: bool):
         ctx.save_for_backward(pred, target)
-        return extension().sse(pred, target)
+        ctx.phases = phases
+        ext = extension()
+        return ext.sse_phases(pred, target) if phases else ext.sse(pred, target)
 
     @staticmethod
     @torch.autograd.function.once_differentiable
     def backward(ctx, g: Tensor):
         pred, target = ctx.saved_tensors
-        return extension().sse_grad(pred, target, 2.0 * float(g)), None
+        ext = extension()
+        grad = ext.sse_phases_grad if ctx.phases else ext.sse_grad
+        return grad(pred, target, 2.0 * float(g)), None, None
 
 
 def squared_error_sum(pred: Tensor, target: Tensor) -> Tensor:
@@ -137,21 +144,8 @@ def squared_error_sum(pred: Tensor, target: Tensor) -> Tensor:
         and not torch.compiler.is_compiling()
         and extension() is not None
     ):
-        return _SquaredError.apply(pred, target)
+        return _SquaredError.apply(pred, target, False)
     return F.mse_loss(pred.float(), target, reduction="sum")
-
-
-class _SquaredErrorPhases(torch.autograd.Function):
-    @staticmethod
-    def forward(ctx, phases: Tensor, target: Tensor):
-        ctx.save_for_backward(phases, target)
-        return extension().sse_phases(phases, target)
-
-    @staticmethod
-    @torch.autograd.function.once_differentiable
-    def backward(ctx, g: Tensor):
-        phases, target = ctx.saved_tensors
-        return extension().sse_phases_grad(phases, target, 2.0 * float(g)), None
 
 
 def can_fuse_phases(target: Tensor) -> bool:
@@ -190,7 +184,7 @@ def squared_error_phases(phases: Tensor, target: Tensor) -> Tensor:
             f"target {tuple(target.shape)}: expected float32 or bf16 {want}"
         )
     phases = phases.contiguous(memory_format=torch.channels_last)  # no copy when it already is
-    return _SquaredErrorPhases.apply(phases, target)
+    return _SquaredError.apply(phases, target, True)
 
 
 _PIXEL_TABLES: dict[str, Tensor] = {}

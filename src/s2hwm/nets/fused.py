@@ -191,10 +191,12 @@ _PIXEL_TABLES: dict[str, Tensor] = {}
 
 
 def _pixel_table(dtype: torch.dtype) -> Tensor:
-    """The 256 values of `nets.layers.pixels` for each byte, computed with its ATen ops."""
+    """The 256 values of `nets.layers.pixels` for each byte, computed by pixels() itself."""
     key = str(dtype)
     if key not in _PIXEL_TABLES:
-        lut = torch.arange(256, dtype=torch.uint8).to(torch.float32).mul_(1.0 / 255.0).sub_(0.5)
+        from s2hwm.nets.layers import pixels  # layers imports this module
+
+        lut = pixels(torch.arange(256, dtype=torch.uint8).view(1, 1, 16, 16)).reshape(256)
         _PIXEL_TABLES[key] = lut.to(dtype)
     return _PIXEL_TABLES[key]
 

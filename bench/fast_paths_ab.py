@@ -11,7 +11,9 @@ The paths (all on by default in the package):
 - norm_act: MLP / RSSM LayerNorm + SiLU through the fused kernel from 1024 rows (Norm.act);
 - phases: the decoder's last transposed conv as a phase conv + phase-layout image loss;
 - pixels: the image target and bf16 encoder input in one pass (fused.pixels_time_major);
-- patch_grad: bf16 weight gradients of the conv stacks' 4x4 side as one GEMM (nets/patch_grad).
+- patch_grad: bf16 weight gradients of the conv stacks' 4x4 side as one GEMM (nets/patch_grad);
+- simd_ln (session 7, not in "all"): the fused LayerNorm + SiLU kernels' AVX-512 row blocks
+  (nets/csrc/ln_act_avx512.h) vs their scalar loops.
 """
 
 from __future__ import annotations
@@ -48,6 +50,9 @@ OFF = {
 
 def switch(paths: list[str], on: bool) -> None:
     for name in paths:
+        if name == "simd_ln":
+            fused.extension().set_simd(on)
+            continue
         module, attr, value = ON[name]
         setattr(module, attr, value if on else OFF[name])
 
@@ -58,9 +63,11 @@ def main() -> None:
     p.add_argument("--precision", default="bf16", choices=["fp32", "bf16"])
     p.add_argument("--threads", type=int, default=2)
     p.add_argument("--pairs", type=int, default=10)
-    p.add_argument("--paths", default="all", choices=["all", *ON])
+    p.add_argument("--paths", default="all", choices=["all", *ON, "simd_ln"])
     args = p.parse_args()
     paths = list(ON) if args.paths == "all" else [args.paths]
+    if "simd_ln" in paths and not fused.extension().has_simd:
+        raise SystemExit("simd_ln: the extension was built without AVX-512 on this machine")
 
     torch.set_num_threads(args.threads)
     torch.manual_seed(0)

@@ -52,6 +52,68 @@ def test_layer_norm_act_bf16_rounds_once():
         torch.testing.assert_close(a, e, rtol=1e-2, atol=1e-2)
 
 
+@pytest.fixture
+def scalar_loops():
+    """Runs fn with the extension's AVX-512 row blocks off, then turns them back on."""
+    ext = fused.extension()
+
+    def run(fn):
+        ext.set_simd(False)
+        try:
+            return fn()
+        finally:
+            ext.set_simd(True)
+
+    return run
+
+
+@pytest.mark.skipif(
+    fused.extension() is None or not fused.extension().has_simd, reason="no AVX-512 build"
+)
+@pytest.mark.parametrize("channels", [16, 32, 64, 128, 256])
+@pytest.mark.parametrize("dtype", [torch.float32, torch.bfloat16])
+@pytest.mark.parametrize("silu", [True, False])
+def test_layer_norm_act_simd_blocks_equal_the_scalar_loops(channels, dtype, silu, scalar_loops):
+    """The 16-row AVX-512 blocks (ln_act_avx512.h) compute what the scalar loops compute: same
+    statistics, outputs and gradients up to the order of the additions within a row (one bf16
+    rounding step at most); 1000 rows leave an 8-row tail for the scalar loop; a NaN row stays
+    NaN in its own row only."""
+    torch.manual_seed(channels)
+    M = 1000
+    x = (torch.randn(M, channels) * 2 + 0.5).to(dtype)
+    x[37, 3] = float("nan")
+    w, b = torch.rand(channels) + 0.5, torch.randn(channels)
+    gy = torch.randn(M, channels).to(dtype)
+    ext = fused.extension()
+
+    def run():
+        y, mean, rstd = ext.forward(x, w, b, 1e-3, silu)
+        gx, gw, gb = ext.backward(gy, x, w, b, mean, rstd, silu)
+        return y, mean, rstd, gx, gw, gb
+
+    got = run()
+    want = scalar_loops(run)
+    for t in got[:4]:  # the NaN row is NaN in y, mean, rstd, gx, and no other row is
+        assert torch.isnan(t[37]).all()
+        assert not torch.isnan(torch.cat([t[:37], t[38:]])).any()
+    ok = torch.ones(M, dtype=torch.bool)
+    ok[37] = False
+    tol = {"rtol": 1e-5, "atol": 1e-5} if dtype == torch.float32 else {"rtol": 8e-3, "atol": 8e-3}
+    torch.testing.assert_close(got[1][ok], want[1][ok], rtol=1e-6, atol=1e-6)  # mean
+    torch.testing.assert_close(got[2][ok], want[2][ok], rtol=1e-5, atol=1e-6)  # rstd
+    for a, e in ((got[0], want[0]), (got[3], want[3])):  # y, gx
+        torch.testing.assert_close(a[ok].float(), e[ok].float(), **tol)
+    if dtype == torch.bfloat16:  # the same bf16 rounding: nearly all outputs bitwise equal
+        assert (got[0][ok] == want[0][ok]).float().mean() > 0.99
+    x_ok, gy_ok = x[ok], gy[ok]  # weight / bias gradients without the NaN row
+    y, mean, rstd = ext.forward(x_ok, w, b, 1e-3, silu)
+    gw, gb = ext.backward(gy_ok, x_ok, w, b, mean, rstd, silu)[1:]
+    y2, mean2, rstd2 = scalar_loops(lambda: ext.forward(x_ok, w, b, 1e-3, silu))
+    gw2, gb2 = scalar_loops(lambda: ext.backward(gy_ok, x_ok, w, b, mean2, rstd2, silu))[1:]
+    torch.testing.assert_close(gw, gw2, rtol=1e-4, atol=1e-4)
+    torch.testing.assert_close(gb, gb2, rtol=1e-4, atol=1e-4)
+
+
 def test_conv_stacks_same_loss_and_gradients(monkeypatch):
     torch.manual_seed(0)
     enc, dec = ConvEncoder(3, 8), ConvDecoder(64, 3, 8)

@@ -41,9 +41,11 @@ def extension():
     try:
         from torch.utils.cpp_extension import load
 
-        src = Path(__file__).with_name("csrc") / "ln_act.cpp"
-        # the source hash in the name: checkouts with different sources do not rebuild each other
-        tag = hashlib.sha1(src.read_bytes()).hexdigest()[:10]
+        csrc = Path(__file__).with_name("csrc")
+        src = csrc / "ln_act.cpp"
+        # the sources' hash in the name: checkouts with different sources do not rebuild each other
+        files = sorted(csrc.glob("*.cpp")) + sorted(csrc.glob("*.h"))
+        tag = hashlib.sha1(b"".join(f.read_bytes() for f in files)).hexdigest()[:10]
         # -ffast-math at compile time only (vectorised expf); never at link time, where GCC < 13
         # would add crtfastmath.o and switch the whole process to flush-to-zero.
         _EXT = load(

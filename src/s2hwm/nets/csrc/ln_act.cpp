@@ -7,11 +7,17 @@
 #include <ATen/Parallel.h>
 #include <c10/util/BFloat16.h>
 
+#include "ln_act_avx512.h"
+
 #include <algorithm>
 #include <cmath>
 #include <vector>
 
 namespace {
+
+// The AVX-512 row blocks of ln_act_avx512.h where compiled in; set_simd(false) runs the scalar
+// loops instead (tests compare the two; bench/fast_paths_ab.py times them).
+bool g_simd = true;
 
 // CC > 0: the row length as a compile-time constant (rows in stack arrays, unrolled loops).
 template <typename T, int64_t CC>
@@ -25,6 +31,14 @@ void forward_rows(const T* __restrict__ x, const float* __restrict__ w,
     std::vector<float> heap_v(CC > 0 ? 0 : C);
     float* __restrict__ v = CC > 0 ? stack_v : heap_v.data();
     const float inv_c = 1.0f / static_cast<float>(C);
+#ifdef S2HWM_AVX512
+    if constexpr (CC > 0 && CC % 16 == 0) {
+      alignas(64) float blk[16 * (CC > 0 ? CC : 16)];
+      for (; g_simd && begin + 16 <= end; begin += 16)
+        s2hwm_avx512::forward_block<T, static_cast<int>(CC / 16)>(
+            x + begin * C, w, b, y + begin * C, mean + begin, rstd + begin, eps, silu, blk);
+    }
+#endif
     for (int64_t i = begin; i < end; ++i) {
       const T* __restrict__ xr = x + i * C;
       float s = 0.0f;
@@ -76,7 +90,16 @@ void backward_rows(const T* __restrict__ x, const T* __restrict__ gy, const floa
       for (int64_t blk = begin; blk < end; blk += 64) {
         const int64_t bend = std::min(end, blk + 64);
         for (int64_t c = 0; c < C; ++c) aw[c] = ab[c] = 0.0f;
-        for (int64_t i = blk; i < bend; ++i) {
+        int64_t i = blk;
+#ifdef S2HWM_AVX512
+        if constexpr (CC > 0 && CC % 16 == 0) {
+          alignas(64) float work[32 * (CC > 0 ? CC : 16)];
+          for (; g_simd && i + 16 <= bend; i += 16)
+            s2hwm_avx512::backward_block<T, static_cast<int>(CC / 16)>(
+                x + i * C, gy + i * C, w, b, mean + i, rstd + i, gx + i * C, aw, ab, silu, work);
+        }
+#endif
+        for (; i < bend; ++i) {
           const T* __restrict__ xr = x + i * C;
           const T* __restrict__ gr = gy + i * C;
           const float m = mean[i], r = rstd[i];
@@ -483,6 +506,12 @@ torch::Tensor onehot_weight_grad(torch::Tensor index, torch::Tensor g, int64_t Z
 }  // namespace
 
 PYBIND11_MODULE(TORCH_EXTENSION_NAME, m) {
+#ifdef S2HWM_AVX512
+  m.attr("has_simd") = true;
+#else
+  m.attr("has_simd") = false;
+#endif
+  m.def("set_simd", [](bool on) { g_simd = on; }, "use the AVX-512 row blocks (where compiled)");
   m.def("forward", &forward, "LayerNorm(+SiLU) forward over rows of [M, C]");
   m.def("backward", &backward, "LayerNorm(+SiLU) backward over rows of [M, C]");
   m.def("sse", &sse, "sum of squared errors, pred float/bf16 vs float target");

@@ -1,7 +1,7 @@
 """Before / after of the session-6 CPU fast paths in one process, alternating per update.
 
     python bench/fast_paths_ab.py [--precision bf16|fp32] [--threads 2] [--pairs 10]
-        [--paths all|norm_act|phases|pixels|patch_grad] [--method gas_dreamerv3]
+        [--paths all|P1,P2,...] [--method gas_dreamerv3]
 
 This machine's speed drifts by up to 1.5x within minutes (bench/README.md), more than these
 changes; runs minutes apart cannot compare them. Here each pair of updates runs the same
@@ -12,8 +12,11 @@ The paths (all on by default in the package):
 - phases: the decoder's last transposed conv as a phase conv + phase-layout image loss;
 - pixels: the image target and bf16 encoder input in one pass (fused.pixels_time_major);
 - patch_grad: bf16 weight gradients of the conv stacks' 4x4 side as one GEMM (nets/patch_grad);
-- simd_ln (session 7, not in "all"): the fused LayerNorm + SiLU kernels' AVX-512 row blocks
-  (nets/csrc/ln_act_avx512.h) vs their scalar loops.
+- simd_ln (session 7): the fused LayerNorm + SiLU kernels' AVX-512 row blocks
+  (nets/csrc/ln_act_avx512.h) vs their scalar loops;
+- sampler (session 7): imagination's prior sample written into the feature buffer by one
+  kernel (fused.unimix_cdf_onehot) vs softmax, unimix, cumsum, compare, count and scatter.
+"all" is every path (session 6's "all" was the first four).
 """
 
 from __future__ import annotations
@@ -39,13 +42,18 @@ ON = {
     "phases": (heads, "can_fuse_phases", fused.can_fuse_phases),
     "pixels": (heads, "pixels_time_major", heads.pixels_time_major),
     "patch_grad": (patch_grad, "applies", patch_grad.applies),
+    "sampler": (fused, "unimix_cdf_onehot", fused.unimix_cdf_onehot),
 }
 OFF = {
     "norm_act": 10**12,
     "phases": lambda target: False,
     "pixels": lambda obs, bf16: None,
     "patch_grad": lambda x: False,
+    "sampler": lambda *args: False,
 }
+
+
+PATHS = (*ON, "simd_ln")
 
 
 def switch(paths: list[str], on: bool) -> None:
@@ -63,9 +71,12 @@ def main() -> None:
     p.add_argument("--precision", default="bf16", choices=["fp32", "bf16"])
     p.add_argument("--threads", type=int, default=2)
     p.add_argument("--pairs", type=int, default=10)
-    p.add_argument("--paths", default="all", choices=["all", *ON, "simd_ln"])
+    p.add_argument("--paths", default="all", help="all, or a comma list of: " + ", ".join(PATHS))
     args = p.parse_args()
-    paths = list(ON) if args.paths == "all" else [args.paths]
+    paths = list(PATHS) if args.paths == "all" else args.paths.split(",")
+    unknown = sorted(set(paths) - set(PATHS))
+    if unknown:
+        raise SystemExit(f"--paths: unknown {unknown}; allowed: all or {', '.join(PATHS)}")
     if "simd_ln" in paths and not fused.extension().has_simd:
         raise SystemExit("simd_ln: the extension was built without AVX-512 on this machine")
 

@@ -316,3 +316,46 @@ def test_pixels_time_major_equals_pixels_and_its_bf16_cast(channels):
     only, same = fused.pixels_time_major(tm, bf16=False)
     assert torch.equal(only, want) and same is only
     assert fused.pixels_time_major(tm.float(), bf16=False) is None  # not uint8: ATen path
+
+
+@pytest.mark.parametrize("dtype", [torch.float32, torch.bfloat16])
+@pytest.mark.parametrize("shape", [(1024, 32, 32), (37, 5, 7)])
+def test_unimix_cdf_onehot_is_the_atens_sample(dtype, shape):
+    """The fused prior sample equals cdf_index(unimix_probs(logits)) (nets.distributions),
+    except where the uniform lies within float rounding of a CDF step; it writes exactly the
+    one-hot z part of each buffer row and the flat indices, and nothing else."""
+    from s2hwm.nets.distributions import cdf_index, unimix_probs
+
+    torch.manual_seed(3)
+    N, S, K = shape
+    logits = (torch.randn(N, S, K) * 3).to(dtype)
+    logits[0, 0] = -1e4  # all but class 2 underflow: p = unimix / K + (1 - unimix) onehot(2)
+    logits[0, 0, 2] = 0.0
+    noise = torch.rand(N, S)
+    noise[1, 0] = 0.9999999  # the last class through the clamp
+    buf = torch.full((N, S * K + 9), 7.0)
+    index = torch.empty(N, S, dtype=torch.long)
+    assert fused.unimix_cdf_onehot(logits, noise, 0.01, buf[:, : S * K], index)
+    probs = unimix_probs(logits, 0.01)
+    want = cdf_index(probs, noise)
+    got = index - torch.arange(S) * K
+    assert got.min() >= 0 and got.max() < K
+    differ = got != want
+    cdf = probs.cumsum(-1)
+    near = (cdf - noise.unsqueeze(-1)).abs().min(-1).values < 1e-6
+    assert (differ <= near).all(), "a sample differs away from a CDF step"
+    assert differ.float().mean() < 1e-4
+    assert (buf[:, S * K :] == 7.0).all()
+    onehot = torch.zeros(N, S * K).scatter_(1, index, 1.0)
+    assert torch.equal(buf[:, : S * K], onehot)
+    assert got[1, 0] == K - 1 or near[1, 0]
+
+
+def test_unimix_cdf_onehot_declines_what_it_cannot_write():
+    logits, noise = torch.randn(4, 2, 3), torch.rand(4, 2)
+    index = torch.empty(4, 2, dtype=torch.long)
+    strided = torch.zeros(4, 12)[:, ::2]  # no unit stride along the row
+    assert not fused.unimix_cdf_onehot(logits, noise, 0.01, strided, index)
+    assert not fused.unimix_cdf_onehot(logits.double(), noise, 0.01, torch.zeros(4, 6), index)
+    with pytest.raises(RuntimeError, match="onehot"):
+        fused.extension().unimix_cdf_onehot(logits, noise, 0.01, torch.zeros(4, 5), index)

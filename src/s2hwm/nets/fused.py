@@ -245,3 +245,30 @@ def onehot_weight_grad(index: Tensor, grad: Tensor, size: int) -> Tensor | None:
         grad.reshape(-1, grad.shape[-1]).contiguous(),
         int(size),
     )
+
+
+def unimix_cdf_onehot(
+    logits: Tensor, noise: Tensor, unimix: float, onehot: Tensor, index: Tensor
+) -> bool:
+    """The imagination prior's sample written into a feature buffer, in one pass.
+
+    logits [N, S, K] (float32 or bf16), noise [N, S] uniforms: k = cdf_index(unimix_probs(
+    logits, unimix), noise) per latent (nets.distributions), and then onehot [N, S * K] (a
+    float32 view with unit row stride, e.g. the z part of a feature row) := the one-hots of k,
+    index [N, S] := k + s K (the flat positions of the ones). Replaces softmax, unimix, cumsum,
+    compare, count, zero-fill and scatter (eight passes over [N, S, K]) by one. Returns False,
+    writing nothing, where the kernel does not apply (the caller then runs the ATen ops).
+    """
+    if (
+        logits.device.type != "cpu"
+        or logits.dtype not in (torch.float32, torch.bfloat16)
+        or noise.dtype != torch.float32
+        or onehot.dtype != torch.float32
+        or onehot.stride(-1) != 1
+        or not index.is_contiguous()
+        or torch.compiler.is_compiling()
+        or extension() is None
+    ):
+        return False
+    extension().unimix_cdf_onehot(logits.contiguous(), noise.contiguous(), unimix, onehot, index)
+    return True

@@ -27,6 +27,7 @@ import torch
 from torch import Tensor, nn
 
 from s2hwm.config import WorldModelConfig
+from s2hwm.nets import fused
 from s2hwm.nets.distributions import (
     cdf_index,
     cdf_sample_st,
@@ -380,15 +381,16 @@ class RSSM(nn.Module):
     def _imagine_fast(self, h, z, m, rho, gate, policy, horizon, noise, gnoise, policy_grad):
         N, Z, D, M = h.shape[0], self.zsize, self.deter, self.msize
         S, K = self.stoch, self.classes
-        feat = torch.zeros(horizon + 1, N, Z + D + M, device=h.device)
+        feat = torch.empty(horizon + 1, N, Z + D + M, device=h.device)
         index = torch.empty(horizon + 1, N, S, dtype=torch.int64, device=h.device)
         rhos = torch.empty(horizon + 1, N, M, device=h.device) if self.context else None
         offsets = torch.arange(S, device=h.device) * K  # flat index of latent s, class k
         actions = None
 
-        def write(t, idx, h, m, rho):  # z goes in as ones at its indices (buffer is zeroed)
-            index[t] = idx
-            feat[t, :, :Z].scatter_(1, idx, 1.0)
+        def write(t, idx, h, m, rho):  # z as ones at its indices (idx None: already written)
+            if idx is not None:
+                index[t] = idx
+                feat[t, :, :Z].zero_().scatter_(1, idx, 1.0)
             feat[t, :, Z : Z + D].copy_(h)
             if self.context:
                 feat[t, :, Z + D :].copy_(m)
@@ -411,10 +413,15 @@ class RSSM(nn.Module):
                 actions[t].copy_(a)
                 gn = gnoise[t] if gnoise is not None else None
                 h, m, rho, _ = self._core(h, None, m, self._proj_action(a), gn, z_index=idx)
-                raw = self._prior_raw(h, m)
-                probs = unimix_probs(raw.view(N, S, K), self.unimix)
-                idx = cdf_index(probs, noise[t]) + offsets
-                write(t + 1, idx, h, m, rho)
+                raw = self._prior_raw(h, m).view(N, S, K)
+                if fused.unimix_cdf_onehot(
+                    raw, noise[t], self.unimix, feat[t + 1, :, :Z], index[t + 1]
+                ):
+                    idx = index[t + 1]
+                    write(t + 1, None, h, m, rho)
+                else:
+                    idx = cdf_index(unimix_probs(raw, self.unimix), noise[t]) + offsets
+                    write(t + 1, idx, h, m, rho)
         out = {
             "feat": feat,
             "action": actions,

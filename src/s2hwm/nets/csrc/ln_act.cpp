@@ -503,6 +503,89 @@ torch::Tensor onehot_weight_grad(torch::Tensor index, torch::Tensor g, int64_t Z
   return chunks == 1 ? buf[0] : buf.sum(0);
 }
 
+// The imagination step's prior sample (nets.distributions: unimix_probs + cdf_index, then the
+// one-hot written into the feature buffer), one pass per row of K logits: p = softmax(l),
+// q = u / K + (1 - u) p, F = cumsum(q) (double accumulation rounded to float, as ATen's CPU
+// cumsum), k = min(#{j : F_j <= noise}, K - 1). Writes the Z = S K floats of each onehot row
+// (zeros and S ones) and index = k + s K.
+template <typename T>
+void unimix_cdf_rows(const T* __restrict__ logits, const float* __restrict__ noise, float unimix,
+                     float* __restrict__ onehot, int64_t ostride, int64_t* __restrict__ index,
+                     int64_t N, int64_t S, int64_t K) {
+  at::parallel_for(0, N, 16, [&](int64_t begin, int64_t end) {
+    // q [S, K] -> transposed [K, S]: the cumulative sums then run along k for all S latents at
+    // once (vectorised over s) instead of one dependent chain of double additions per latent
+    std::vector<float> q(S * K), qt(K * S);
+    std::vector<double> acc(S);
+    std::vector<int32_t> count(S);
+    const float mix = unimix / static_cast<float>(K), keep = 1.0f - unimix;
+    for (int64_t n = begin; n < end; ++n) {
+      for (int64_t s = 0; s < S; ++s) {
+        const T* __restrict__ l = logits + (n * S + s) * K;
+        float* __restrict__ e = q.data() + s * K;
+        float m = -INFINITY;
+        for (int64_t k = 0; k < K; ++k) m = std::max(m, static_cast<float>(l[k]));
+        float sum = 0.0f;
+        for (int64_t k = 0; k < K; ++k) {
+          e[k] = std::exp(static_cast<float>(l[k]) - m);
+          sum += e[k];
+        }
+        const float inv = 1.0f / sum;
+        for (int64_t k = 0; k < K; ++k) e[k] = mix + keep * (e[k] * inv);
+      }
+      for (int64_t s = 0; s < S; ++s)
+        for (int64_t k = 0; k < K; ++k) qt[k * S + s] = q[s * K + k];
+      const float* __restrict__ u = noise + n * S;
+      double* __restrict__ a = acc.data();
+      int32_t* __restrict__ c = count.data();
+      for (int64_t s = 0; s < S; ++s) {
+        a[s] = 0.0;
+        c[s] = 0;
+      }
+      for (int64_t k = 0; k < K; ++k) {
+        const float* __restrict__ col = qt.data() + k * S;
+        for (int64_t s = 0; s < S; ++s) {
+          a[s] += static_cast<double>(col[s]);
+          c[s] += static_cast<float>(a[s]) <= u[s] ? 1 : 0;
+        }
+      }
+      float* __restrict__ row = onehot + n * ostride;
+      std::fill(row, row + S * K, 0.0f);
+      for (int64_t s = 0; s < S; ++s) {
+        const int64_t k = std::min<int64_t>(c[s], K - 1);
+        row[s * K + k] = 1.0f;
+        index[n * S + s] = s * K + k;
+      }
+    }
+  });
+}
+
+void unimix_cdf_onehot(torch::Tensor logits, torch::Tensor noise, double unimix,
+                       torch::Tensor onehot, torch::Tensor index) {
+  TORCH_CHECK(logits.device().is_cpu() && logits.dim() == 3 && logits.is_contiguous() &&
+                  (logits.scalar_type() == at::kFloat || logits.scalar_type() == at::kBFloat16),
+              "logits: contiguous float or bf16 CPU [N, S, K]");
+  const int64_t N = logits.size(0), S = logits.size(1), K = logits.size(2);
+  TORCH_CHECK(noise.scalar_type() == at::kFloat && noise.is_contiguous() && noise.dim() == 2 &&
+                  noise.size(0) == N && noise.size(1) == S,
+              "noise: contiguous float [N, S]");
+  TORCH_CHECK(onehot.scalar_type() == at::kFloat && onehot.dim() == 2 && onehot.size(0) == N &&
+                  onehot.size(1) == S * K && onehot.stride(1) == 1,
+              "onehot: float [N, S K] with unit stride along its rows");
+  TORCH_CHECK(index.scalar_type() == at::kLong && index.is_contiguous() && index.dim() == 2 &&
+                  index.size(0) == N && index.size(1) == S,
+              "index: contiguous int64 [N, S]");
+  if (logits.scalar_type() == at::kFloat) {
+    unimix_cdf_rows<float>(logits.data_ptr<float>(), noise.data_ptr<float>(),
+                           static_cast<float>(unimix), onehot.data_ptr<float>(), onehot.stride(0),
+                           index.data_ptr<int64_t>(), N, S, K);
+  } else {
+    unimix_cdf_rows<c10::BFloat16>(logits.data_ptr<c10::BFloat16>(), noise.data_ptr<float>(),
+                                   static_cast<float>(unimix), onehot.data_ptr<float>(),
+                                   onehot.stride(0), index.data_ptr<int64_t>(), N, S, K);
+  }
+}
+
 }  // namespace
 
 PYBIND11_MODULE(TORCH_EXTENSION_NAME, m) {
@@ -519,5 +602,6 @@ PYBIND11_MODULE(TORCH_EXTENSION_NAME, m) {
   m.def("sse_phases", &sse_phases, "sum of squared errors of a phase-layout decoder output");
   m.def("sse_phases_grad", &sse_phases_grad, "its gradient, in the phases' layout");
   m.def("pixels_cl", &pixels_cl, "uint8 [T, B, C, H, W] -> float (and bf16) channels-last pixels");
+  m.def("unimix_cdf_onehot", &unimix_cdf_onehot, "prior sample of imagination into a one-hot buffer");
   m.def("onehot_weight_grad", &onehot_weight_grad, "z^T g for one-hot blocks z given by index");
 }

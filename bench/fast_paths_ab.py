@@ -15,7 +15,9 @@ The paths (all on by default in the package):
 - simd_ln (session 7): the fused LayerNorm + SiLU kernels' AVX-512 row blocks
   (nets/csrc/ln_act_avx512.h) vs their scalar loops;
 - sampler (session 7): imagination's prior sample written into the feature buffer by one
-  kernel (fused.unimix_cdf_onehot) vs softmax, unimix, cumsum, compare, count and scatter.
+  kernel (fused.unimix_cdf_onehot) vs softmax, unimix, cumsum, compare, count and scatter;
+- observe_loop (session 7): the posterior loop as one C++ autograd node
+  (world_model/observe_loop.py) vs the Python loop.
 "all" is every path (session 6's "all" was the first four).
 """
 
@@ -34,7 +36,7 @@ import torch
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from s2hwm.agents import make_agent  # noqa: E402
 from s2hwm.nets import fused, layers, patch_grad  # noqa: E402
-from s2hwm.world_model import heads  # noqa: E402
+from s2hwm.world_model import heads, observe_loop  # noqa: E402
 from train_throughput import bench_config, make_batch  # noqa: E402
 
 ON = {
@@ -43,6 +45,7 @@ ON = {
     "pixels": (heads, "pixels_time_major", heads.pixels_time_major),
     "patch_grad": (patch_grad, "applies", patch_grad.applies),
     "sampler": (fused, "unimix_cdf_onehot", fused.unimix_cdf_onehot),
+    "observe_loop": (observe_loop, "applies", observe_loop.applies),
 }
 OFF = {
     "norm_act": 10**12,
@@ -50,6 +53,7 @@ OFF = {
     "pixels": lambda obs, bf16: None,
     "patch_grad": lambda x: False,
     "sampler": lambda *args: False,
+    "observe_loop": lambda *args: False,
 }
 
 

@@ -184,3 +184,64 @@ def test_imagine_fast_path_matches_autograd_path(context):
     assert torch.equal(fast["feat"][0], wm.feat(start).detach())
     step = wm.img_step(start, fast["action"][0])
     assert step["deter"].shape == start["deter"].shape
+
+
+@pytest.mark.parametrize("over", [{}, {"unimix": 0.0, "gru_blocks": 4}])
+def test_posterior_loop_node_equals_the_python_loop(over, monkeypatch):
+    """observe's C++ posterior loop (world_model/observe_loop.py): outputs bitwise those of the
+    Python loop (the same ATen ops per step), gradients of every RSSM parameter, the embedding
+    and the start state the same up to float rounding (batched weight-gradient GEMMs), with a
+    reset in the middle of the sequence."""
+    from s2hwm.nets import fused
+    from s2hwm.world_model import observe_loop
+
+    if fused.extension() is None:
+        pytest.skip("extension not built")
+    wm = model(False, **over)
+    T, B = 9, 4
+    g = torch.Generator().manual_seed(2)
+    embed = torch.randn(T, B, wm.encoder.out_size, generator=g)
+    is_first = torch.zeros(T, B, dtype=torch.bool)
+    is_first[0, :2] = True
+    is_first[4, 1] = True
+    prev_action = wm.prev_actions(torch.randint(0, 4, (T, B), generator=g), is_first)
+    noise = torch.rand(T, B, wm.cfg.stoch, generator=g)
+    start = {k: v.clone().requires_grad_() for k, v in wm.rssm.initial(B).items()}
+    with torch.no_grad():
+        start["deter"].normal_(generator=g)
+    out_grads = [torch.randn(T, B, n, generator=g) for n in (wm.cfg.deter, wm.rssm.zsize)]
+    used = []
+    real = observe_loop.applies
+
+    def run(fast):
+        monkeypatch.setattr(observe_loop, "applies", lambda *a: used.append(fast) or fast)
+        wm.zero_grad()
+        e = embed.clone().requires_grad_()
+        post, prior = wm.rssm.observe(e, prev_action, is_first, start, noise=noise)
+        loss = (post["deter"] * out_grads[0]).sum() + (post["stoch"] * out_grads[1]).sum()
+        loss = loss + (post["logits"].exp() * prior["logits"]).sum()
+        (d_e, d_h) = torch.autograd.grad(loss, [e, start["deter"]], retain_graph=True)
+        loss.backward()
+        grads = {n: p.grad.clone() for n, p in wm.rssm.named_parameters() if p.grad is not None}
+        grads.update(embed=d_e, start=d_h)
+        return post, prior, grads
+
+    assert real(wm.rssm, embed, True) and not real(wm.rssm, embed, False)
+    post, prior, grads = run(True)
+    post2, prior2, grads2 = run(False)
+    assert used == [True, False]
+    for key in post2:
+        assert torch.equal(post[key], post2[key]), key
+    assert torch.equal(prior["logits"], prior2["logits"])
+    assert grads.keys() == grads2.keys() and len(grads) > 10
+    for name in grads2:
+        scale = grads2[name].abs().max().item()  # sums in another order: rounding of the sum
+        torch.testing.assert_close(grads[name], grads2[name], rtol=1e-5, atol=1e-5 * scale)
+    assert grads["start"].abs().sum() > 0  # rows 2, 3 carry the start state into the loop
+
+
+def test_posterior_loop_node_not_used_with_context():
+    from s2hwm.world_model import observe_loop
+
+    wm = model(True)
+    assert not observe_loop.applies(wm.rssm, torch.zeros(2, 2, 3), True)

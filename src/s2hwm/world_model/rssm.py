@@ -36,6 +36,7 @@ from s2hwm.nets.distributions import (
     unimix_probs,
 )
 from s2hwm.nets.layers import MLP, BlockGRU, Norm, SplitLinear, onehot_linear
+from s2hwm.world_model import observe_loop
 
 State = dict[str, Tensor]
 
@@ -274,6 +275,13 @@ class RSSM(nn.Module):
         resets = is_first.any(1).tolist()  # one host read; steps without resets skip the masks
         # The loop's matmuls have B rows: bf16 would not speed them up but would add a cast per
         # input, so the loop runs in fp32 even under bf16 autocast (same maths, more precise).
+        if observe_loop.applies(self, embed, sample):  # the same loop as one C++ node
+            with torch.autocast(embed.device.type, enabled=False):
+                hs, zs, raws = observe_loop.posterior_loop(
+                    self, e_proj.float(), a_proj.float(), keep, resets, noise, h, z
+                )
+            post = self._state(hs, zs, raws, None, None, None)
+            return post, {"logits": self._logp(self._prior_raw(hs, None))}
         with torch.autocast(embed.device.type, enabled=False):
             # unbind: the backward of T per-step views is one stack, not T zero-filled
             # full-size gradients (what indexing e_proj[t] would cost).

@@ -8,6 +8,7 @@
 #include <c10/util/BFloat16.h>
 
 #include "ln_act_avx512.h"
+#include "posterior_loop.h"
 
 #include <algorithm>
 #include <cmath>
@@ -603,5 +604,7 @@ PYBIND11_MODULE(TORCH_EXTENSION_NAME, m) {
   m.def("sse_phases_grad", &sse_phases_grad, "its gradient, in the phases' layout");
   m.def("pixels_cl", &pixels_cl, "uint8 [T, B, C, H, W] -> float (and bf16) channels-last pixels");
   m.def("unimix_cdf_onehot", &unimix_cdf_onehot, "prior sample of imagination into a one-hot buffer");
+  m.def("posterior_forward", &s2hwm_posterior::forward, "RSSM posterior loop, forward");
+  m.def("posterior_backward", &s2hwm_posterior::backward, "RSSM posterior loop, backward");
   m.def("onehot_weight_grad", &onehot_weight_grad, "z^T g for one-hot blocks z given by index");
 }

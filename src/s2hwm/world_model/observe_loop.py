@@ -1,0 +1,139 @@
+"""The posterior loop of `RSSM.observe` (no context) as one autograd node (C++ extension).
+
+The Python loop runs ~40 small ops per step on B = 16 rows; on CPU their Python and autograd
+overhead (~1 ms per step forward, more backward) is most of the loop's time, and the loop does
+not get faster with more threads. `posterior_loop` runs the same ATen ops per step from C++
+(nets/csrc/posterior_loop.h), so its outputs are bitwise those of the Python loop; its backward
+applies autograd's own derivative ops step by step and computes each weight gradient as one
+GEMM over all T * B rows. Where it does not apply (context, other norms or activations,
+argmax instead of sampling, other devices, no extension) `RSSM.observe` runs the Python loop.
+"""
+
+from __future__ import annotations
+
+import torch
+from torch import Tensor
+
+from s2hwm.nets import fused
+
+
+def applies(rssm, embed: Tensor, sample: bool) -> bool:
+    """Whether `posterior_loop` can run this `observe` call."""
+    ext = fused.extension()
+    return (
+        embed.device.type == "cpu"
+        and sample
+        and not rssm.context
+        and rssm.act_name == "silu"
+        and rssm.img_in_norm.kind == "layer"
+        and rssm.gru.norm.kind == "layer"
+        and rssm.post_norm.kind == "layer"
+        and not torch.compiler.is_compiling()
+        and ext is not None
+        and hasattr(ext, "posterior_forward")
+    )
+
+
+def weights(rssm, rec: Tensor) -> list[Tensor]:
+    """The loop's parameters in the extension's order (rec: the dense GRU matrix [D, 3D])."""
+    gru_bias = rssm.gru.inp.bias
+    return [
+        rssm.img_in.weights[0],
+        rssm.img_in_norm.weight,
+        rssm.img_in_norm.bias,
+        rssm.gru.inp.weights[0],
+        gru_bias if gru_bias is not None else torch.empty(0, device=rec.device),
+        rec,
+        rssm.gru.norm.weight,
+        rssm.gru.norm.bias,
+        rssm.post_hid.weights[0],
+        rssm.post_norm.weight,
+        rssm.post_norm.bias,
+        rssm.post_out.weights[0],
+        rssm.post_out.bias,
+    ]
+
+
+class _PosteriorLoop(torch.autograd.Function):
+    @staticmethod
+    def forward(ctx, meta, e_proj, a_proj, keep, noise, h0, z0, *W):
+        resets, S, K, blocks, unimix, eps = meta
+        out = fused.extension().posterior_forward(
+            e_proj, a_proj, keep, resets, noise, h0, z0, list(W), S, K, blocks, unimix, eps
+        )
+        hs, zs, raws, saved = out[0], out[1], out[2], out[3:]
+        ctx.meta = meta
+        ctx.n_saved = len(saved)
+        ctx.save_for_backward(keep, *saved, *W)
+        return hs, zs, raws
+
+    @staticmethod
+    @torch.autograd.function.once_differentiable
+    def backward(ctx, dhs, dzs, draws):
+        resets, S, K, blocks, unimix, _ = ctx.meta
+        keep, *rest = ctx.saved_tensors
+        saved, W = rest[: ctx.n_saved], rest[ctx.n_saved :]
+        T, B = keep.shape[:2]
+        dev = keep.device
+        if dhs is None:
+            dhs = torch.zeros(T, B, W[5].shape[0], device=dev)
+        if dzs is None:
+            dzs = torch.zeros(T, B, S * K, device=dev)
+        if draws is None:
+            draws = torch.zeros(T, B, S * K, device=dev)
+        grads = fused.extension().posterior_backward(
+            dhs.contiguous(),
+            dzs.contiguous(),
+            draws.contiguous(),
+            list(saved),
+            keep,
+            resets,
+            list(W),
+            S,
+            K,
+            blocks,
+            unimix,
+        )
+        d_e, d_a, d_h0, d_z0, *d_w = grads
+        d_w[4] = d_w[4] if W[4].numel() else None  # no GRU input bias (layer norm)
+        return (None, d_e, d_a, None, None, d_h0, d_z0, *d_w)
+
+
+def posterior_loop(
+    rssm,
+    e_proj: Tensor,
+    a_proj: Tensor,
+    keep: Tensor,
+    resets: list[bool],
+    noise: Tensor,
+    h0: Tensor,
+    z0: Tensor,
+) -> tuple[Tensor, Tensor, Tensor]:
+    """The posterior loop: h_t, z_t (straight-through samples) and raw logits for all steps.
+
+    e_proj [T, B, H] (W_e e_t + bias), a_proj [T, B, H] (W_a a_{t-1} + bias), keep [T, B, 1]
+    (0 where is_first), resets: T flags (any is_first at t), noise [T, B, S] uniforms, h0 [B, D],
+    z0 [B, Z], all float32 -> hs [T, B, D], zs [T, B, Z], raws [T, B, Z]. Call only where
+    `applies`.
+    """
+    rec = rssm.gru.dense_recurrent()
+    meta = (
+        list(resets),
+        rssm.stoch,
+        rssm.classes,
+        rssm.gru.blocks,
+        float(rssm.unimix),
+        float(rssm.img_in_norm.eps),
+    )
+    if not (rssm.gru.norm.eps == rssm.post_norm.eps == rssm.img_in_norm.eps):
+        raise ValueError("posterior_loop: the three LayerNorms must share eps")
+    return _PosteriorLoop.apply(
+        meta,
+        e_proj.contiguous(),
+        a_proj.contiguous(),
+        keep.float().contiguous(),
+        noise.contiguous(),
+        h0,
+        z0,
+        *weights(rssm, rec),
+    )

@@ -8,7 +8,6 @@
 #include <c10/util/BFloat16.h>
 
 #include "ln_act_avx512.h"
-#include "posterior_loop.h"
 
 #include <algorithm>
 #include <cmath>
@@ -586,6 +585,16 @@ void unimix_cdf_onehot(torch::Tensor logits, torch::Tensor noise, double unimix,
                                    onehot.stride(0), index.data_ptr<int64_t>(), N, S, K);
   }
 }
+
+// LayerNorm (+ SiLU) backward of M float rows of C at the saved statistics, the weight / bias
+// gradients added to the fp64 accumulators gw, gb [C] (for posterior_loop.h).
+inline void ln_backward_rows(const float* x, const float* gy, const float* w, const float* b,
+                             const float* mean, const float* rstd, float* gx, double* gw,
+                             double* gb, int64_t M, int64_t C, bool silu) {
+  S2HWM_DISPATCH_C(C, Bwd<float>::template run, x, gy, w, b, mean, rstd, gx, gw, gb, 1, M, C, silu);
+}
+
+#include "posterior_loop.h"
 
 }  // namespace
 

@@ -82,69 +82,95 @@ inline std::vector<Tensor> forward(Tensor e_proj, Tensor a_proj, Tensor keep,
   return out;
 }
 
+// z_t = ST(sample(q)), q = unimix / K + (1 - unimix) softmax(raw): the gradient at raw,
+// g_raw = draw + p * (g - sum_k p g) with g = (1 - unimix) g_z per latent (autograd's softmax
+// derivative). p = soft [B, S, K]; all [B, S * K].
+inline void sample_backward(const float* __restrict__ g_z, const float* __restrict__ soft,
+                            const float* __restrict__ draw, float* __restrict__ g_raw,
+                            int64_t rows, int64_t K, float keep) {
+  for (int64_t r = 0; r < rows; ++r) {
+    const float* gz = g_z + r * K;
+    const float* p = soft + r * K;
+    float dot = 0.0f;
+    for (int64_t k = 0; k < K; ++k) dot += keep * gz[k] * p[k];
+    for (int64_t k = 0; k < K; ++k)
+      g_raw[r * K + k] = draw[r * K + k] + p[k] * (keep * gz[k] - dot);
+  }
+}
+
+// The GRU gates' derivatives: h = lerp(hin, c, u), c = tanh(r * g_1), r = sigmoid(g_0),
+// u = sigmoid(g_2 - 1) with gates g [B, G, 3, d]. g_h [B, D] -> g_hin [B, D] (the part
+// through lerp) and g_g [B, 3D].
+inline void gru_backward(const float* __restrict__ g_h, const float* __restrict__ hin,
+                         const float* __restrict__ reset, const float* __restrict__ cand,
+                         const float* __restrict__ update, const float* __restrict__ gates,
+                         float* __restrict__ g_hin, float* __restrict__ g_g, int64_t B,
+                         int64_t blocks, int64_t d) {
+  for (int64_t n = 0; n < B; ++n)
+    for (int64_t b = 0; b < blocks; ++b) {
+      const int64_t o = (n * blocks + b) * d;  // into [B, G, d] and [B, D]
+      const int64_t og = (n * blocks + b) * 3 * d;  // into [B, G, 3, d]
+      for (int64_t j = 0; j < d; ++j) {
+        const float gh = g_h[o + j], u = update[o + j], c = cand[o + j], r = reset[o + j];
+        g_hin[o + j] = gh * (1.0f - u);
+        const float g_c = gh * u, g_u = gh * (c - hin[o + j]);
+        const float g_tmp = g_c * (1.0f - c * c);
+        g_g[og + 2 * d + j] = g_u * (1.0f - u) * u;
+        g_g[og + d + j] = g_tmp * r;
+        g_g[og + j] = g_tmp * gates[og + d + j] * (1.0f - r) * r;
+      }
+    }
+}
+
 // Gradients of `forward`'s outputs (dhs, dzs, draws: [T, B, ...], zeros where unused) ->
 // {d e_proj, d a_proj, d h0, d z0, dWz, dw1, db1, dWi, dbi (or empty), dR, dw2, db2, dWph, dw3,
-// db3, dWpo, dbpo}.
+// db3, dWpo, dbpo}. Per step: five [B, .] GEMMs for the inputs' gradients and four loops (the
+// sample, the two LayerNorm + SiLU and the gates' LayerNorm: ln_act.cpp's row kernels, their
+// weight / bias gradients summed in fp64 over all steps); the weight gradients after the loop.
 inline std::vector<Tensor> backward(Tensor dhs, Tensor dzs, Tensor draws, std::vector<Tensor> sv,
                                     Tensor keep, std::vector<bool> resets, std::vector<Tensor> W,
                                     int64_t S, int64_t K, int64_t blocks, double unimix) {
   const Tensor &Wz = W[0], &w1 = W[1], &b1 = W[2], &Wi = W[3], &bi = W[4], &R = W[5],
                &w2 = W[6], &b2 = W[7], &Wph = W[8], &w3 = W[9], &b3 = W[10], &Wpo = W[11];
   const int64_t T = dhs.size(0), B = dhs.size(1), D = dhs.size(2), H = Wz.size(0);
-  const int64_t d = D / blocks;
-  const std::array<bool, 3> all = {true, true, true};
-  Tensor dh = at::zeros({B, D}, dhs.options()), dz = at::zeros({B, S * K}, dhs.options());
-  Tensor dw1 = at::zeros_like(w1), db1 = at::zeros_like(b1), dw2 = at::zeros_like(w2),
-         db2 = at::zeros_like(b2), dw3 = at::zeros_like(w3), db3 = at::zeros_like(b3);
-  Tensor DRAW = at::empty_like(draws), DPRE3 = at::empty({T, B, H}, dhs.options()),
-         DPRE2 = at::empty({T, B, 3 * D}, dhs.options()), DPRE1 = at::empty({T, B, H}, dhs.options());
+  const int64_t Z = S * K, d = D / blocks;
+  for (auto& t : sv) t = t.contiguous();
+  const auto opts = dhs.options();
+  Tensor DRAW = at::empty({T, B, Z}, opts), DPRE3 = at::empty({T, B, H}, opts),
+         DPRE2 = at::empty({T, B, 3 * D}, opts), DPRE1 = at::empty({T, B, H}, opts);
+  Tensor acc = at::zeros({6, 3 * D}, opts.dtype(at::kDouble));  // dw1 db1 dw2 db2 dw3 db3
+  double* ac = acc.data_ptr<double>();
+  Tensor g_gates = at::empty({B, 3 * D}, opts), g_ln = at::empty({B, H}, opts),
+         g_hin = at::empty({B, D}, opts);
+  Tensor dh = at::zeros({B, D}, opts), dz = at::zeros({B, Z}, opts);
+  const Tensor RT = R.t();
+  const float mixkeep = unimix > 0 ? static_cast<float>(1.0 - unimix) : 1.0f;
+  auto f = [](const Tensor& x) { return x.data_ptr<float>(); };
   for (int64_t t = T - 1; t >= 0; --t) {
     auto at_t = [&](int i) { return sv[i][t]; };
     const Tensor g_h = dhs[t] + dh;
-    const Tensor g_z = dzs[t] + dz;
-    // z = ST(sample(probs)); probs = unimix / K + (1 - unimix) softmax(raw)
-    Tensor g_soft = g_z.view({B, S, K});
-    if (unimix > 0) g_soft = g_soft * (1.0 - unimix);
-    const Tensor g_raw = draws[t] + at::_softmax_backward_data(g_soft, at_t(SOFT), -1, at::kFloat).view({B, S * K});
-    DRAW[t].copy_(g_raw);
-    const Tensor g_ln3 = at::silu_backward(at::mm(g_raw, Wpo), at_t(LN3));
-    auto l3 = at::native_layer_norm_backward(g_ln3, at_t(PRE3), {H}, at_t(M3), at_t(R3), w3, b3, all);
-    const Tensor g_pre3 = std::get<0>(l3);
-    dw3 += std::get<1>(l3);
-    db3 += std::get<2>(l3);
-    DPRE3[t].copy_(g_pre3);
-    const Tensor g_hout = g_h + at::mm(g_pre3, Wph);
-    // h = lerp(hin, cand, update)
-    const Tensor hin = at_t(HIN), update = at_t(UPDATE).reshape({B, D}), cand = at_t(CAND).reshape({B, D});
-    Tensor g_hin = g_hout * (1.0 - update);  // autograd's lerp derivatives
-    const Tensor g_cand = (g_hout * update).view({B, blocks, d});
-    const Tensor g_update = (g_hout * (cand - hin)).view({B, blocks, d});
-    const Tensor reset = at_t(RESET), pre2 = at_t(PRE2);
-    const Tensor g2 = at::sigmoid_backward(g_update, at_t(UPDATE));
-    const Tensor g_tmp = at::tanh_backward(g_cand, at_t(CAND));
-    // cand = tanh(reset * g_1), reset = sigmoid(g_0) on the gates g = LN(pre2) [B, blocks, 3, d]
-    const Tensor g1 = g_tmp * reset;
-    const Tensor g0 = at::sigmoid_backward(g_tmp * at_t(G).view({B, blocks, 3, d}).select(2, 1), reset);
-    const Tensor g_g = at::stack({g0, g1, g2}, 2).view({B, 3 * D});
-    auto l2 = at::native_layer_norm_backward(g_g, pre2, {3 * D}, at_t(M2), at_t(R2), w2, b2, all);
-    const Tensor g_pre2 = std::get<0>(l2);
-    dw2 += std::get<1>(l2);
-    db2 += std::get<2>(l2);
-    DPRE2[t].copy_(g_pre2);
-    g_hin = g_hin + at::mm(g_pre2, R.t());
-    const Tensor g_ln1 = at::silu_backward(at::mm(g_pre2, Wi), at_t(LN1));
-    auto l1 = at::native_layer_norm_backward(g_ln1, at_t(PRE1), {H}, at_t(M1), at_t(R1), w1, b1, all);
-    const Tensor g_pre1 = std::get<0>(l1);
-    dw1 += std::get<1>(l1);
-    db1 += std::get<2>(l1);
-    DPRE1[t].copy_(g_pre1);
-    Tensor g_zin = at::mm(g_pre1, Wz);
+    const Tensor g_z = (dzs[t] + dz).contiguous();
+    Tensor g_raw = DRAW[t];
+    sample_backward(f(g_z), f(at_t(SOFT)), f(draws[t]), f(g_raw), B * S, K, mixkeep);
+    const Tensor g_y = at::mm(g_raw, Wpo);
+    ln_backward_rows(f(at_t(PRE3)), f(g_y), f(w3), f(b3), f(at_t(M3)), f(at_t(R3)), f(DPRE3[t]),
+                     ac + 4 * 3 * D, ac + 5 * 3 * D, B, H, true);
+    const Tensor g_hout = at::addmm(g_h, DPRE3[t], Wph);
+    gru_backward(f(g_hout), f(at_t(HIN)), f(at_t(RESET)), f(at_t(CAND)), f(at_t(UPDATE)),
+                 f(at_t(G)), f(g_hin), f(g_gates), B, blocks, d);
+    ln_backward_rows(f(at_t(PRE2)), f(g_gates), f(w2), f(b2), f(at_t(M2)), f(at_t(R2)),
+                     f(DPRE2[t]), ac + 2 * 3 * D, ac + 3 * 3 * D, B, 3 * D, false);
+    Tensor g_prev = at::addmm(g_hin, DPRE2[t], RT);
+    const Tensor g_x = at::mm(DPRE2[t], Wi);
+    ln_backward_rows(f(at_t(PRE1)), f(g_x), f(w1), f(b1), f(at_t(M1)), f(at_t(R1)), f(DPRE1[t]),
+                     ac, ac + 3 * D, B, H, true);
+    Tensor g_zin = at::mm(DPRE1[t], Wz);
     if (resets[t]) {
       const Tensor k = keep[t];
-      g_hin = g_hin * k;
+      g_prev = g_prev * k;
       g_zin = g_zin * k;
     }
-    dh = g_hin;
+    dh = g_prev;
     dz = g_zin;
   }
   auto flat = [&](const Tensor& x) { return x.reshape({T * B, x.size(-1)}); };
@@ -153,9 +179,12 @@ inline std::vector<Tensor> backward(Tensor dhs, Tensor dzs, Tensor draws, std::v
   const Tensor dWph = at::mm(flat(DPRE3).t(), flat(sv[HOUT]));
   const Tensor dR = at::mm(flat(sv[HIN]).t(), flat(DPRE2));
   const Tensor dWi = at::mm(flat(DPRE2).t(), flat(sv[X]));
-  const Tensor dbi = bi.numel() ? flat(DPRE2).sum(0) : at::empty({0}, dhs.options());
+  const Tensor dbi = bi.numel() ? flat(DPRE2).sum(0) : at::empty({0}, opts);
   const Tensor dWz = at::mm(flat(DPRE1).t(), flat(sv[ZIN]));
-  return {DPRE3, DPRE1, dh, dz, dWz, dw1, db1, dWi, dbi, dR, dw2, db2, dWph, dw3, db3, dWpo, dbpo};
+  const Tensor a32 = acc.to(at::kFloat);
+  auto part = [&](int i, int64_t n) { return a32[i].narrow(0, 0, n).clone(); };
+  return {DPRE3, DPRE1, dh, dz, dWz, part(0, H), part(1, H), dWi, dbi, dR, part(2, 3 * D),
+          part(3, 3 * D), dWph, part(4, H), part(5, H), dWpo, dbpo};
 }
 
 }  // namespace s2hwm_posterior

@@ -64,14 +64,14 @@ class _PosteriorLoop(torch.autograd.Function):
         hs, zs, raws, saved = out[0], out[1], out[2], out[3:]
         ctx.meta = meta
         ctx.n_saved = len(saved)
-        ctx.save_for_backward(keep, *saved, *W)
+        ctx.save_for_backward(keep, hs, *saved, *W)
         return hs, zs, raws
 
     @staticmethod
     @torch.autograd.function.once_differentiable
     def backward(ctx, dhs, dzs, draws):
         resets, S, K, blocks, unimix, _ = ctx.meta
-        keep, *rest = ctx.saved_tensors
+        keep, hs, *rest = ctx.saved_tensors
         saved, W = rest[: ctx.n_saved], rest[ctx.n_saved :]
         T, B = keep.shape[:2]
         dev = keep.device
@@ -85,6 +85,7 @@ class _PosteriorLoop(torch.autograd.Function):
             dhs.contiguous(),
             dzs.contiguous(),
             draws.contiguous(),
+            hs,
             list(saved),
             keep,
             resets,

@@ -1,6 +1,6 @@
 // The RSSM posterior loop (world_model/rssm.py: observe without context) as one C++ forward and
 // one C++ backward: the same ATen ops per step as the Python loop (so the forward is bitwise
-// the Python loop's), without the Python and autograd overhead of ~40 small ops per step on B
+// the Python loop's), written into preallocated [T, B, ...] buffers, without the Python and autograd overhead of ~40 small ops per step on B
 // rows (~1 ms per step). The backward applies autograd's own derivative ops (silu_backward,
 // native_layer_norm_backward, _softmax_backward_data, sigmoid/tanh_backward, lerp's
 // derivative) step by step for the inputs' gradients, and computes the five weight
@@ -16,15 +16,15 @@ namespace s2hwm_posterior {
 
 using torch::Tensor;
 
-// Step tensors saved by the forward, stacked over time: index names in `kSaved`.
+// Step tensors saved by the forward, [T, B, ...] (statistics [T, B, 1]).
 enum Saved {
-  ZIN, HIN, PRE1, M1, R1, LN1, X, PRE2, M2, R2, G, RESET, CAND, UPDATE, HOUT, PRE3, M3, R3, LN3, Y,
-  SOFT, NSAVED
+  ZIN, HIN, PRE1, M1, R1, X, PRE2, M2, R2, G, RESET, CAND, UPDATE, PRE3, M3, R3, Y, SOFT, NSAVED
 };
 
 // weights: Wz [H, Z], w1, b1 [H], Wi [3D, H], bi [3D] or empty, R [D, 3D], w2, b2 [3D],
 // Wph [H, D], w3, b3 [H], Wpo [SK, H], bpo [SK].
-// -> {hs [T, B, D], zs [T, B, Z], raws [T, B, SK], saved...}
+// -> {hs [T, B, D], zs [T, B, Z], raws [T, B, SK], saved...}. Each step writes its results
+// into the [T, B, ...] buffers (out= ops; no stacking after the loop).
 inline std::vector<Tensor> forward(Tensor e_proj, Tensor a_proj, Tensor keep,
                                    std::vector<bool> resets, Tensor noise, Tensor h0, Tensor z0,
                                    std::vector<Tensor> W, int64_t S, int64_t K, int64_t blocks,
@@ -33,52 +33,67 @@ inline std::vector<Tensor> forward(Tensor e_proj, Tensor a_proj, Tensor keep,
                &w2 = W[6], &b2 = W[7], &Wph = W[8], &w3 = W[9], &b3 = W[10], &Wpo = W[11],
                &bpo = W[12];
   const int64_t T = e_proj.size(0), B = e_proj.size(1), H = e_proj.size(2), D = h0.size(1);
+  const int64_t Z = S * K, d = D / blocks;
   TORCH_CHECK(static_cast<int64_t>(resets.size()) == T, "resets: one flag per step");
-  const Tensor WzT = Wz.t(), WphT = Wph.t();
-  const c10::optional<Tensor> bias_i = bi.numel() ? c10::optional<Tensor>(bi) : c10::nullopt;
+  const Tensor WzT = Wz.t(), WiT = Wi.t(), WphT = Wph.t(), WpoT = Wpo.t();
   const Tensor classes = at::arange(K, h0.options().dtype(at::kLong));
   const Tensor mix = at::scalar_tensor(unimix / K, h0.options());
-  std::vector<std::vector<Tensor>> saved(NSAVED);
-  std::vector<Tensor> hs, zs, raws;
+  const auto opts = h0.options();
+  const int64_t width[NSAVED] = {Z, D, H, 1, 1, H, 3 * D, 1, 1, 3 * D, D, D, D, H, 1, 1, H, Z};
+  std::vector<Tensor> sv(NSAVED);
+  for (int i = 0; i < NSAVED; ++i) sv[i] = at::empty({T, B, width[i]}, opts);
+  Tensor hs = at::empty({T, B, D}, opts), zs = at::empty({T, B, Z}, opts),
+         raws = at::empty({T, B, Z}, opts);
   Tensor h = h0, z = z0;
   for (int64_t t = 0; t < T; ++t) {
+    Tensor zin = sv[ZIN][t], hin = sv[HIN][t], pre1 = sv[PRE1][t], x = sv[X][t],
+           pre2 = sv[PRE2][t], gsave = sv[G][t], pre3 = sv[PRE3][t], y = sv[Y][t];
     if (resets[t]) {
       const Tensor k = keep[t];
-      h = h * k;
-      z = z * k;
+      at::mul_out(hin, h, k);
+      at::mul_out(zin, z, k);
+    } else {
+      hin.copy_(h);
+      zin.copy_(z);
     }
-    saved[ZIN].push_back(z);
-    saved[HIN].push_back(h);
-    const Tensor pre1 = at::addmm(a_proj[t], z, WzT);
+    at::addmm_out(pre1, a_proj[t], zin, WzT);
     auto ln1 = at::native_layer_norm(pre1, {H}, w1, b1, eps);
-    const Tensor x = at::silu(std::get<0>(ln1));
-    const Tensor pre2 = at::addmm(at::linear(x, Wi, bias_i), h, R);
+    sv[M1][t].copy_(std::get<1>(ln1));
+    sv[R1][t].copy_(std::get<2>(ln1));
+    at::silu_out(x, std::get<0>(ln1));
+    if (bi.numel())
+      at::addmm_out(pre2, bi, x, WiT);
+    else
+      at::mm_out(pre2, x, WiT);
+    pre2.addmm_(hin, R);
     auto ln2 = at::native_layer_norm(pre2, {3 * D}, w2, b2, eps);
-    const Tensor g = std::get<0>(ln2).view({B, blocks, 3, D / blocks});
-    const Tensor reset = at::sigmoid(g.select(2, 0));
-    const Tensor cand = at::tanh(reset * g.select(2, 1));
-    const Tensor update = at::sigmoid(g.select(2, 2) - 1.0);
-    h = at::lerp(h, cand.reshape({B, D}), update.reshape({B, D}));
-    const Tensor pre3 = at::addmm(e_proj[t], h, WphT);
+    sv[M2][t].copy_(std::get<1>(ln2));
+    sv[R2][t].copy_(std::get<2>(ln2));
+    gsave.copy_(std::get<0>(ln2));
+    const Tensor g = gsave.view({B, blocks, 3, d});
+    Tensor reset = sv[RESET][t].view({B, blocks, d}), cand = sv[CAND][t].view({B, blocks, d}),
+           update = sv[UPDATE][t].view({B, blocks, d});
+    at::sigmoid_out(reset, g.select(2, 0));
+    at::tanh_out(cand, reset * g.select(2, 1));
+    at::sigmoid_out(update, g.select(2, 2) - 1.0);
+    h = hs[t];
+    at::lerp_out(h, hin, cand.view({B, D}), update.view({B, D}));
+    at::addmm_out(pre3, e_proj[t], h, WphT);
     auto ln3 = at::native_layer_norm(pre3, {H}, w3, b3, eps);
-    const Tensor y = at::silu(std::get<0>(ln3));
-    const Tensor raw = at::linear(y, Wpo, bpo);
-    const Tensor soft = at::_softmax(raw.view({B, S, K}), -1, false);
+    sv[M3][t].copy_(std::get<1>(ln3));
+    sv[R3][t].copy_(std::get<2>(ln3));
+    at::silu_out(y, std::get<0>(ln3));
+    Tensor raw = raws[t];
+    at::addmm_out(raw, bpo, y, WpoT);
+    Tensor soft = sv[SOFT][t].view({B, S, K});
+    at::_softmax_out(soft, raw.view({B, S, K}), -1, false);
     const Tensor probs = unimix > 0 ? at::add(mix, soft, 1.0 - unimix) : soft;
     const Tensor idx = (probs.cumsum(-1) <= noise[t].unsqueeze(-1)).sum(-1).clamp_(c10::nullopt, K - 1);
-    z = (idx.unsqueeze(-1) == classes).to(probs.scalar_type()).view({B, S * K});
-    for (auto [i, v] : {std::pair{PRE1, pre1}, {M1, std::get<1>(ln1)}, {R1, std::get<2>(ln1)},
-                        {LN1, std::get<0>(ln1)}, {X, x}, {PRE2, pre2}, {M2, std::get<1>(ln2)},
-                        {R2, std::get<2>(ln2)}, {G, std::get<0>(ln2)}, {RESET, reset}, {CAND, cand}, {UPDATE, update},
-                        {HOUT, h}, {PRE3, pre3}, {M3, std::get<1>(ln3)}, {R3, std::get<2>(ln3)},
-                        {LN3, std::get<0>(ln3)}, {Y, y}, {SOFT, soft}})
-      saved[i].push_back(v);
-    hs.push_back(h);
-    zs.push_back(z);
-    raws.push_back(raw);
+    z = zs[t];
+    z.view({B, S, K}).copy_(idx.unsqueeze(-1) == classes);
   }
-  std::vector<Tensor> out = {at::stack(hs), at::stack(zs), at::stack(raws)};
-  for (auto& s : saved) out.push_back(at::stack(s));
+  std::vector<Tensor> out = {hs, zs, raws};
+  out.insert(out.end(), sv.begin(), sv.end());
   return out;
 }
 
@@ -122,12 +137,13 @@ inline void gru_backward(const float* __restrict__ g_h, const float* __restrict_
     }
 }
 
-// Gradients of `forward`'s outputs (dhs, dzs, draws: [T, B, ...], zeros where unused) ->
+// Gradients of `forward`'s outputs (dhs, dzs, draws: [T, B, ...], zeros where unused; hs: its
+// output h_t) ->
 // {d e_proj, d a_proj, d h0, d z0, dWz, dw1, db1, dWi, dbi (or empty), dR, dw2, db2, dWph, dw3,
 // db3, dWpo, dbpo}. Per step: five [B, .] GEMMs for the inputs' gradients and four loops (the
 // sample, the two LayerNorm + SiLU and the gates' LayerNorm: ln_act.cpp's row kernels, their
 // weight / bias gradients summed in fp64 over all steps); the weight gradients after the loop.
-inline std::vector<Tensor> backward(Tensor dhs, Tensor dzs, Tensor draws, std::vector<Tensor> sv,
+inline std::vector<Tensor> backward(Tensor dhs, Tensor dzs, Tensor draws, Tensor hs, std::vector<Tensor> sv,
                                     Tensor keep, std::vector<bool> resets, std::vector<Tensor> W,
                                     int64_t S, int64_t K, int64_t blocks, double unimix) {
   const Tensor &Wz = W[0], &w1 = W[1], &b1 = W[2], &Wi = W[3], &bi = W[4], &R = W[5],
@@ -176,7 +192,7 @@ inline std::vector<Tensor> backward(Tensor dhs, Tensor dzs, Tensor draws, std::v
   auto flat = [&](const Tensor& x) { return x.reshape({T * B, x.size(-1)}); };
   const Tensor dWpo = at::mm(flat(DRAW).t(), flat(sv[Y]));
   const Tensor dbpo = flat(DRAW).sum(0);
-  const Tensor dWph = at::mm(flat(DPRE3).t(), flat(sv[HOUT]));
+  const Tensor dWph = at::mm(flat(DPRE3).t(), flat(hs));
   const Tensor dR = at::mm(flat(sv[HIN]).t(), flat(DPRE2));
   const Tensor dWi = at::mm(flat(DPRE2).t(), flat(sv[X]));
   const Tensor dbi = bi.numel() ? flat(DPRE2).sum(0) : at::empty({0}, opts);

@@ -17,7 +17,10 @@ The paths (all on by default in the package):
 - sampler (session 7): imagination's prior sample written into the feature buffer by one
   kernel (fused.unimix_cdf_onehot) vs softmax, unimix, cumsum, compare, count and scatter;
 - observe_loop (session 7): the posterior loop as one C++ autograd node
-  (world_model/observe_loop.py) vs the Python loop.
+  (world_model/observe_loop.py) vs the Python loop;
+- onehot_bf16 (session 7): under bf16, first layers on one-hot z (sparse_linear) as one
+  gather-sum + bias + product kernel with a bf16 output (fused.onehot_linear_bf16) vs
+  embedding_bag, fp32 + bf16 adds and casts.
 "all" is every path (session 6's "all" was the first four).
 """
 
@@ -46,6 +49,7 @@ ON = {
     "patch_grad": (patch_grad, "applies", patch_grad.applies),
     "sampler": (fused, "unimix_cdf_onehot", fused.unimix_cdf_onehot),
     "observe_loop": (observe_loop, "applies", observe_loop.applies),
+    "onehot_bf16": (fused, "onehot_linear_bf16", fused.onehot_linear_bf16),
 }
 OFF = {
     "norm_act": 10**12,
@@ -54,6 +58,7 @@ OFF = {
     "patch_grad": lambda x: False,
     "sampler": lambda *args: False,
     "observe_loop": lambda *args: False,
+    "onehot_bf16": lambda *args: None,
 }
 
 

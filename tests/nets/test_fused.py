@@ -359,3 +359,61 @@ def test_unimix_cdf_onehot_declines_what_it_cannot_write():
     assert not fused.unimix_cdf_onehot(logits.double(), noise, 0.01, torch.zeros(4, 6), index)
     with pytest.raises(RuntimeError, match="onehot"):
         fused.extension().unimix_cdf_onehot(logits, noise, 0.01, torch.zeros(4, 5), index)
+
+
+@pytest.mark.parametrize("with_bias", [True, False])
+@pytest.mark.parametrize("lin_dtype", [torch.bfloat16, torch.float32, None])
+def test_onehot_linear_bf16_is_the_autocast_layer(with_bias, lin_dtype):
+    """The one-hot first layer under bf16 (fused.onehot_linear_bf16): the dense layer's value
+    with bf16 weights, fp32 sums and one rounding; gradients into the z weights, bias and the
+    other inputs' product those of the dense fp32 layer on the same (bf16-rounded) weights."""
+    torch.manual_seed(4)
+    N, S, K, O = 300, 8, 16, 48
+    index = torch.randint(0, K, (N, S)) + torch.arange(S) * K
+    z = torch.zeros(N, S * K).scatter_(1, index, 1.0)
+    w = torch.randn(O, S * K, requires_grad=True)
+    b = torch.randn(O, requires_grad=True) if with_bias else None
+    lin = torch.randn(N, O).to(lin_dtype).requires_grad_() if lin_dtype else None
+    out = fused.onehot_linear_bf16(index, w, b, lin)
+    assert out.dtype == torch.bfloat16 and out.shape == (N, O)
+    w16 = w.detach().bfloat16().float().requires_grad_()  # the reference's own leaves
+    b2 = b.detach().clone().requires_grad_() if b is not None else None
+    lin2 = lin.detach().float().requires_grad_() if lin is not None else None
+    ref = z @ w16.t()
+    if b2 is not None:
+        ref = ref + b2
+    if lin2 is not None:
+        ref = ref + lin2
+    torch.testing.assert_close(out.float(), ref.detach().bfloat16().float(), rtol=8e-3, atol=1e-2)
+    g = torch.randn(N, O).bfloat16()
+    out.backward(g)
+    ref.backward(g.float())
+    torch.testing.assert_close(w.grad, w16.grad, rtol=1e-5, atol=1e-4)
+    if b is not None:
+        torch.testing.assert_close(b.grad, b2.grad, rtol=1e-5, atol=1e-4)
+    if lin is not None:
+        assert lin.grad.dtype == lin_dtype
+        assert torch.equal(lin.grad, g.to(lin_dtype))
+    with pytest.raises(RuntimeError, match="index"):
+        fused.onehot_linear_bf16(index + S * K, w, b, lin)
+
+
+def test_sparse_linear_uses_the_bf16_kernel_only_under_bf16_autocast(monkeypatch):
+    from s2hwm.nets.layers import MLP
+
+    torch.manual_seed(5)
+    net = MLP([64 + 8], 32, 1, out=5)
+    index = torch.randint(0, 8, (1024, 8)) + torch.arange(8) * 8
+    z = torch.zeros(1024, 64).scatter_(1, index, 1.0)
+    rest = torch.randn(1024, 8)
+    calls = []
+    real = fused.onehot_linear_bf16
+    monkeypatch.setattr(fused, "onehot_linear_bf16", lambda *a: calls.append(1) or real(*a))
+    fp32 = net.forward_onehot(index, rest)
+    assert not calls  # fp32: the gather-sum path as before
+    torch.testing.assert_close(fp32, net(torch.cat([z, rest], -1)), rtol=1e-5, atol=1e-5)
+    with torch.autocast("cpu", torch.bfloat16):
+        fast = net.forward_onehot(index, rest)
+        dense = net(torch.cat([z, rest], -1))
+    assert calls == [1]
+    torch.testing.assert_close(fast.float(), dense.float(), rtol=0.05, atol=0.05)

@@ -272,3 +272,59 @@ def unimix_cdf_onehot(
         return False
     extension().unimix_cdf_onehot(logits.contiguous(), noise.contiguous(), unimix, onehot, index)
     return True
+
+
+class _OneHotLinearBF16(torch.autograd.Function):
+    @staticmethod
+    def forward(ctx, index: Tensor, weight_z: Tensor, bias, lin):
+        ctx.save_for_backward(index)
+        ctx.Z, ctx.has_bias, ctx.has_lin = weight_z.shape[1], bias is not None, lin is not None
+        ctx.lin_dtype = lin.dtype if lin is not None else None
+        table = weight_z.detach().t().to(torch.bfloat16).contiguous()  # [Z, O], as autocast
+
+        empty = torch.empty(0)
+        return extension().onehot_linear_bf16(
+            index,
+            table,
+            bias.detach().contiguous() if bias is not None else empty,
+            lin.contiguous() if lin is not None else empty,
+        )
+
+    @staticmethod
+    @torch.autograd.function.once_differentiable
+    def backward(ctx, g: Tensor):
+        (index,) = ctx.saved_tensors
+        g = g.contiguous()
+        d_w = d_b = d_lin = None
+        if ctx.needs_input_grad[1]:  # dW_z^T = z^T g as row additions at the one-hot positions
+            d_w = extension().onehot_weight_grad(index, g, ctx.Z).t()
+        if ctx.has_bias and ctx.needs_input_grad[2]:
+            d_b = g.float().sum(0)
+        if ctx.has_lin and ctx.needs_input_grad[3]:
+            d_lin = g.to(ctx.lin_dtype)
+        return None, d_w, d_b, d_lin
+
+
+def onehot_linear_bf16(
+    index: Tensor, weight_z: Tensor, bias: Tensor | None, lin: Tensor | None
+) -> Tensor | None:
+    """bf16(W_z z + b + lin) for z given by its one-hot positions, as one pass (CPU).
+
+    index: int64 [N, S] (flat positions of the ones in z [N, Z]); weight_z: [O, Z] float32;
+    bias: [O] float32 or None; lin: [N, O] (the product of the layer's other inputs) or None
+    -> bf16 [N, O]: what the layer gives under bf16 autocast (bf16 weights, fp32 sums, one
+    rounding), with
+    gradients into weight_z (row additions at the one-hot positions), bias and lin. None where
+    the kernel does not apply (the caller then runs the ATen ops).
+    """
+    if (
+        index.device.type != "cpu"
+        or index.dim() != 2
+        or weight_z.dtype != torch.float32
+        or (bias is not None and bias.dtype != torch.float32)
+        or (lin is not None and lin.dtype not in (torch.float32, torch.bfloat16))
+        or torch.compiler.is_compiling()
+        or extension() is None
+    ):
+        return None
+    return _OneHotLinearBF16.apply(index.contiguous(), weight_z, bias, lin)

@@ -17,7 +17,7 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
-from s2hwm.nets import patch_grad
+from s2hwm.nets import fused, patch_grad
 from s2hwm.nets.fused import layer_norm_act, onehot_weight_grad
 
 
@@ -290,27 +290,60 @@ def sparse_linear(
     if not 0 < Z <= sizes[0]:
         raise ValueError(f"one-hot part of size {Z} does not fit input sizes {sizes}")
     lead = rest[0].shape[:-1] if rest else index.shape[:-1]
+    out_size = weights[0].shape[0]
+    parts = _rest_weights(rest, sizes, Z, weights)
+    flat_index = index.reshape(-1, index.shape[-1])
+    if _bf16_autocast(index) and not any(isinstance(r, Rows) for r in rest):
+        # bf16 autocast: gather-sum + bias + the rest's products in one fp32 pass, one rounding
+        # to bf16 (what the dense layer gives under autocast; fp32 + bf16 adds are slow on CPU)
+        lin = None
+        for r, w in zip(rest, parts):
+            if w is not None:
+                lin = F.linear(r, w) if lin is None else lin + F.linear(r, w)
+        flat_lin = lin.reshape(-1, out_size) if lin is not None else None
+        out = fused.onehot_linear_bf16(flat_index, weights[0][:, :Z], bias, flat_lin)
+        if out is not None:
+            return out.view(*lead, out_size)
     flat_z = z.reshape(-1, Z) if z is not None else None
-    pre = onehot_linear(index.reshape(-1, index.shape[-1]), weights[0][:, :Z], flat_z)
-    pre = pre.view(*lead, weights[0].shape[0])
+    pre = onehot_linear(flat_index, weights[0][:, :Z], flat_z)
+    pre = pre.view(*lead, out_size)
     if bias is not None:
         pre = pre + bias
+    for r, w in zip(rest, parts):
+        if w is None:
+            continue
+        if isinstance(r, Rows):
+            pre = pre + table_rows(F.linear(r.table, w), r.index)
+        else:
+            pre = pre + F.linear(r, w)
+    return pre
+
+
+def _rest_weights(rest, sizes: list[int], Z: int, weights) -> list[Tensor | None]:
+    """The weight columns each input of `rest` multiplies (None for an empty input)."""
+    out: list[Tensor | None] = []
     part, col = 0, Z
     for r in rest:
         width = r.shape[-1]
         if width == 0:
+            out.append(None)
             continue
         while col >= sizes[part]:
             col, part = col - sizes[part], part + 1
         if col + width > sizes[part]:
             raise ValueError(f"input of size {width} crosses the parts {sizes}")
-        w = weights[part][:, col : col + width]
-        if isinstance(r, Rows):
-            pre = pre + table_rows(F.linear(r.table, w), r.index)
-        else:
-            pre = pre + F.linear(r, w)
+        out.append(weights[part][:, col : col + width])
         col += width
-    return pre
+    return out
+
+
+def _bf16_autocast(x: Tensor) -> bool:
+    dev = x.device.type
+    return (
+        dev == "cpu"
+        and torch.is_autocast_enabled(dev)
+        and torch.get_autocast_dtype(dev) == torch.bfloat16
+    )
 
 
 class ChannelNorm(nn.Module):

@@ -11,6 +11,7 @@
 
 #include <algorithm>
 #include <cmath>
+#include <cstring>
 #include <vector>
 
 namespace {
@@ -586,6 +587,74 @@ void unimix_cdf_onehot(torch::Tensor logits, torch::Tensor noise, double unimix,
   }
 }
 
+// A linear layer's output for inputs [z, rest] with z made of one-hot blocks (nets.layers.
+// sparse_linear under bf16 autocast): out[n] = sum_s table[index[n, s]] + bias + lin[n], the
+// gather-sum of the bf16 weights (as autocast casts them for the dense product), the bias and
+// the rest's product `lin` (float or bf16) summed in fp32 and rounded once to bf16. Replaces embedding_bag, two adds of mixed dtypes (fp32 + bf16:
+// ATen's slow casting loop) and the cast.
+template <typename L>
+void onehot_sum_rows(const int64_t* __restrict__ index, const c10::BFloat16* __restrict__ table,
+                     const float* __restrict__ bias, const L* __restrict__ lin,
+                     c10::BFloat16* __restrict__ out, int64_t N, int64_t S, int64_t Z, int64_t O,
+                     bool* bad) {
+  at::parallel_for(0, N, 64, [&](int64_t begin, int64_t end) {
+    std::vector<float> acc(O);
+    for (int64_t n = begin; n < end; ++n) {
+      float* __restrict__ a = acc.data();
+      for (int64_t o = 0; o < O; ++o) a[o] = 0.0f;
+      for (int64_t s = 0; s < S; ++s) {
+        const int64_t j = index[n * S + s];
+        if (j < 0 || j >= Z) {
+          *bad = true;
+          continue;
+        }
+        const uint16_t* __restrict__ row = reinterpret_cast<const uint16_t*>(table + j * O);
+        for (int64_t o = 0; o < O; ++o) {
+          const uint32_t bits = static_cast<uint32_t>(row[o]) << 16;
+          float v;
+          std::memcpy(&v, &bits, 4);
+          a[o] += v;
+        }
+      }
+      if (bias)
+        for (int64_t o = 0; o < O; ++o) a[o] += bias[o];
+      if (lin)
+        for (int64_t o = 0; o < O; ++o) a[o] += static_cast<float>(lin[n * O + o]);
+      for (int64_t o = 0; o < O; ++o) out[n * O + o] = static_cast<c10::BFloat16>(a[o]);
+    }
+  });
+}
+
+torch::Tensor onehot_linear_bf16(torch::Tensor index, torch::Tensor table, torch::Tensor bias,
+                                 torch::Tensor lin) {
+  TORCH_CHECK(index.device().is_cpu() && index.dim() == 2 && index.scalar_type() == at::kLong &&
+                  index.is_contiguous(),
+              "index: contiguous int64 CPU [N, S]");
+  TORCH_CHECK(table.dim() == 2 && table.scalar_type() == at::kBFloat16 && table.is_contiguous(),
+              "table: contiguous bf16 [Z, O]");
+  const int64_t N = index.size(0), S = index.size(1), Z = table.size(0), O = table.size(1);
+  TORCH_CHECK(bias.numel() == 0 || (bias.scalar_type() == at::kFloat && bias.numel() == O &&
+                                    bias.is_contiguous()),
+              "bias: empty or contiguous float [O]");
+  TORCH_CHECK(lin.numel() == 0 || (lin.dim() == 2 && lin.size(0) == N && lin.size(1) == O &&
+                                   lin.is_contiguous() &&
+                                   (lin.scalar_type() == at::kFloat || lin.scalar_type() == at::kBFloat16)),
+              "lin: empty or contiguous float / bf16 [N, O]");
+  auto out = torch::empty({N, O}, table.options().dtype(at::kBFloat16));
+  bool bad = false;
+  const float* b = bias.numel() ? bias.data_ptr<float>() : nullptr;
+  if (lin.numel() && lin.scalar_type() == at::kFloat) {
+    onehot_sum_rows<float>(index.data_ptr<int64_t>(), table.data_ptr<c10::BFloat16>(), b, lin.data_ptr<float>(),
+                           out.data_ptr<c10::BFloat16>(), N, S, Z, O, &bad);
+  } else {
+    const c10::BFloat16* l = lin.numel() ? lin.data_ptr<c10::BFloat16>() : nullptr;
+    onehot_sum_rows<c10::BFloat16>(index.data_ptr<int64_t>(), table.data_ptr<c10::BFloat16>(), b, l,
+                                   out.data_ptr<c10::BFloat16>(), N, S, Z, O, &bad);
+  }
+  TORCH_CHECK(!bad, "index: entries outside [0, ", Z, ")");
+  return out;
+}
+
 // LayerNorm (+ SiLU) backward of M float rows of C at the saved statistics, the weight / bias
 // gradients added to the fp64 accumulators gw, gb [C] (for posterior_loop.h).
 inline void ln_backward_rows(const float* x, const float* gy, const float* w, const float* b,
@@ -615,5 +684,6 @@ PYBIND11_MODULE(TORCH_EXTENSION_NAME, m) {
   m.def("unimix_cdf_onehot", &unimix_cdf_onehot, "prior sample of imagination into a one-hot buffer");
   m.def("posterior_forward", &s2hwm_posterior::forward, "RSSM posterior loop, forward");
   m.def("posterior_backward", &s2hwm_posterior::backward, "RSSM posterior loop, backward");
+  m.def("onehot_linear_bf16", &onehot_linear_bf16, "one-hot gather-sum + bias + rest, to bf16");
   m.def("onehot_weight_grad", &onehot_weight_grad, "z^T g for one-hot blocks z given by index");
 }

@@ -188,10 +188,10 @@ def test_imagine_fast_path_matches_autograd_path(context):
 
 @pytest.mark.parametrize("over", [{}, {"unimix": 0.0, "gru_blocks": 4}])
 def test_posterior_loop_node_equals_the_python_loop(over, monkeypatch):
-    """observe's C++ posterior loop (world_model/observe_loop.py): outputs bitwise those of the
-    Python loop (the same ATen ops per step), gradients of every RSSM parameter, the embedding
-    and the start state the same up to float rounding (batched weight-gradient GEMMs), with a
-    reset in the middle of the sequence."""
+    """observe's C++ posterior loop (world_model/observe_loop.py) against the Python loop: the
+    same samples; states, logits and the gradients of every RSSM parameter, the embedding and
+    the start state the same up to float rounding (row kernels, batched weight-gradient
+    GEMMs), with a reset in the middle of the sequence."""
     from s2hwm.nets import fused
     from s2hwm.world_model import observe_loop
 
@@ -230,9 +230,11 @@ def test_posterior_loop_node_equals_the_python_loop(over, monkeypatch):
     post, prior, grads = run(True)
     post2, prior2, grads2 = run(False)
     assert used == [True, False]
-    for key in post2:
-        assert torch.equal(post[key], post2[key]), key
-    assert torch.equal(prior["logits"], prior2["logits"])
+    # the same samples (a uniform within float rounding of a CDF step could differ: not here)
+    assert torch.equal(post["stoch"], post2["stoch"])
+    for key in ("deter", "logits"):
+        torch.testing.assert_close(post[key], post2[key], rtol=1e-5, atol=1e-5)
+    torch.testing.assert_close(prior["logits"], prior2["logits"], rtol=1e-5, atol=1e-5)
     assert grads.keys() == grads2.keys() and len(grads) > 10
     for name in grads2:
         scale = grads2[name].abs().max().item()  # sums in another order: rounding of the sum

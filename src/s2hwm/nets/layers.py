@@ -293,7 +293,7 @@ def sparse_linear(
     out_size = weights[0].shape[0]
     parts = _rest_weights(rest, sizes, Z, weights)
     flat_index = index.reshape(-1, index.shape[-1])
-    if _bf16_autocast(index) and not any(isinstance(r, Rows) for r in rest):
+    if bf16_autocast(index) and not any(isinstance(r, Rows) for r in rest):
         # bf16 autocast: gather-sum + bias + the rest's products in one fp32 pass, one rounding
         # to bf16 (what the dense layer gives under autocast; fp32 + bf16 adds are slow on CPU)
         lin = None
@@ -337,7 +337,8 @@ def _rest_weights(rest, sizes: list[int], Z: int, weights) -> list[Tensor | None
     return out
 
 
-def _bf16_autocast(x: Tensor) -> bool:
+def bf16_autocast(x: Tensor) -> bool:
+    """Whether bf16 autocast is on for x's device (CPU only: the fused kernels' condition)."""
     dev = x.device.type
     return (
         dev == "cpu"

@@ -2,10 +2,11 @@
 
 The Python loop runs ~40 small ops per step on B = 16 rows; on CPU their Python and autograd
 overhead (~1 ms per step forward, more backward) is most of the loop's time, and the loop does
-not get faster with more threads. `posterior_loop` runs the same ATen ops per step from C++
-(nets/csrc/posterior_loop.h), so its outputs are bitwise those of the Python loop; its backward
-applies autograd's own derivative ops step by step and computes each weight gradient as one
-GEMM over all T * B rows. Where it does not apply (context, other norms or activations,
+not get faster with more threads. `posterior_loop` runs each step in C++
+(nets/csrc/posterior_loop.h): the GEMMs as ATen calls, the LayerNorms, gates and sample as row
+loops, forward and backward by hand; the weight gradients as one GEMM each over all T * B
+rows. Same maths as the Python loop, float rounding aside (tests/world_model/test_rssm.py).
+Where it does not apply (context, other norms or activations,
 argmax instead of sampling, other devices, no extension) `RSSM.observe` runs the Python loop.
 """
 

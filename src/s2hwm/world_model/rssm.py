@@ -35,7 +35,7 @@ from s2hwm.nets.distributions import (
     unimix_logp,
     unimix_probs,
 )
-from s2hwm.nets.layers import MLP, BlockGRU, Norm, SplitLinear, onehot_linear
+from s2hwm.nets.layers import MLP, BlockGRU, Norm, SplitLinear, bf16_autocast, onehot_linear
 from s2hwm.world_model import observe_loop
 
 State = dict[str, Tensor]
@@ -161,7 +161,11 @@ class RSSM(nn.Module):
         -> h_t [N, D], m_t, rho_t, g_t [N, M] (None without context)
         """
         if z_index is not None:
-            pre = a_proj + onehot_linear(z_index, self.img_in.weights[0])
+            pre = None
+            if bf16_autocast(a_proj):  # one pass, bf16 out (what the dense layer gives)
+                pre = fused.onehot_linear_bf16(z_index, self.img_in.weights[0], None, a_proj)
+            if pre is None:
+                pre = a_proj + onehot_linear(z_index, self.img_in.weights[0])
         else:
             pre = self.img_in.accumulate(a_proj, 0, z)
         x = self.img_in_norm.act(pre, self.act_name)

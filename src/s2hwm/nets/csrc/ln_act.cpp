@@ -663,6 +663,13 @@ inline void ln_backward_rows(const float* x, const float* gy, const float* w, co
   S2HWM_DISPATCH_C(C, Bwd<float>::template run, x, gy, w, b, mean, rstd, gx, gw, gb, 1, M, C, silu);
 }
 
+// LayerNorm (+ SiLU) forward of M float rows of C: y, mean, rstd (for posterior_loop.h).
+inline void ln_forward_rows(const float* x, const float* w, const float* b, float* y,
+                            float* mean, float* rstd, int64_t M, int64_t C, float eps,
+                            bool silu) {
+  S2HWM_DISPATCH_C(C, Fwd<float>::template run, x, w, b, y, mean, rstd, M, C, eps, silu);
+}
+
 #include "posterior_loop.h"
 
 }  // namespace

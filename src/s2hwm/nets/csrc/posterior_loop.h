@@ -1,11 +1,11 @@
 // The RSSM posterior loop (world_model/rssm.py: observe without context) as one C++ forward and
-// one C++ backward: the same ATen ops per step as the Python loop (so the forward is bitwise
-// the Python loop's), written into preallocated [T, B, ...] buffers, without the Python and autograd overhead of ~40 small ops per step on B
-// rows (~1 ms per step). The backward applies autograd's own derivative ops (silu_backward,
-// native_layer_norm_backward, _softmax_backward_data, sigmoid/tanh_backward, lerp's
-// derivative) step by step for the inputs' gradients, and computes the five weight
-// gradients as one GEMM each over all T * B rows instead of T products with B rows.
-// Included by ln_act.cpp (one extension module). See world_model/observe_loop.py.
+// one C++ backward, without the Python and autograd overhead of ~40 small ops per step on B
+// rows (~1 ms per step). Per step, forward: the GEMMs as ATen calls, the rest as row loops (the
+// LayerNorm kernels of ln_act.cpp, the gates, the sample) into preallocated [T, B, ...]
+// buffers; backward: the inputs' gradients by the GEMMs and row loops of the derivatives,
+// the five weight gradients as one GEMM each over all T * B rows after the loop. Same maths
+// as the Python loop, float rounding aside. Included by ln_act.cpp (one extension module).
+// See world_model/observe_loop.py.
 #pragma once
 
 #include <torch/extension.h>
@@ -20,6 +20,59 @@ using torch::Tensor;
 enum Saved {
   ZIN, HIN, PRE1, M1, R1, X, PRE2, M2, R2, G, RESET, CAND, UPDATE, PRE3, M3, R3, Y, SOFT, NSAVED
 };
+
+// The GRU's gates and update on the normalised gates g [B, G, 3, d] (BlockGRU.step):
+// r = sigmoid(g_0), c = tanh(r g_1), u = sigmoid(g_2 - 1), h = lerp(hin, c, u) (ATen's
+// two-branch lerp).
+inline void gru_forward(const float* __restrict__ gates, const float* __restrict__ hin,
+                        float* __restrict__ reset, float* __restrict__ cand,
+                        float* __restrict__ update, float* __restrict__ h, int64_t B,
+                        int64_t blocks, int64_t d) {
+  for (int64_t n = 0; n < B; ++n)
+    for (int64_t b = 0; b < blocks; ++b) {
+      const int64_t o = (n * blocks + b) * d, og = (n * blocks + b) * 3 * d;
+      for (int64_t j = 0; j < d; ++j) {
+        const float r = 1.0f / (1.0f + std::exp(-gates[og + j]));
+        const float c = std::tanh(r * gates[og + d + j]);
+        const float u = 1.0f / (1.0f + std::exp(-(gates[og + 2 * d + j] - 1.0f)));
+        const float s = hin[o + j];
+        reset[o + j] = r;
+        cand[o + j] = c;
+        update[o + j] = u;
+        h[o + j] = u < 0.5f ? s + u * (c - s) : c - (c - s) * (1.0f - u);
+      }
+    }
+}
+
+// The posterior sample of rows of K logits (RSSM._sample, nets.distributions): soft =
+// softmax(raw), q = mix + keep soft, F = cumsum(q) (double accumulation, as ATen's CPU
+// cumsum), k = min(#{j : F_j <= u}, K - 1); z = one-hot(k).
+inline void sample_forward(const float* __restrict__ raw, const float* __restrict__ noise,
+                           float mix, float keep, float* __restrict__ soft, float* __restrict__ z,
+                           int64_t rows, int64_t K) {
+  for (int64_t r = 0; r < rows; ++r) {
+    const float* l = raw + r * K;
+    float* p = soft + r * K;
+    float m = -INFINITY;
+    for (int64_t k = 0; k < K; ++k) m = std::max(m, l[k]);
+    float sum = 0.0f;
+    for (int64_t k = 0; k < K; ++k) {
+      p[k] = std::exp(l[k] - m);
+      sum += p[k];
+    }
+    const float inv = 1.0f / sum;
+    double acc = 0.0;
+    int64_t count = 0;
+    for (int64_t k = 0; k < K; ++k) {
+      p[k] *= inv;
+      acc += static_cast<double>(mix + keep * p[k]);
+      count += static_cast<float>(acc) <= noise[r];
+    }
+    float* zr = z + r * K;
+    for (int64_t k = 0; k < K; ++k) zr[k] = 0.0f;
+    zr[std::min(count, K - 1)] = 1.0f;
+  }
+}
 
 // weights: Wz [H, Z], w1, b1 [H], Wi [3D, H], bi [3D] or empty, R [D, 3D], w2, b2 [3D],
 // Wph [H, D], w3, b3 [H], Wpo [SK, H], bpo [SK].
@@ -45,9 +98,12 @@ inline std::vector<Tensor> forward(Tensor e_proj, Tensor a_proj, Tensor keep,
   Tensor hs = at::empty({T, B, D}, opts), zs = at::empty({T, B, Z}, opts),
          raws = at::empty({T, B, Z}, opts);
   Tensor h = h0, z = z0;
+  auto f = [](const Tensor& x) { return x.data_ptr<float>(); };
+  const float fmix = static_cast<float>(unimix / K), fkeep = static_cast<float>(1.0 - unimix);
+  const float feps = static_cast<float>(eps);
   for (int64_t t = 0; t < T; ++t) {
     Tensor zin = sv[ZIN][t], hin = sv[HIN][t], pre1 = sv[PRE1][t], x = sv[X][t],
-           pre2 = sv[PRE2][t], gsave = sv[G][t], pre3 = sv[PRE3][t], y = sv[Y][t];
+           pre2 = sv[PRE2][t], pre3 = sv[PRE3][t], y = sv[Y][t];
     if (resets[t]) {
       const Tensor k = keep[t];
       at::mul_out(hin, h, k);
@@ -57,40 +113,24 @@ inline std::vector<Tensor> forward(Tensor e_proj, Tensor a_proj, Tensor keep,
       zin.copy_(z);
     }
     at::addmm_out(pre1, a_proj[t], zin, WzT);
-    auto ln1 = at::native_layer_norm(pre1, {H}, w1, b1, eps);
-    sv[M1][t].copy_(std::get<1>(ln1));
-    sv[R1][t].copy_(std::get<2>(ln1));
-    at::silu_out(x, std::get<0>(ln1));
+    ln_forward_rows(f(pre1), f(w1), f(b1), f(x), f(sv[M1][t]), f(sv[R1][t]), B, H, feps, true);
     if (bi.numel())
       at::addmm_out(pre2, bi, x, WiT);
     else
       at::mm_out(pre2, x, WiT);
     pre2.addmm_(hin, R);
-    auto ln2 = at::native_layer_norm(pre2, {3 * D}, w2, b2, eps);
-    sv[M2][t].copy_(std::get<1>(ln2));
-    sv[R2][t].copy_(std::get<2>(ln2));
-    gsave.copy_(std::get<0>(ln2));
-    const Tensor g = gsave.view({B, blocks, 3, d});
-    Tensor reset = sv[RESET][t].view({B, blocks, d}), cand = sv[CAND][t].view({B, blocks, d}),
-           update = sv[UPDATE][t].view({B, blocks, d});
-    at::sigmoid_out(reset, g.select(2, 0));
-    at::tanh_out(cand, reset * g.select(2, 1));
-    at::sigmoid_out(update, g.select(2, 2) - 1.0);
+    ln_forward_rows(f(pre2), f(w2), f(b2), f(sv[G][t]), f(sv[M2][t]), f(sv[R2][t]), B, 3 * D,
+                    feps, false);
     h = hs[t];
-    at::lerp_out(h, hin, cand.view({B, D}), update.view({B, D}));
+    gru_forward(f(sv[G][t]), f(hin), f(sv[RESET][t]), f(sv[CAND][t]), f(sv[UPDATE][t]), f(h), B,
+                blocks, d);
     at::addmm_out(pre3, e_proj[t], h, WphT);
-    auto ln3 = at::native_layer_norm(pre3, {H}, w3, b3, eps);
-    sv[M3][t].copy_(std::get<1>(ln3));
-    sv[R3][t].copy_(std::get<2>(ln3));
-    at::silu_out(y, std::get<0>(ln3));
+    ln_forward_rows(f(pre3), f(w3), f(b3), f(y), f(sv[M3][t]), f(sv[R3][t]), B, H, feps, true);
     Tensor raw = raws[t];
     at::addmm_out(raw, bpo, y, WpoT);
-    Tensor soft = sv[SOFT][t].view({B, S, K});
-    at::_softmax_out(soft, raw.view({B, S, K}), -1, false);
-    const Tensor probs = unimix > 0 ? at::add(mix, soft, 1.0 - unimix) : soft;
-    const Tensor idx = (probs.cumsum(-1) <= noise[t].unsqueeze(-1)).sum(-1).clamp_(c10::nullopt, K - 1);
     z = zs[t];
-    z.view({B, S, K}).copy_(idx.unsqueeze(-1) == classes);
+    sample_forward(f(raw), f(noise[t]), fmix, unimix > 0 ? fkeep : 1.0f, f(sv[SOFT][t]), f(z),
+                   B * S, K);
   }
   std::vector<Tensor> out = {hs, zs, raws};
   out.insert(out.end(), sv.begin(), sv.end());

@@ -102,9 +102,8 @@ class FlatActorCritic(nn.Module):
 
             def policy(feat: Tensor, t: int, extra: dict[str, Tensor]) -> Tensor:
                 if "stoch_index" in extra:  # z through its one-hot indices, same gradients
-                    out = self.actor.net.forward_sparse(
-                        extra["stoch_index"], feat[:, :Z], feat[:, Z:]
-                    )
+                    rest = extra.get("rest", feat[:, Z:])  # the deter part (bf16 if cast)
+                    out = self.actor.net.forward_sparse(extra["stoch_index"], feat[:, :Z], rest)
                 else:
                     out = self.actor.net(feat)
                 outs.append(out)

@@ -540,13 +540,17 @@ class BlockGRU(nn.Module):
         """
         return torch.block_diag(*self.rec.unbind(0))
 
-    def step(self, gx: Tensor, h: Tensor, rec_dense: Tensor | None = None) -> Tensor:
+    def step(
+        self, gx: Tensor, h: Tensor, rec_dense: Tensor | None = None, h_in: Tensor | None = None
+    ) -> Tensor:
         """One update from precomputed input gates gx = W_x x. gx: [N, 3D], h: [N, D] -> [N, D]
 
-        rec_dense: optional `dense_recurrent()` (same result, different kernel).
+        rec_dense: optional `dense_recurrent()` (same result, different kernel); h_in: optional
+        h in the dtype of the recurrent product (e.g. its bf16 cast under autocast).
         """
         n = h.shape[0]
-        pre = gx + self.recurrent(h) if rec_dense is None else torch.addmm(gx, h, rec_dense)
+        hr = h if h_in is None else h_in
+        pre = gx + self.recurrent(hr) if rec_dense is None else torch.addmm(gx, hr, rec_dense)
         gates = self.norm(pre).view(n, self.blocks, 3, self.bsize)
         reset = torch.sigmoid(gates[:, :, 0])
         cand = torch.tanh(reset * gates[:, :, 1])

@@ -153,10 +153,12 @@ class RSSM(nn.Module):
         gate_noise: Tensor | None,
         rec: Tensor | None = None,
         z_index: Tensor | None = None,
+        h16: Tensor | None = None,
     ) -> tuple[Tensor, Tensor | None, Tensor | None, Tensor | None]:
         """Deterministic part of a step. a_proj = W_a a_{t-1} (+ bias), precomputed;
         rec: optional dense block-diagonal GRU matrix (see BlockGRU.dense_recurrent);
-        z_index: optional flat one-hot indices of z [N, S] (no-autograd fast path).
+        z_index: optional flat one-hot indices of z [N, S] (no-autograd fast path);
+        h16: optional bf16(h) for the recurrent product under bf16 autocast (the cast it makes).
 
         -> h_t [N, D], m_t, rho_t, g_t [N, M] (None without context)
         """
@@ -175,7 +177,7 @@ class RSSM(nn.Module):
             gx = self.gru.inp(x, m)
         else:
             gx = self.gru.inp.part(0, x, bias=True)
-        return self.gru.step(gx, h, rec), m, rho, gate
+        return self.gru.step(gx, h, rec, h16), m, rho, gate
 
     def _prior_raw(self, h: Tensor, m: Tensor | None) -> Tensor:
         """Raw prior logits from [h, m]. [..., D], [..., M] -> [..., Z]"""
@@ -408,11 +410,17 @@ class RSSM(nn.Module):
                 feat[t, :, Z + D :].copy_(m)
                 rhos[t].copy_(rho)
 
+        # Under bf16 autocast h_t is cast once per step, for the prior, the actor and the next
+        # step's recurrent product (each would cast the same fp32 h_t again).
+        cast = bf16_autocast(h)
         with torch.no_grad():
             idx = z.view(N, S, K).argmax(-1) + offsets
             write(0, idx, h, m, rho)
+            h16 = h.to(torch.bfloat16) if cast else None
             for t in range(horizon):
                 extra = {"stoch_index": idx}
+                if h16 is not None and not self.context:
+                    extra["rest"] = h16  # = feat[t, :, Z:] in bf16
                 if self.context:
                     extra["gate"] = (rhos[t] > 0).float()
                 if policy_grad:  # a fresh input: later writes into `feat` must not touch it
@@ -424,8 +432,11 @@ class RSSM(nn.Module):
                     actions = torch.empty(horizon, *a.shape, device=a.device, dtype=a.dtype)
                 actions[t].copy_(a)
                 gn = gnoise[t] if gnoise is not None else None
-                h, m, rho, _ = self._core(h, None, m, self._proj_action(a), gn, z_index=idx)
-                raw = self._prior_raw(h, m).view(N, S, K)
+                h, m, rho, _ = self._core(
+                    h, None, m, self._proj_action(a), gn, z_index=idx, h16=h16
+                )
+                h16 = h.to(torch.bfloat16) if cast else None
+                raw = self._prior_raw(h16 if cast else h, m).view(N, S, K)
                 if fused.unimix_cdf_onehot(
                     raw, noise[t], self.unimix, feat[t + 1, :, :Z], index[t + 1]
                 ):

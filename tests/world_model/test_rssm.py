@@ -247,3 +247,35 @@ def test_posterior_loop_node_not_used_with_context():
 
     wm = model(True)
     assert not observe_loop.applies(wm.rssm, torch.zeros(2, 2, 3), True)
+
+
+def test_bf16_imagination_casts_h_once_with_the_same_rollout(monkeypatch):
+    """Under bf16 autocast `_imagine_fast` casts h_t once per step for the prior, the policy's
+    input and the next recurrent product: bitwise the rollout of casting it at each use."""
+    from s2hwm.world_model import rssm as rssm_module
+
+    wm = model(False).eval()
+    embed, prev_action, is_first = inputs(wm)
+    post, _ = wm.rssm.observe(embed, prev_action, is_first)
+    start = {k: v[-1] for k, v in post.items()}
+    seen = []
+
+    def policy(feat, t, extra):
+        rest = extra.get("rest", feat[:, wm.rssm.zsize :])
+        seen.append(rest.dtype)
+        k = (rest.to(torch.bfloat16).float() * 7).sum(-1).long() % 4  # as a layer would read it
+        return torch.nn.functional.one_hot(k, 4).float()
+
+    real = rssm_module.bf16_autocast
+    rollouts = []
+    for once in (True, False):
+        if not once:  # h_t (float32) not cast ahead: every use casts it itself
+            monkeypatch.setattr(
+                rssm_module, "bf16_autocast", lambda x: x.dtype != torch.float32 and real(x)
+            )
+        torch.manual_seed(7)
+        with torch.autocast("cpu", torch.bfloat16):
+            rollouts.append(wm.imagine(start, policy, 6))
+    assert seen[:6] == [torch.bfloat16] * 6 and seen[6:] == [torch.float32] * 6
+    for key in ("feat", "stoch_index", "action"):
+        assert torch.equal(rollouts[0][key], rollouts[1][key]), key

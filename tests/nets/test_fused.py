@@ -417,3 +417,32 @@ def test_sparse_linear_uses_the_bf16_kernel_only_under_bf16_autocast(monkeypatch
         dense = net(torch.cat([z, rest], -1))
     assert calls == [1]
     torch.testing.assert_close(fast.float(), dense.float(), rtol=0.05, atol=0.05)
+
+
+@pytest.mark.parametrize("dtype", [torch.float32, torch.bfloat16])
+def test_gru_update_is_the_block_gru_step(dtype):
+    """fused.gru_update (imagination's GRU update, no autograd) against BlockGRU.step's ATen
+    ops, fp32 and with bf16 products (their sum rounded as ATen's)."""
+    from s2hwm.nets.layers import BlockGRU
+
+    torch.manual_seed(6)
+    gru = BlockGRU([24], 64, 8)
+    with torch.no_grad():
+        gru.norm.weight.uniform_(0.5, 1.5)
+        gru.norm.bias.normal_()
+    x, h = torch.randn(300, 24), torch.randn(300, 64)
+    with torch.no_grad(), torch.autocast("cpu", torch.bfloat16, enabled=dtype == torch.bfloat16):
+        gx = gru.inp(x)
+        assert gx.dtype == dtype
+        want = gru.step(gx, h)
+        got = gru.step(gx, h, fused_update=True)
+        direct = fused.gru_update(
+            gx, gru.recurrent(h), h, gru.norm.weight, gru.norm.bias, gru.norm.eps, 8
+        )
+    assert got.dtype == torch.float32 and torch.equal(got, direct)
+    torch.testing.assert_close(got, want, rtol=1e-5, atol=1e-5)
+    with torch.enable_grad():  # autograd on: the ATen ops
+        assert (
+            fused.gru_update(gx, gru.recurrent(h), h, gru.norm.weight, gru.norm.bias, 1e-3, 8)
+            is None
+        )

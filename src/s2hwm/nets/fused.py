@@ -328,3 +328,28 @@ def onehot_linear_bf16(
     ):
         return None
     return _OneHotLinearBF16.apply(index.contiguous(), weight_z, bias, lin)
+
+
+def gru_update(
+    gx: Tensor, rec: Tensor, h: Tensor, weight: Tensor, bias: Tensor, eps: float, blocks: int
+) -> Tensor | None:
+    """BlockGRU.step's update without autograd, in one pass after the products (CPU).
+
+    gx = W_x x and rec = blockdiag(U) h: [N, 3D] (float32, or both bf16 under autocast; their
+    sum rounded as ATen's); h: float32 [N, D]; weight, bias: the gates' LayerNorm [3D] ->
+    h' [N, D] float32: LayerNorm (fp32) of gx + rec, r = sigmoid(g_0), c = tanh(r g_1),
+    u = sigmoid(g_2 - 1), h' = lerp(h, c, u). None where the kernel does not apply.
+    """
+    if (
+        h.device.type != "cpu"
+        or h.dtype != torch.float32
+        or gx.dtype not in (torch.float32, torch.bfloat16)
+        or rec.dtype != gx.dtype
+        or torch.is_grad_enabled()
+        or torch.compiler.is_compiling()
+        or extension() is None
+    ):
+        return None
+    return extension().gru_update(
+        gx.contiguous(), rec, h.contiguous(), weight, bias, float(eps), int(blocks)
+    )

@@ -541,15 +541,34 @@ class BlockGRU(nn.Module):
         return torch.block_diag(*self.rec.unbind(0))
 
     def step(
-        self, gx: Tensor, h: Tensor, rec_dense: Tensor | None = None, h_in: Tensor | None = None
+        self,
+        gx: Tensor,
+        h: Tensor,
+        rec_dense: Tensor | None = None,
+        h_in: Tensor | None = None,
+        fused_update: bool = False,
     ) -> Tensor:
         """One update from precomputed input gates gx = W_x x. gx: [N, 3D], h: [N, D] -> [N, D]
 
         rec_dense: optional `dense_recurrent()` (same result, different kernel); h_in: optional
-        h in the dtype of the recurrent product (e.g. its bf16 cast under autocast).
+        h in the dtype of the recurrent product (e.g. its bf16 cast under autocast);
+        fused_update: without autograd on CPU, the gates and the update after the products in
+        one pass (`fused.gru_update`; same maths, float rounding aside).
         """
         n = h.shape[0]
         hr = h if h_in is None else h_in
+        if fused_update and rec_dense is None and self.norm.kind == "layer":
+            out = fused.gru_update(
+                gx,
+                self.recurrent(hr),
+                h,
+                self.norm.weight,
+                self.norm.bias,
+                self.norm.eps,
+                self.blocks,
+            )
+            if out is not None:
+                return out
         pre = gx + self.recurrent(hr) if rec_dense is None else torch.addmm(gx, hr, rec_dense)
         gates = self.norm(pre).view(n, self.blocks, 3, self.bsize)
         reset = torch.sigmoid(gates[:, :, 0])

@@ -154,11 +154,13 @@ class RSSM(nn.Module):
         rec: Tensor | None = None,
         z_index: Tensor | None = None,
         h16: Tensor | None = None,
+        fused_gru: bool = False,
     ) -> tuple[Tensor, Tensor | None, Tensor | None, Tensor | None]:
         """Deterministic part of a step. a_proj = W_a a_{t-1} (+ bias), precomputed;
         rec: optional dense block-diagonal GRU matrix (see BlockGRU.dense_recurrent);
         z_index: optional flat one-hot indices of z [N, S] (no-autograd fast path);
-        h16: optional bf16(h) for the recurrent product under bf16 autocast (the cast it makes).
+        h16: optional bf16(h) for the recurrent product under bf16 autocast (the cast it makes);
+        fused_gru: the GRU's gates and update as one kernel (no autograd; BlockGRU.step).
 
         -> h_t [N, D], m_t, rho_t, g_t [N, M] (None without context)
         """
@@ -177,7 +179,7 @@ class RSSM(nn.Module):
             gx = self.gru.inp(x, m)
         else:
             gx = self.gru.inp.part(0, x, bias=True)
-        return self.gru.step(gx, h, rec, h16), m, rho, gate
+        return self.gru.step(gx, h, rec, h16, fused_gru), m, rho, gate
 
     def _prior_raw(self, h: Tensor, m: Tensor | None) -> Tensor:
         """Raw prior logits from [h, m]. [..., D], [..., M] -> [..., Z]"""
@@ -433,7 +435,14 @@ class RSSM(nn.Module):
                 actions[t].copy_(a)
                 gn = gnoise[t] if gnoise is not None else None
                 h, m, rho, _ = self._core(
-                    h, None, m, self._proj_action(a), gn, z_index=idx, h16=h16
+                    h,
+                    None,
+                    m,
+                    self._proj_action(a),
+                    gn,
+                    z_index=idx,
+                    h16=h16,
+                    fused_gru=not self.context,  # S2-HWM's fp32 numerics left as they are
                 )
                 h16 = h.to(torch.bfloat16) if cast else None
                 raw = self._prior_raw(h16 if cast else h, m).view(N, S, K)

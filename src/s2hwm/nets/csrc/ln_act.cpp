@@ -672,6 +672,38 @@ inline void ln_forward_rows(const float* x, const float* w, const float* b, floa
 
 #include "posterior_loop.h"
 
+// One BlockGRU update without autograd (imagination): pre = gx + rec (rounded to bf16 when
+// both are bf16, as their ATen sum), gates = LN(pre) in fp32, then posterior_loop.h's
+// gru_forward: r = sigmoid(g_0), c = tanh(r g_1), u = sigmoid(g_2 - 1), h' = lerp(h, c, u).
+// gx, rec: [N, 3D] float or bf16 (rec may be empty); h: [N, D] float -> h' [N, D] float.
+torch::Tensor gru_update(torch::Tensor gx, torch::Tensor rec, torch::Tensor h, torch::Tensor w,
+                         torch::Tensor b, double eps, int64_t blocks) {
+  const int64_t N = h.size(0), D = h.size(1), G3 = 3 * D;
+  TORCH_CHECK(h.scalar_type() == at::kFloat && h.is_contiguous() && h.dim() == 2, "h: float [N, D]");
+  TORCH_CHECK(gx.sizes() == at::IntArrayRef({N, G3}) && gx.is_contiguous(), "gx: [N, 3D]");
+  TORCH_CHECK(rec.numel() == 0 || (rec.sizes() == gx.sizes() && rec.scalar_type() == gx.scalar_type()),
+              "rec: empty or like gx");
+  TORCH_CHECK(w.numel() == G3 && b.numel() == G3 && D % blocks == 0, "w, b: [3D]; D % blocks");
+  torch::Tensor pre = rec.numel() ? (gx + rec.contiguous()).to(at::kFloat) : gx.to(at::kFloat);
+  pre = pre.contiguous();
+  auto gates = torch::empty_like(pre), out = torch::empty_like(h);
+  auto stats = torch::empty({2, N}, h.options());
+  ln_forward_rows(pre.data_ptr<float>(), w.data_ptr<float>(), b.data_ptr<float>(),
+                  gates.data_ptr<float>(), stats.data_ptr<float>(), stats.data_ptr<float>() + N,
+                  N, G3, static_cast<float>(eps), false);
+  const int64_t d = D / blocks;
+  const float* g = gates.data_ptr<float>();
+  const float* hp = h.data_ptr<float>();
+  float* o = out.data_ptr<float>();
+  at::parallel_for(0, N, 64, [&](int64_t begin, int64_t end) {
+    std::vector<float> scratch(3 * (end - begin) * D);
+    float* r = scratch.data();
+    s2hwm_posterior::gru_forward(g + begin * G3, hp + begin * D, r, r + (end - begin) * D,
+                                 r + 2 * (end - begin) * D, o + begin * D, end - begin, blocks, d);
+  });
+  return out;
+}
+
 }  // namespace
 
 PYBIND11_MODULE(TORCH_EXTENSION_NAME, m) {
@@ -692,5 +724,6 @@ PYBIND11_MODULE(TORCH_EXTENSION_NAME, m) {
   m.def("posterior_forward", &s2hwm_posterior::forward, "RSSM posterior loop, forward");
   m.def("posterior_backward", &s2hwm_posterior::backward, "RSSM posterior loop, backward");
   m.def("onehot_linear_bf16", &onehot_linear_bf16, "one-hot gather-sum + bias + rest, to bf16");
+  m.def("gru_update", &gru_update, "BlockGRU update without autograd (LayerNorm gates, fp32)");
   m.def("onehot_weight_grad", &onehot_weight_grad, "z^T g for one-hot blocks z given by index");
 }

@@ -20,7 +20,12 @@ The paths (all on by default in the package):
   (world_model/observe_loop.py) vs the Python loop;
 - onehot_bf16 (session 7): under bf16, first layers on one-hot z (sparse_linear) as one
   gather-sum + bias + product kernel with a bf16 output (fused.onehot_linear_bf16) vs
-  embedding_bag, fp32 + bf16 adds and casts.
+  embedding_bag, fp32 + bf16 adds and casts;
+- gru_update (session 7): imagination's GRU gates and update (no context) as one kernel
+  (fused.gru_update) vs the ATen ops.
+Not switchable here (no alternative code path kept): the posterior loop's row loops (its
+first version ran ATen ops), the single bf16 cast of h_t per imagination step (bitwise the
+same rollout).
 "all" is every path (session 6's "all" was the first four).
 """
 
@@ -50,6 +55,7 @@ ON = {
     "sampler": (fused, "unimix_cdf_onehot", fused.unimix_cdf_onehot),
     "observe_loop": (observe_loop, "applies", observe_loop.applies),
     "onehot_bf16": (fused, "onehot_linear_bf16", fused.onehot_linear_bf16),
+    "gru_update": (fused, "gru_update", fused.gru_update),
 }
 OFF = {
     "norm_act": 10**12,
@@ -59,6 +65,7 @@ OFF = {
     "sampler": lambda *args: False,
     "observe_loop": lambda *args: False,
     "onehot_bf16": lambda *args: None,
+    "gru_update": lambda *args: None,
 }
 
 

@@ -593,35 +593,58 @@ void unimix_cdf_onehot(torch::Tensor logits, torch::Tensor noise, double unimix,
 // the rest's product `lin` (float or bf16) summed in fp32 and rounded once to bf16. Replaces embedding_bag, two adds of mixed dtypes (fp32 + bf16:
 // ATen's slow casting loop) and the cast.
 template <typename L>
+inline float lin_value(const L* lin, int64_t i) {
+  return static_cast<float>(lin[i]);
+}
+
+// One output row: the fp32 sum of S bf16 table rows + bias + lin, rounded to bf16. OO > 0: the
+// row length as a constant (the accumulator stays in registers; 256 = 16 AVX-512 vectors).
+template <typename L, int64_t OO>
+inline bool onehot_sum_row(const int64_t* __restrict__ idx, const c10::BFloat16* __restrict__ table,
+                           const float* __restrict__ bias, const L* __restrict__ lin,
+                           c10::BFloat16* __restrict__ out, int64_t S, int64_t Z, int64_t O_,
+                           float* __restrict__ acc_heap) {
+  const int64_t O = OO > 0 ? OO : O_;
+  float stack_acc[OO > 0 ? OO : 1];
+  float* __restrict__ a = OO > 0 ? stack_acc : acc_heap;
+  bool bad = false;
+  for (int64_t o = 0; o < O; ++o) a[o] = bias ? bias[o] : 0.0f;
+  if (lin)
+    for (int64_t o = 0; o < O; ++o) a[o] += lin_value(lin, o);
+  for (int64_t s = 0; s < S; ++s) {
+    const int64_t j = idx[s];
+    if (j < 0 || j >= Z) {
+      bad = true;
+      continue;
+    }
+    const uint16_t* __restrict__ row = reinterpret_cast<const uint16_t*>(table + j * O);
+    for (int64_t o = 0; o < O; ++o) {
+      const uint32_t bits = static_cast<uint32_t>(row[o]) << 16;
+      float v;
+      std::memcpy(&v, &bits, 4);
+      a[o] += v;
+    }
+  }
+  for (int64_t o = 0; o < O; ++o) out[o] = static_cast<c10::BFloat16>(a[o]);
+  return bad;
+}
+
+template <typename L>
 void onehot_sum_rows(const int64_t* __restrict__ index, const c10::BFloat16* __restrict__ table,
                      const float* __restrict__ bias, const L* __restrict__ lin,
                      c10::BFloat16* __restrict__ out, int64_t N, int64_t S, int64_t Z, int64_t O,
                      bool* bad) {
   at::parallel_for(0, N, 64, [&](int64_t begin, int64_t end) {
     std::vector<float> acc(O);
+    bool b = false;
     for (int64_t n = begin; n < end; ++n) {
-      float* __restrict__ a = acc.data();
-      for (int64_t o = 0; o < O; ++o) a[o] = 0.0f;
-      for (int64_t s = 0; s < S; ++s) {
-        const int64_t j = index[n * S + s];
-        if (j < 0 || j >= Z) {
-          *bad = true;
-          continue;
-        }
-        const uint16_t* __restrict__ row = reinterpret_cast<const uint16_t*>(table + j * O);
-        for (int64_t o = 0; o < O; ++o) {
-          const uint32_t bits = static_cast<uint32_t>(row[o]) << 16;
-          float v;
-          std::memcpy(&v, &bits, 4);
-          a[o] += v;
-        }
-      }
-      if (bias)
-        for (int64_t o = 0; o < O; ++o) a[o] += bias[o];
-      if (lin)
-        for (int64_t o = 0; o < O; ++o) a[o] += static_cast<float>(lin[n * O + o]);
-      for (int64_t o = 0; o < O; ++o) out[n * O + o] = static_cast<c10::BFloat16>(a[o]);
+      const L* l = lin ? lin + n * O : nullptr;
+      if (O == 256)
+        b |= onehot_sum_row<L, 256>(index + n * S, table, bias, l, out + n * O, S, Z, O, nullptr);
+      else
+        b |= onehot_sum_row<L, 0>(index + n * S, table, bias, l, out + n * O, S, Z, O, acc.data());
     }
+    if (b) *bad = true;
   });
 }
 

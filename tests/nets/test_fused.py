@@ -446,3 +446,27 @@ def test_gru_update_is_the_block_gru_step(dtype):
             fused.gru_update(gx, gru.recurrent(h), h, gru.norm.weight, gru.norm.bias, 1e-3, 8)
             is None
         )
+
+
+def test_twohot_mean_bf16_is_the_softmax_expectation():
+    from s2hwm.nets.distributions import TwoHot, twohot_bins, twohot_expectation
+
+    torch.manual_seed(8)
+    logits = (torch.randn(3, 50, 255) * 4).bfloat16()
+    logits[0, 0] = -1e4  # one bin left
+    logits[0, 0, 7] = 0.0
+    bins = twohot_bins(255)
+    got = fused.twohot_mean_bf16(logits, bins)
+    want = twohot_expectation(logits.float())
+    assert got.shape == (3, 50) and got.dtype == torch.float32
+    torch.testing.assert_close(got, want, rtol=1e-5, atol=1e-5)
+    assert got[0, 0] == bins[7]
+    torch.testing.assert_close(
+        TwoHot(logits).mean, TwoHot(logits.float()).mean, rtol=1e-5, atol=1e-4
+    )
+    lg = logits.float().requires_grad_()
+    assert fused.twohot_mean_bf16(lg, bins) is None  # float32: the ATen ops
+    lb = logits.clone().requires_grad_()
+    assert fused.twohot_mean_bf16(lb, bins) is None  # autograd wanted: the ATen ops
+    TwoHot(lb).mean.sum().backward()
+    assert lb.grad is not None

@@ -12,6 +12,8 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor
 
+from s2hwm.nets import fused
+
 TWOHOT_LOW = -20.0  # DreamerV3: bins uniform in symlog space on [-20, 20]
 TWOHOT_HIGH = 20.0
 
@@ -94,13 +96,26 @@ class TwoHot:
     """Twohot-over-symlog regression head output (reward, critic): mean = symexp(E[b])."""
 
     def __init__(self, logits: Tensor, transform: bool = True):
-        self.logits = logits.float()
+        self.raw = logits  # as the head gave them (bf16 under autocast)
+        self._logits: Tensor | None = None
         self.transform = transform  # symlog/symexp around the bins
         self._logp: Tensor | None = None  # log softmax, shared by several log_prob calls
 
     @property
+    def logits(self) -> Tensor:
+        """fp32 logits [..., K] (cast once, when first needed)."""
+        if self._logits is None:
+            self._logits = self.raw.float()
+        return self._logits
+
+    @property
     def mean(self) -> Tensor:
-        m = twohot_expectation(self.logits)
+        m = None
+        if self._logits is None:  # bf16 logits without autograd: one pass, no fp32 copy
+            bins = twohot_bins(self.raw.shape[-1], self.raw.device)
+            m = fused.twohot_mean_bf16(self.raw, bins)
+        if m is None:
+            m = twohot_expectation(self.logits)
         return symexp(m) if self.transform else m
 
     mode = mean

@@ -353,3 +353,18 @@ def gru_update(
     return extension().gru_update(
         gx.contiguous(), rec, h.contiguous(), weight, bias, float(eps), int(blocks)
     )
+
+
+def twohot_mean_bf16(logits: Tensor, bins: Tensor) -> Tensor | None:
+    """sum_k softmax(logits)_k bins_k for bf16 logits [..., K] without autograd, fp32 [...],
+    in one pass per row (no fp32 copy of the logits, no softmax tensor). None where the
+    kernel does not apply (the caller then runs the ATen ops)."""
+    if (
+        logits.device.type != "cpu"
+        or logits.dtype != torch.bfloat16
+        or (logits.requires_grad and torch.is_grad_enabled())
+        or torch.compiler.is_compiling()
+        or extension() is None
+    ):
+        return None
+    return extension().twohot_mean_bf16(logits.contiguous(), bins.float().contiguous())

@@ -727,6 +727,43 @@ torch::Tensor gru_update(torch::Tensor gx, torch::Tensor rec, torch::Tensor h, t
   return out;
 }
 
+// E[b] = sum_k softmax(l)_k b_k of rows of K bf16 logits (the twohot heads' mean), in fp32:
+// (sum_k exp(l_k - max) b_k) / sum_k exp(l_k - max), one pass per row instead of a cast,
+// a softmax and a product.
+torch::Tensor twohot_mean_bf16(torch::Tensor logits, torch::Tensor bins) {
+  TORCH_CHECK(logits.device().is_cpu() && logits.scalar_type() == at::kBFloat16 &&
+                  logits.is_contiguous() && logits.dim() >= 1,
+              "logits: contiguous bf16 CPU [..., K]");
+  const int64_t K = logits.size(-1), N = logits.numel() / K;
+  TORCH_CHECK(bins.scalar_type() == at::kFloat && bins.is_contiguous() && bins.numel() == K,
+              "bins: contiguous float [K]");
+  auto shape = logits.sizes().vec();
+  shape.pop_back();
+  auto out = torch::empty(shape, logits.options().dtype(at::kFloat));
+  const c10::BFloat16* l = logits.data_ptr<c10::BFloat16>();
+  const float* b = bins.data_ptr<float>();
+  float* o = out.data_ptr<float>();
+  at::parallel_for(0, N, 256, [&](int64_t begin, int64_t end) {
+    std::vector<float> v(K);
+    for (int64_t n = begin; n < end; ++n) {
+      const c10::BFloat16* r = l + n * K;
+      float m = -INFINITY;
+      for (int64_t k = 0; k < K; ++k) {
+        v[k] = static_cast<float>(r[k]);
+        m = std::max(m, v[k]);
+      }
+      float s = 0.0f, e = 0.0f;
+      for (int64_t k = 0; k < K; ++k) {
+        const float x = std::exp(v[k] - m);
+        s += x;
+        e += x * b[k];
+      }
+      o[n] = e / s;
+    }
+  });
+  return out;
+}
+
 }  // namespace
 
 PYBIND11_MODULE(TORCH_EXTENSION_NAME, m) {
@@ -748,5 +785,6 @@ PYBIND11_MODULE(TORCH_EXTENSION_NAME, m) {
   m.def("posterior_backward", &s2hwm_posterior::backward, "RSSM posterior loop, backward");
   m.def("onehot_linear_bf16", &onehot_linear_bf16, "one-hot gather-sum + bias + rest, to bf16");
   m.def("gru_update", &gru_update, "BlockGRU update without autograd (LayerNorm gates, fp32)");
+  m.def("twohot_mean_bf16", &twohot_mean_bf16, "softmax(logits) . bins of bf16 rows, fp32");
   m.def("onehot_weight_grad", &onehot_weight_grad, "z^T g for one-hot blocks z given by index");
 }

@@ -3,13 +3,14 @@
 // (16-64 channels: the conv maps) then spend most of their time in per-row horizontal sums
 // and in scalar bf16 conversions. Here the 16 rows' sums are reduced together by one transpose
 // tree (~3 operations per row instead of ~9), bf16 <-> fp32 conversions are vector integer
-// operations (round to nearest even, NaN -> 0x7FC0: bitwise c10::BFloat16's), exp is glibc's
-// vector expf (what the compiler calls for std::exp in the scalar loops). Same arithmetic as
-// the scalar code (fp32, two-pass variance, fp32 weight / bias partial sums flushed to fp64
-// every <= 64 rows); only the order of the additions within a row differs.
+// operations (round to nearest even, NaN -> 0x7FC0: bitwise c10::BFloat16's), and SiLU's
+// sigmoid is an inline exp polynomial and a Newton-refined reciprocal (~2 ulp; the scalar loops
+// call expf and divide). Same arithmetic otherwise (fp32, two-pass variance, fp32 weight / bias
+// partial sums flushed to fp64 every <= 64 rows); the order of the additions within a row
+// differs.
 #pragma once
 
-#if defined(__AVX512F__) && defined(__AVX512BW__) && defined(__AVX512DQ__) && defined(__linux__)
+#if defined(__AVX512F__) && defined(__AVX512BW__) && defined(__AVX512DQ__)
 #define S2HWM_AVX512 1
 #include <immintrin.h>
 
@@ -17,7 +18,6 @@
 
 #include <cstdint>
 
-extern "C" __m512 _ZGVeN16v_expf(__m512);  // glibc libmvec (>= 2.22), the AVX-512 expf
 
 namespace s2hwm_avx512 {
 
@@ -58,10 +58,38 @@ inline __m512 row_sums(__m512* a) {
   return _mm512_permutexvar_ps(order, s);
 }
 
-inline __m512 silu(__m512 z) {
-  const __m512 one = _mm512_set1_ps(1.0f);
-  return _mm512_div_ps(z, _mm512_add_ps(one, _ZGVeN16v_expf(_mm512_sub_ps(_mm512_setzero_ps(), z))));
+// exp(x) for x in [-87, 87] (callers clamp): x = n ln2 + r, |r| <= ln2 / 2, e^r by its
+// degree-7 Taylor polynomial (truncation < 3e-9 relative), times 2^n by scalef: within ~2 ulp
+// of expf, without the call and special cases of glibc's vector expf.
+inline __m512 exp_clamped(__m512 x) {
+  const __m512 n = _mm512_roundscale_ps(_mm512_mul_ps(x, _mm512_set1_ps(1.44269504088896341f)),
+                                        _MM_FROUND_TO_NEAREST_INT | _MM_FROUND_NO_EXC);
+  __m512 r = _mm512_fnmadd_ps(n, _mm512_set1_ps(0.693145751953125f), x);  // ln2, hi part
+  r = _mm512_fnmadd_ps(n, _mm512_set1_ps(1.428606765330187045e-06f), r);   // and lo part
+  __m512 p = _mm512_set1_ps(1.0f / 5040);
+  p = _mm512_fmadd_ps(p, r, _mm512_set1_ps(1.0f / 720));
+  p = _mm512_fmadd_ps(p, r, _mm512_set1_ps(1.0f / 120));
+  p = _mm512_fmadd_ps(p, r, _mm512_set1_ps(1.0f / 24));
+  p = _mm512_fmadd_ps(p, r, _mm512_set1_ps(1.0f / 6));
+  p = _mm512_fmadd_ps(p, r, _mm512_set1_ps(0.5f));
+  p = _mm512_fmadd_ps(p, r, _mm512_set1_ps(1.0f));
+  p = _mm512_fmadd_ps(p, r, _mm512_set1_ps(1.0f));
+  return _mm512_scalef_ps(p, n);
 }
+
+// sigmoid(z) = 1 / (1 + e^-z): the reciprocal by its 14-bit estimate and one Newton step
+// (~1 ulp); e^-z clamped at e^87, where sigmoid is below 1e-37 anyway.
+inline __m512 sigmoid(__m512 z) {
+  const __m512 one = _mm512_set1_ps(1.0f);
+  const __m512 x = _mm512_min_ps(_mm512_max_ps(_mm512_sub_ps(_mm512_setzero_ps(), z),
+                                               _mm512_set1_ps(-87.0f)),
+                                 _mm512_set1_ps(87.0f));
+  const __m512 y = _mm512_add_ps(one, exp_clamped(x));
+  const __m512 r = _mm512_rcp14_ps(y);
+  return _mm512_mul_ps(r, _mm512_fnmadd_ps(y, r, _mm512_set1_ps(2.0f)));
+}
+
+inline __m512 silu(__m512 z) { return _mm512_mul_ps(z, sigmoid(z)); }
 
 // Forward of rows [i0, i0 + 16): y, mean, rstd. buf: 16 * C floats.
 template <typename T, int K>
@@ -132,8 +160,7 @@ inline void backward_block(const T* __restrict__ x, const T* __restrict__ gy,
       const __m512 wk = _mm512_loadu_ps(w + 16 * k);
       if (act) {
         const __m512 z = _mm512_fmadd_ps(h, wk, _mm512_loadu_ps(b + 16 * k));
-        const __m512 e = _ZGVeN16v_expf(_mm512_sub_ps(_mm512_setzero_ps(), z));
-        const __m512 sg = _mm512_div_ps(one, _mm512_add_ps(one, e));
+        const __m512 sg = sigmoid(z);
         // g *= sg * (1 + z * (1 - sg))
         g = _mm512_mul_ps(g, _mm512_mul_ps(sg, _mm512_fmadd_ps(z, _mm512_sub_ps(one, sg), one)));
       }

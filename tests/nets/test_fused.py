@@ -470,3 +470,22 @@ def test_twohot_mean_bf16_is_the_softmax_expectation():
     assert fused.twohot_mean_bf16(lb, bins) is None  # autograd wanted: the ATen ops
     TwoHot(lb).mean.sum().backward()
     assert lb.grad is not None
+
+
+@pytest.mark.skipif(
+    fused.extension() is None or not fused.extension().has_simd, reason="no AVX-512 build"
+)
+def test_simd_silu_holds_over_the_whole_range():
+    """The AVX-512 blocks' SiLU (inline exp, refined reciprocal) against F.silu for
+    pre-activations out to +-200 (exp clamped), fp32, forward and backward."""
+    torch.manual_seed(9)
+    x = torch.randn(4096, 16)
+    w, b = torch.full((16,), 60.0), torch.linspace(-40, 40, 16)
+    g = torch.randn(4096, 16)
+    got = _grads(lambda x, w, b: fused.layer_norm_act(x, w, b, 1e-3, True), x, w, b, g)
+    want = _grads(lambda x, w, b: F.silu(F.layer_norm(x, (16,), w, b, 1e-3)), x, w, b, g)
+    z = F.layer_norm(x, (16,), w, b, 1e-3)
+    assert z.abs().max() > 150
+    torch.testing.assert_close(got[0], want[0], rtol=1e-5, atol=1e-5)
+    torch.testing.assert_close(got[1], want[1], rtol=1e-4, atol=1e-4)
+    assert torch.isfinite(got[1]).all()

@@ -1,6 +1,8 @@
-"""Fused CPU kernels (a small C++ extension): LayerNorm + SiLU (conv stacks; bf16 MLP layers
-from 1024 rows), the image loss (also on the decoder's phase layout), image preprocessing, and
-the weight gradient of one-hot inputs.
+"""Fused CPU kernels (a small C++ extension, csrc/): LayerNorm + SiLU (conv stacks; bf16 MLP
+layers from 1024 rows; AVX-512 blocks of 16 rows where compiled), the image loss (also on the
+decoder's phase layout), image preprocessing, the weight gradient of one-hot inputs, bf16
+first layers on one-hot inputs, imagination's prior sample, GRU update and twohot mean, and
+the posterior loop of world_model/observe_loop.py.
 
 `layer_norm_act(x, weight, bias, eps, silu)` = silu(F.layer_norm(x, (C,), weight, bias, eps))
 (or the LayerNorm alone with silu=False) over the last axis of a contiguous [..., C] tensor.

@@ -283,7 +283,7 @@ class RSSM(nn.Module):
         resets = is_first.any(1).tolist()  # one host read; steps without resets skip the masks
         # The loop's matmuls have B rows: bf16 would not speed them up but would add a cast per
         # input, so the loop runs in fp32 even under bf16 autocast (same maths, more precise).
-        if observe_loop.applies(self, embed, sample):  # the same loop as one C++ node
+        if observe_loop.applies(self, embed, sample):  # the loop as one C++ autograd node
             with torch.autocast(embed.device.type, enabled=False):
                 hs, zs, raws = observe_loop.posterior_loop(
                     self, e_proj.float(), a_proj.float(), keep, resets, noise, h, z

@@ -65,11 +65,6 @@ def extension():
     return _EXT
 
 
-def _runs_on(x: Tensor) -> bool:
-    """Whether the kernels can take x: a CPU tensor, outside torch.compile, extension built."""
-    return x.device.type == "cpu" and not torch.compiler.is_compiling() and extension() is not None
-
-
 class _LayerNormAct(torch.autograd.Function):
     @staticmethod
     def forward(ctx, x: Tensor, weight: Tensor, bias: Tensor, eps: float, silu: bool):
@@ -90,12 +85,14 @@ class _LayerNormAct(torch.autograd.Function):
 
 def can_fuse(x: Tensor, weight: Tensor) -> bool:
     return (
-        x.dtype in (torch.float32, torch.bfloat16)
+        x.device.type == "cpu"
+        and x.dtype in (torch.float32, torch.bfloat16)
         and weight.dtype == torch.float32
         and x.shape[-1] == weight.numel()
         and x.is_contiguous()
         and not torch.jit.is_scripting()
-        and _runs_on(x)
+        and not torch.compiler.is_compiling()
+        and extension() is not None
     )
 
 
@@ -142,12 +139,14 @@ def squared_error_sum(pred: Tensor, target: Tensor) -> Tensor:
     buffer and no cast back to bf16. Falls back to ATen where the kernel does not apply.
     """
     if (
-        pred.dtype in (torch.float32, torch.bfloat16)
+        pred.device.type == "cpu"
+        and pred.dtype in (torch.float32, torch.bfloat16)
         and target.dtype == torch.float32
         and pred.shape == target.shape
         and pred.stride() == target.stride()
         and not target.requires_grad
-        and _runs_on(pred)
+        and not torch.compiler.is_compiling()
+        and extension() is not None
     ):
         return _SquaredError.apply(pred, target, False)
     return F.mse_loss(pred.float(), target, reduction="sum")
@@ -157,11 +156,13 @@ def can_fuse_phases(target: Tensor) -> bool:
     """Whether `squared_error_phases` can run for this image target: float32 channels-last on
     CPU, with the extension built (callers then compute the decoder's phases, not its image)."""
     return (
-        target.dtype == torch.float32
+        target.device.type == "cpu"
+        and target.dtype == torch.float32
         and target.dim() == 4
         and not target.requires_grad
         and target.is_contiguous(memory_format=torch.channels_last)
-        and _runs_on(target)
+        and not torch.compiler.is_compiling()
+        and extension() is not None
     )
 
 
@@ -213,10 +214,12 @@ def pixels_time_major(obs: Tensor, bf16: bool) -> tuple[Tensor, Tensor] | None:
     None where the kernel does not apply (the caller then runs the ATen ops).
     """
     if (
-        obs.dtype != torch.uint8
+        obs.device.type != "cpu"
+        or obs.dtype != torch.uint8
         or obs.dim() != 5
         or obs[0, 0].stride() != (obs.shape[3] * obs.shape[4], obs.shape[4], 1)
-        or not _runs_on(obs)
+        or torch.compiler.is_compiling()
+        or extension() is None
     ):
         return None
     empty = torch.empty(0, dtype=torch.bfloat16)
@@ -232,7 +235,12 @@ def onehot_weight_grad(index: Tensor, grad: Tensor, size: int) -> Tensor | None:
     [size, N] x [N, O] product (~8 GFLOP for the critic's 15360 imagined states and z = 32
     one-hots of 32). None where the kernel does not apply (the caller then runs the GEMM).
     """
-    if grad.dtype not in (torch.float32, torch.bfloat16) or not _runs_on(index):
+    if (
+        index.device.type != "cpu"
+        or grad.dtype not in (torch.float32, torch.bfloat16)
+        or torch.compiler.is_compiling()
+        or extension() is None
+    ):
         return None
     return extension().onehot_weight_grad(
         index.reshape(-1, index.shape[-1]).contiguous(),
@@ -254,12 +262,14 @@ def unimix_cdf_onehot(
     writing nothing, where the kernel does not apply (the caller then runs the ATen ops).
     """
     if (
-        logits.dtype not in (torch.float32, torch.bfloat16)
+        logits.device.type != "cpu"
+        or logits.dtype not in (torch.float32, torch.bfloat16)
         or noise.dtype != torch.float32
         or onehot.dtype != torch.float32
         or onehot.stride(-1) != 1
         or not index.is_contiguous()
-        or not _runs_on(logits)
+        or torch.compiler.is_compiling()
+        or extension() is None
     ):
         return False
     extension().unimix_cdf_onehot(logits.contiguous(), noise.contiguous(), unimix, onehot, index)
@@ -273,6 +283,7 @@ class _OneHotLinearBF16(torch.autograd.Function):
         ctx.Z, ctx.has_bias, ctx.has_lin = weight_z.shape[1], bias is not None, lin is not None
         ctx.lin_dtype = lin.dtype if lin is not None else None
         table = weight_z.detach().t().to(torch.bfloat16).contiguous()  # [Z, O], as autocast
+
         empty = torch.empty(0)
         return extension().onehot_linear_bf16(
             index,
@@ -304,15 +315,18 @@ def onehot_linear_bf16(
     index: int64 [N, S] (flat positions of the ones in z [N, Z]); weight_z: [O, Z] float32;
     bias: [O] float32 or None; lin: [N, O] (the product of the layer's other inputs) or None
     -> bf16 [N, O]: what the layer gives under bf16 autocast (bf16 weights, fp32 sums, one
-    rounding), with gradients into weight_z (row additions at the one-hot positions), bias and
-    lin. None where the kernel does not apply (the caller then runs the ATen ops).
+    rounding), with
+    gradients into weight_z (row additions at the one-hot positions), bias and lin. None where
+    the kernel does not apply (the caller then runs the ATen ops).
     """
     if (
-        index.dim() != 2
+        index.device.type != "cpu"
+        or index.dim() != 2
         or weight_z.dtype != torch.float32
         or (bias is not None and bias.dtype != torch.float32)
         or (lin is not None and lin.dtype not in (torch.float32, torch.bfloat16))
-        or not _runs_on(index)
+        or torch.compiler.is_compiling()
+        or extension() is None
     ):
         return None
     return _OneHotLinearBF16.apply(index.contiguous(), weight_z, bias, lin)
@@ -329,11 +343,13 @@ def gru_update(
     u = sigmoid(g_2 - 1), h' = lerp(h, c, u). None where the kernel does not apply.
     """
     if (
-        h.dtype != torch.float32
+        h.device.type != "cpu"
+        or h.dtype != torch.float32
         or gx.dtype not in (torch.float32, torch.bfloat16)
         or rec.dtype != gx.dtype
         or torch.is_grad_enabled()
-        or not _runs_on(h)
+        or torch.compiler.is_compiling()
+        or extension() is None
     ):
         return None
     return extension().gru_update(
@@ -346,9 +362,11 @@ def twohot_mean_bf16(logits: Tensor, bins: Tensor) -> Tensor | None:
     in one pass per row (no fp32 copy of the logits, no softmax tensor). None where the
     kernel does not apply (the caller then runs the ATen ops)."""
     if (
-        logits.dtype != torch.bfloat16
+        logits.device.type != "cpu"
+        or logits.dtype != torch.bfloat16
         or (logits.requires_grad and torch.is_grad_enabled())
-        or not _runs_on(logits)
+        or torch.compiler.is_compiling()
+        or extension() is None
     ):
         return None
     return extension().twohot_mean_bf16(logits.contiguous(), bins.float().contiguous())

@@ -504,20 +504,6 @@ torch::Tensor onehot_weight_grad(torch::Tensor index, torch::Tensor g, int64_t Z
   return chunks == 1 ? buf[0] : buf.sum(0);
 }
 
-// p = softmax(l) over one row of K logits, in fp32 (the imagination and posterior samplers).
-template <typename T>
-inline void softmax_row(const T* __restrict__ l, float* __restrict__ p, int64_t K) {
-  float m = -INFINITY;
-  for (int64_t k = 0; k < K; ++k) m = std::max(m, static_cast<float>(l[k]));
-  float sum = 0.0f;
-  for (int64_t k = 0; k < K; ++k) {
-    p[k] = std::exp(static_cast<float>(l[k]) - m);
-    sum += p[k];
-  }
-  const float inv = 1.0f / sum;
-  for (int64_t k = 0; k < K; ++k) p[k] *= inv;
-}
-
 // The imagination step's prior sample (nets.distributions: unimix_probs + cdf_index, then the
 // one-hot written into the feature buffer), one pass per row of K logits: p = softmax(l),
 // q = u / K + (1 - u) p, F = cumsum(q) (double accumulation rounded to float, as ATen's CPU
@@ -536,9 +522,17 @@ void unimix_cdf_rows(const T* __restrict__ logits, const float* __restrict__ noi
     const float mix = unimix / static_cast<float>(K), keep = 1.0f - unimix;
     for (int64_t n = begin; n < end; ++n) {
       for (int64_t s = 0; s < S; ++s) {
+        const T* __restrict__ l = logits + (n * S + s) * K;
         float* __restrict__ e = q.data() + s * K;
-        softmax_row(logits + (n * S + s) * K, e, K);
-        for (int64_t k = 0; k < K; ++k) e[k] = mix + keep * e[k];
+        float m = -INFINITY;
+        for (int64_t k = 0; k < K; ++k) m = std::max(m, static_cast<float>(l[k]));
+        float sum = 0.0f;
+        for (int64_t k = 0; k < K; ++k) {
+          e[k] = std::exp(static_cast<float>(l[k]) - m);
+          sum += e[k];
+        }
+        const float inv = 1.0f / sum;
+        for (int64_t k = 0; k < K; ++k) e[k] = mix + keep * (e[k] * inv);
       }
       for (int64_t s = 0; s < S; ++s)
         for (int64_t k = 0; k < K; ++k) qt[k * S + s] = q[s * K + k];
@@ -596,9 +590,13 @@ void unimix_cdf_onehot(torch::Tensor logits, torch::Tensor noise, double unimix,
 // A linear layer's output for inputs [z, rest] with z made of one-hot blocks (nets.layers.
 // sparse_linear under bf16 autocast): out[n] = sum_s table[index[n, s]] + bias + lin[n], the
 // gather-sum of the bf16 weights (as autocast casts them for the dense product), the bias and
-// the rest's product `lin` (float or bf16) summed in fp32 and rounded once to bf16. Replaces
-// embedding_bag, two adds of mixed dtypes (fp32 + bf16: ATen's slow casting loop) and the cast.
-//
+// the rest's product `lin` (float or bf16) summed in fp32 and rounded once to bf16. Replaces embedding_bag, two adds of mixed dtypes (fp32 + bf16:
+// ATen's slow casting loop) and the cast.
+template <typename L>
+inline float lin_value(const L* lin, int64_t i) {
+  return static_cast<float>(lin[i]);
+}
+
 // One output row: the fp32 sum of S bf16 table rows + bias + lin, rounded to bf16. OO > 0: the
 // row length as a constant (the accumulator stays in registers; 256 = 16 AVX-512 vectors).
 template <typename L, int64_t OO>
@@ -612,7 +610,7 @@ inline bool onehot_sum_row(const int64_t* __restrict__ idx, const c10::BFloat16*
   bool bad = false;
   for (int64_t o = 0; o < O; ++o) a[o] = bias ? bias[o] : 0.0f;
   if (lin)
-    for (int64_t o = 0; o < O; ++o) a[o] += static_cast<float>(lin[o]);
+    for (int64_t o = 0; o < O; ++o) a[o] += lin_value(lin, o);
   for (int64_t s = 0; s < S; ++s) {
     const int64_t j = idx[s];
     if (j < 0 || j >= Z) {
@@ -700,15 +698,17 @@ inline void ln_forward_rows(const float* x, const float* w, const float* b, floa
 // One BlockGRU update without autograd (imagination): pre = gx + rec (rounded to bf16 when
 // both are bf16, as their ATen sum), gates = LN(pre) in fp32, then posterior_loop.h's
 // gru_forward: r = sigmoid(g_0), c = tanh(r g_1), u = sigmoid(g_2 - 1), h' = lerp(h, c, u).
-// gx, rec: [N, 3D] float or bf16; h: [N, D] float -> h' [N, D] float.
+// gx, rec: [N, 3D] float or bf16 (rec may be empty); h: [N, D] float -> h' [N, D] float.
 torch::Tensor gru_update(torch::Tensor gx, torch::Tensor rec, torch::Tensor h, torch::Tensor w,
                          torch::Tensor b, double eps, int64_t blocks) {
   const int64_t N = h.size(0), D = h.size(1), G3 = 3 * D;
   TORCH_CHECK(h.scalar_type() == at::kFloat && h.is_contiguous() && h.dim() == 2, "h: float [N, D]");
   TORCH_CHECK(gx.sizes() == at::IntArrayRef({N, G3}) && gx.is_contiguous(), "gx: [N, 3D]");
-  TORCH_CHECK(rec.sizes() == gx.sizes() && rec.scalar_type() == gx.scalar_type(), "rec: like gx");
+  TORCH_CHECK(rec.numel() == 0 || (rec.sizes() == gx.sizes() && rec.scalar_type() == gx.scalar_type()),
+              "rec: empty or like gx");
   TORCH_CHECK(w.numel() == G3 && b.numel() == G3 && D % blocks == 0, "w, b: [3D]; D % blocks");
-  const torch::Tensor pre = (gx + rec).to(at::kFloat).contiguous();
+  torch::Tensor pre = rec.numel() ? (gx + rec.contiguous()).to(at::kFloat) : gx.to(at::kFloat);
+  pre = pre.contiguous();
   auto gates = torch::empty_like(pre), out = torch::empty_like(h);
   auto stats = torch::empty({2, N}, h.options());
   ln_forward_rows(pre.data_ptr<float>(), w.data_ptr<float>(), b.data_ptr<float>(),

@@ -18,6 +18,7 @@
 
 #include <cstdint>
 
+
 namespace s2hwm_avx512 {
 
 inline __m512 load(const float* p) { return _mm512_loadu_ps(p); }

@@ -45,17 +45,26 @@ inline void gru_forward(const float* __restrict__ gates, const float* __restrict
 }
 
 // The posterior sample of rows of K logits (RSSM._sample, nets.distributions): soft =
-// softmax(raw) (ln_act.cpp's softmax_row), q = mix + keep soft, F = cumsum(q) (double accumulation, as ATen's CPU
+// softmax(raw), q = mix + keep soft, F = cumsum(q) (double accumulation, as ATen's CPU
 // cumsum), k = min(#{j : F_j <= u}, K - 1); z = one-hot(k).
 inline void sample_forward(const float* __restrict__ raw, const float* __restrict__ noise,
                            float mix, float keep, float* __restrict__ soft, float* __restrict__ z,
                            int64_t rows, int64_t K) {
   for (int64_t r = 0; r < rows; ++r) {
+    const float* l = raw + r * K;
     float* p = soft + r * K;
-    softmax_row(raw + r * K, p, K);
+    float m = -INFINITY;
+    for (int64_t k = 0; k < K; ++k) m = std::max(m, l[k]);
+    float sum = 0.0f;
+    for (int64_t k = 0; k < K; ++k) {
+      p[k] = std::exp(l[k] - m);
+      sum += p[k];
+    }
+    const float inv = 1.0f / sum;
     double acc = 0.0;
     int64_t count = 0;
     for (int64_t k = 0; k < K; ++k) {
+      p[k] *= inv;
       acc += static_cast<double>(mix + keep * p[k]);
       count += static_cast<float>(acc) <= noise[r];
     }
@@ -80,6 +89,8 @@ inline std::vector<Tensor> forward(Tensor e_proj, Tensor a_proj, Tensor keep,
   const int64_t Z = S * K, d = D / blocks;
   TORCH_CHECK(static_cast<int64_t>(resets.size()) == T, "resets: one flag per step");
   const Tensor WzT = Wz.t(), WiT = Wi.t(), WphT = Wph.t(), WpoT = Wpo.t();
+  const Tensor classes = at::arange(K, h0.options().dtype(at::kLong));
+  const Tensor mix = at::scalar_tensor(unimix / K, h0.options());
   const auto opts = h0.options();
   const int64_t width[NSAVED] = {Z, D, H, 1, 1, H, 3 * D, 1, 1, 3 * D, D, D, D, H, 1, 1, H, Z};
   std::vector<Tensor> sv(NSAVED);
@@ -118,7 +129,8 @@ inline std::vector<Tensor> forward(Tensor e_proj, Tensor a_proj, Tensor keep,
     Tensor raw = raws[t];
     at::addmm_out(raw, bpo, y, WpoT);
     z = zs[t];
-    sample_forward(f(raw), f(noise[t]), fmix, fkeep, f(sv[SOFT][t]), f(z), B * S, K);
+    sample_forward(f(raw), f(noise[t]), fmix, unimix > 0 ? fkeep : 1.0f, f(sv[SOFT][t]), f(z),
+                   B * S, K);
   }
   std::vector<Tensor> out = {hs, zs, raws};
   out.insert(out.end(), sv.begin(), sv.end());
@@ -168,9 +180,9 @@ inline void gru_backward(const float* __restrict__ g_h, const float* __restrict_
 // Gradients of `forward`'s outputs (dhs, dzs, draws: [T, B, ...], zeros where unused; hs: its
 // output h_t) ->
 // {d e_proj, d a_proj, d h0, d z0, dWz, dw1, db1, dWi, dbi (or empty), dR, dw2, db2, dWph, dw3,
-// db3, dWpo, dbpo}. Per step: five [B, .] GEMMs for the inputs' gradients and five row loops (the
-// sample, the gates, and the three LayerNorms by ln_act.cpp's kernels, their weight / bias
-// gradients summed in fp64 over all steps); the weight gradients after the loop.
+// db3, dWpo, dbpo}. Per step: five [B, .] GEMMs for the inputs' gradients and four loops (the
+// sample, the two LayerNorm + SiLU and the gates' LayerNorm: ln_act.cpp's row kernels, their
+// weight / bias gradients summed in fp64 over all steps); the weight gradients after the loop.
 inline std::vector<Tensor> backward(Tensor dhs, Tensor dzs, Tensor draws, Tensor hs, std::vector<Tensor> sv,
                                     Tensor keep, std::vector<bool> resets, std::vector<Tensor> W,
                                     int64_t S, int64_t K, int64_t blocks, double unimix) {
@@ -184,10 +196,11 @@ inline std::vector<Tensor> backward(Tensor dhs, Tensor dzs, Tensor draws, Tensor
          DPRE2 = at::empty({T, B, 3 * D}, opts), DPRE1 = at::empty({T, B, H}, opts);
   Tensor acc = at::zeros({6, 3 * D}, opts.dtype(at::kDouble));  // dw1 db1 dw2 db2 dw3 db3
   double* ac = acc.data_ptr<double>();
-  Tensor g_gates = at::empty({B, 3 * D}, opts), g_hin = at::empty({B, D}, opts);
+  Tensor g_gates = at::empty({B, 3 * D}, opts), g_ln = at::empty({B, H}, opts),
+         g_hin = at::empty({B, D}, opts);
   Tensor dh = at::zeros({B, D}, opts), dz = at::zeros({B, Z}, opts);
   const Tensor RT = R.t();
-  const float mixkeep = static_cast<float>(1.0 - unimix);
+  const float mixkeep = unimix > 0 ? static_cast<float>(1.0 - unimix) : 1.0f;
   auto f = [](const Tensor& x) { return x.data_ptr<float>(); };
   for (int64_t t = T - 1; t >= 0; --t) {
     auto at_t = [&](int i) { return sv[i][t]; };

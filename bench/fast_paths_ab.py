@@ -22,7 +22,9 @@ The paths (all on by default in the package):
   gather-sum + bias + product kernel with a bf16 output (fused.onehot_linear_bf16) vs
   embedding_bag, fp32 + bf16 adds and casts;
 - gru_update (session 7): imagination's GRU gates and update (no context) as one kernel
-  (fused.gru_update) vs the ATen ops.
+  (fused.gru_update) vs the ATen ops;
+- table_cache (session 8): the bf16 copies of one-hot first-layer weights reused while the
+  weights are unchanged (fused.bf16_table) vs a cast per call.
 Not switchable here (no alternative code path kept): the posterior loop's row loops (its
 first version ran ATen ops), the single bf16 cast of h_t per imagination step (bitwise the
 same rollout).
@@ -56,6 +58,7 @@ ON = {
     "observe_loop": (observe_loop, "applies", observe_loop.applies),
     "onehot_bf16": (fused, "onehot_linear_bf16", fused.onehot_linear_bf16),
     "gru_update": (fused, "gru_update", fused.gru_update),
+    "table_cache": (fused, "CACHE_BF16_TABLES", True),
 }
 OFF = {
     "norm_act": 10**12,
@@ -66,6 +69,7 @@ OFF = {
     "observe_loop": lambda *args: False,
     "onehot_bf16": lambda *args: None,
     "gru_update": lambda *args: None,
+    "table_cache": False,
 }
 
 

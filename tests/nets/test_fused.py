@@ -398,6 +398,38 @@ def test_onehot_linear_bf16_is_the_autocast_layer(with_bias, lin_dtype):
         fused.onehot_linear_bf16(index + S * K, w, b, lin)
 
 
+def test_bf16_tables_follow_every_in_place_weight_change():
+    """fused.bf16_table caches the bf16 copy of a one-hot layer's weights: an optimiser step,
+    an EMA lerp or load_state_dict must each give the new weights' table, never the old one."""
+    torch.manual_seed(7)
+    N, S, K, O = 64, 4, 8, 16
+    index = torch.randint(0, K, (N, S)) + torch.arange(S) * K
+    lin = torch.nn.Linear(S * K + 3, O)
+    w = lin.weight[:, : S * K]  # a view, as sparse_linear passes it
+
+    def fresh():
+        return w.detach().t().to(torch.bfloat16).contiguous()
+
+    assert torch.equal(fused.bf16_table(w), fresh())
+    assert fused.bf16_table(w) is fused.bf16_table(w)  # reused while unchanged
+    out0 = fused.onehot_linear_bf16(index, w, None, None)
+    opt = torch.optim.Adam(lin.parameters(), lr=0.1)
+    out0.float().sum().backward()
+    opt.step()
+    assert torch.equal(fused.bf16_table(w), fresh())
+    other = torch.nn.Linear(S * K + 3, O)
+    with torch.no_grad():
+        torch._foreach_lerp_([lin.weight], [other.weight], 0.5)
+    assert torch.equal(fused.bf16_table(w), fresh())
+    lin.load_state_dict(other.state_dict())
+    assert torch.equal(fused.bf16_table(w), fresh())
+    out1 = fused.onehot_linear_bf16(index, w, None, None)
+    z = torch.zeros(N, S * K).scatter_(1, index, 1.0)
+    ref = (z @ other.weight[:, : S * K].detach().bfloat16().float().t()).bfloat16()
+    torch.testing.assert_close(out1.float(), ref.float(), rtol=8e-3, atol=1e-2)
+    assert not torch.equal(out0, out1)
+
+
 def test_sparse_linear_uses_the_bf16_kernel_only_under_bf16_autocast(monkeypatch):
     from s2hwm.nets.layers import MLP
 
@@ -439,8 +471,13 @@ def test_gru_update_is_the_block_gru_step(dtype):
         direct = fused.gru_update(
             gx, gru.recurrent(h), h, gru.norm.weight, gru.norm.bias, gru.norm.eps, 8
         )
+    # the step passes the block product's [G, N, 3d] layout; [N, 3D] gives the same bits
     assert got.dtype == torch.float32 and torch.equal(got, direct)
     torch.testing.assert_close(got, want, rtol=1e-5, atol=1e-5)
+    with torch.no_grad(), torch.autocast("cpu", torch.bfloat16, enabled=dtype == torch.bfloat16):
+        blocks = gru.recurrent_blocks(h)
+    with torch.no_grad(), pytest.raises(RuntimeError, match="rec"):
+        fused.gru_update(gx, blocks[:, 1:], h, gru.norm.weight, gru.norm.bias, 1e-3, 8)
     with torch.enable_grad():  # autograd on: the ATen ops
         assert (
             fused.gru_update(gx, gru.recurrent(h), h, gru.norm.weight, gru.norm.bias, 1e-3, 8)

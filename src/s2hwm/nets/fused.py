@@ -276,13 +276,42 @@ def unimix_cdf_onehot(
     return True
 
 
+# bf16 [Z, O] copies of one-hot first-layer weights, reused while the weights are unchanged
+# (autocast caches its weight casts the same way, within one autocast region). Keyed by the
+# weight's memory, layout and version counter: every in-place change of a parameter (optimiser
+# steps, the slow critic's EMA, load_state_dict) bumps the version, so the key changes; writes
+# that do not (through `.data`, or inside torch.inference_mode) would not be seen, and no code
+# here changes weights that way. The entry holds the weight, so its memory is not reused.
+CACHE_BF16_TABLES = True
+_TABLES: dict[tuple, tuple[Tensor, Tensor]] = {}
+_TABLES_MAX = 32
+
+
+def bf16_table(weight_z: Tensor) -> Tensor:
+    """weight_z [O, Z] float32 -> its transpose in bf16 [Z, O], contiguous (cached)."""
+    if not CACHE_BF16_TABLES:
+        return weight_z.detach().t().to(torch.bfloat16).contiguous()
+    key = (weight_z.data_ptr(), tuple(weight_z.shape), weight_z.stride(), weight_z._version)
+    hit = _TABLES.get(key)
+    if hit is not None:
+        return hit[1]
+    table = weight_z.detach().to(torch.bfloat16).t().contiguous()  # the same values
+    stale = [k for k in _TABLES if k[:3] == key[:3]]  # older versions of this weight
+    for k in stale:
+        del _TABLES[k]
+    if len(_TABLES) >= _TABLES_MAX:
+        _TABLES.pop(next(iter(_TABLES)))
+    _TABLES[key] = (weight_z, table)
+    return table
+
+
 class _OneHotLinearBF16(torch.autograd.Function):
     @staticmethod
     def forward(ctx, index: Tensor, weight_z: Tensor, bias, lin):
         ctx.save_for_backward(index)
         ctx.Z, ctx.has_bias, ctx.has_lin = weight_z.shape[1], bias is not None, lin is not None
         ctx.lin_dtype = lin.dtype if lin is not None else None
-        table = weight_z.detach().t().to(torch.bfloat16).contiguous()  # [Z, O], as autocast
+        table = bf16_table(weight_z)  # [Z, O], the weights autocast would use
 
         empty = torch.empty(0)
         return extension().onehot_linear_bf16(
@@ -337,8 +366,8 @@ def gru_update(
 ) -> Tensor | None:
     """BlockGRU.step's update without autograd, in one pass after the products (CPU).
 
-    gx = W_x x and rec = blockdiag(U) h: [N, 3D] (float32, or both bf16 under autocast; their
-    sum rounded as ATen's); h: float32 [N, D]; weight, bias: the gates' LayerNorm [3D] ->
+    gx = W_x x [N, 3D] and rec = blockdiag(U) h, [N, 3D] or the block product's [G, N, 3D / G]
+    (float32, or both bf16 under autocast; their sum rounded as ATen's); h: float32 [N, D]; weight, bias: the gates' LayerNorm [3D] ->
     h' [N, D] float32: LayerNorm (fp32) of gx + rec, r = sigmoid(g_0), c = tanh(r g_1),
     u = sigmoid(g_2 - 1), h' = lerp(h, c, u). None where the kernel does not apply.
     """

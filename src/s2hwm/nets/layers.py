@@ -529,8 +529,12 @@ class BlockGRU(nn.Module):
     def recurrent(self, h: Tensor) -> Tensor:
         """blockdiag(U) h: [N, D] -> [N, 3D] (block-major gate layout)."""
         n = h.shape[0]
-        hb = h.reshape(n, self.blocks, self.bsize).transpose(0, 1)  # [G, N, d]
-        return torch.bmm(hb, self.rec).transpose(0, 1).reshape(n, 3 * self.deter)
+        return self.recurrent_blocks(h).transpose(0, 1).reshape(n, 3 * self.deter)
+
+    def recurrent_blocks(self, h: Tensor) -> Tensor:
+        """blockdiag(U) h as the block product gives it: [N, D] -> [G, N, 3d]."""
+        hb = h.reshape(h.shape[0], self.blocks, self.bsize).transpose(0, 1)  # [G, N, d]
+        return torch.bmm(hb, self.rec)
 
     def dense_recurrent(self) -> Tensor:
         """blockdiag(U_1, ..., U_G) as one [D, 3D] matrix (exact zeros off the blocks).
@@ -560,7 +564,7 @@ class BlockGRU(nn.Module):
         if fused_update and rec_dense is None and self.norm.kind == "layer":
             out = fused.gru_update(
                 gx,
-                self.recurrent(hr),
+                self.recurrent_blocks(hr),
                 h,
                 self.norm.weight,
                 self.norm.bias,

@@ -12,6 +12,7 @@
 #include <algorithm>
 #include <cmath>
 #include <cstring>
+#include <type_traits>
 #include <vector>
 
 namespace {
@@ -695,20 +696,70 @@ inline void ln_forward_rows(const float* x, const float* w, const float* b, floa
 
 #include "posterior_loop.h"
 
+// pre[n, g 3d + j] = gx[n, g 3d + j] + rec[g, n, j] in fp32, the sum rounded to T first (as
+// ATen's add of two T tensors); rec in the block-major layout of the block product (bmm).
+template <typename T>
+void gru_pre_rows(const T* gx, const T* rec, float* pre, int64_t N, int64_t G, int64_t d3) {
+  const int64_t G3 = G * d3;
+  at::parallel_for(0, N, 64, [&](int64_t begin, int64_t end) {
+    for (int64_t n = begin; n < end; ++n) {
+      const T* a = gx + n * G3;
+      float* o = pre + n * G3;
+      for (int64_t g = 0; g < G; ++g) {
+        const T* r = rec + (g * N + n) * d3;
+        int64_t j0 = 0;
+#ifdef S2HWM_AVX512
+        for (; j0 + 16 <= d3; j0 += 16) {  // the same bits, 16 at a time
+          const __m512 v = _mm512_add_ps(s2hwm_avx512::load(a + g * d3 + j0),
+                                         s2hwm_avx512::load(r + j0));
+          if constexpr (std::is_same_v<T, float>) {
+            s2hwm_avx512::store(o + g * d3 + j0, v);
+          } else {
+            alignas(64) T tmp[16];
+            s2hwm_avx512::store(tmp, v);
+            s2hwm_avx512::store(o + g * d3 + j0, s2hwm_avx512::load(tmp));
+          }
+        }
+#endif
+        for (int64_t j = j0; j < d3; ++j)
+          o[g * d3 + j] = static_cast<float>(static_cast<T>(
+              static_cast<float>(a[g * d3 + j]) + static_cast<float>(r[j])));
+      }
+    }
+  });
+}
+
 // One BlockGRU update without autograd (imagination): pre = gx + rec (rounded to bf16 when
 // both are bf16, as their ATen sum), gates = LN(pre) in fp32, then posterior_loop.h's
 // gru_forward: r = sigmoid(g_0), c = tanh(r g_1), u = sigmoid(g_2 - 1), h' = lerp(h, c, u).
-// gx, rec: [N, 3D] float or bf16 (rec may be empty); h: [N, D] float -> h' [N, D] float.
+// gx: [N, 3D] float or bf16; rec: like gx, or its blocks [G, N, 3d] as the block product
+// gives them (no layout copy), or empty; h: [N, D] float -> h' [N, D] float.
 torch::Tensor gru_update(torch::Tensor gx, torch::Tensor rec, torch::Tensor h, torch::Tensor w,
                          torch::Tensor b, double eps, int64_t blocks) {
   const int64_t N = h.size(0), D = h.size(1), G3 = 3 * D;
   TORCH_CHECK(h.scalar_type() == at::kFloat && h.is_contiguous() && h.dim() == 2, "h: float [N, D]");
   TORCH_CHECK(gx.sizes() == at::IntArrayRef({N, G3}) && gx.is_contiguous(), "gx: [N, 3D]");
-  TORCH_CHECK(rec.numel() == 0 || (rec.sizes() == gx.sizes() && rec.scalar_type() == gx.scalar_type()),
-              "rec: empty or like gx");
   TORCH_CHECK(w.numel() == G3 && b.numel() == G3 && D % blocks == 0, "w, b: [3D]; D % blocks");
-  torch::Tensor pre = rec.numel() ? (gx + rec.contiguous()).to(at::kFloat) : gx.to(at::kFloat);
-  pre = pre.contiguous();
+  const bool block_major = rec.dim() == 3;
+  TORCH_CHECK(rec.numel() == 0 || rec.scalar_type() == gx.scalar_type(), "rec: gx's dtype");
+  TORCH_CHECK(rec.numel() == 0 || rec.sizes() == gx.sizes() ||
+                  (block_major && rec.sizes() == at::IntArrayRef({blocks, N, G3 / blocks})),
+              "rec: empty, [N, 3D] or [G, N, 3D / G]");
+  torch::Tensor pre;
+  if (rec.numel() == 0) {
+    pre = gx.to(at::kFloat).contiguous();
+  } else {
+    // [N, 3D] is the block-major layout with one block of N rows; both go through one loop
+    const int64_t G = block_major ? blocks : 1;
+    auto r = rec.contiguous();
+    pre = torch::empty({N, G3}, h.options());
+    if (gx.scalar_type() == at::kBFloat16)
+      gru_pre_rows<c10::BFloat16>(gx.data_ptr<c10::BFloat16>(), r.data_ptr<c10::BFloat16>(),
+                                  pre.data_ptr<float>(), N, G, G3 / G);
+    else
+      gru_pre_rows<float>(gx.data_ptr<float>(), r.data_ptr<float>(), pre.data_ptr<float>(), N, G,
+                          G3 / G);
+  }
   auto gates = torch::empty_like(pre), out = torch::empty_like(h);
   auto stats = torch::empty({2, N}, h.options());
   ln_forward_rows(pre.data_ptr<float>(), w.data_ptr<float>(), b.data_ptr<float>(),

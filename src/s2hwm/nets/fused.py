@@ -367,9 +367,10 @@ def gru_update(
     """BlockGRU.step's update without autograd, in one pass after the products (CPU).
 
     gx = W_x x [N, 3D] and rec = blockdiag(U) h, [N, 3D] or the block product's [G, N, 3D / G]
-    (float32, or both bf16 under autocast; their sum rounded as ATen's); h: float32 [N, D]; weight, bias: the gates' LayerNorm [3D] ->
-    h' [N, D] float32: LayerNorm (fp32) of gx + rec, r = sigmoid(g_0), c = tanh(r g_1),
-    u = sigmoid(g_2 - 1), h' = lerp(h, c, u). None where the kernel does not apply.
+    (float32, or both bf16 under autocast; their sum rounded as ATen's); h: float32 [N, D];
+    weight, bias: the gates' LayerNorm [3D] -> h' [N, D] float32: LayerNorm (fp32) of
+    gx + rec, r = sigmoid(g_0), c = tanh(r g_1), u = sigmoid(g_2 - 1), h' = lerp(h, c, u).
+    None where the kernel does not apply.
     """
     if (
         h.device.type != "cpu"

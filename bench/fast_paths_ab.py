@@ -24,7 +24,10 @@ The paths (all on by default in the package):
 - gru_update (session 7): imagination's GRU gates and update (no context) as one kernel
   (fused.gru_update) vs the ATen ops;
 - table_cache (session 8): the bf16 copies of one-hot first-layer weights reused while the
-  weights are unchanged (fused.bf16_table) vs a cast per call.
+  weights are unchanged (fused.bf16_table) vs a cast per call;
+- feat_view (session 8): the flat actor reads imagination's feature buffer in place
+  (imagine(policy_copies=True), copying only the fp32 deter part its graph keeps) vs a copy
+  of the whole feature row per step.
 Not switchable here (no alternative code path kept): the posterior loop's row loops (its
 first version ran ATen ops), the single bf16 cast of h_t per imagination step (bitwise the
 same rollout).
@@ -47,6 +50,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 from s2hwm.agents import make_agent  # noqa: E402
 from s2hwm.nets import fused, layers, patch_grad  # noqa: E402
 from s2hwm.world_model import heads, observe_loop  # noqa: E402
+from s2hwm.world_model.world_model import WorldModel  # noqa: E402
 from train_throughput import bench_config, make_batch  # noqa: E402
 
 ON = {
@@ -73,13 +77,21 @@ OFF = {
 }
 
 
-PATHS = (*ON, "simd_ln")
+PATHS = (*ON, "simd_ln", "feat_view")
+_IMAGINE = WorldModel.imagine
+
+
+def _imagine_with_copies(self, *args, policy_copies=False, **kw):
+    return _IMAGINE(self, *args, policy_copies=False, **kw)
 
 
 def switch(paths: list[str], on: bool) -> None:
     for name in paths:
         if name == "simd_ln":
             fused.extension().set_simd(on)
+            continue
+        if name == "feat_view":
+            WorldModel.imagine = _IMAGINE if on else _imagine_with_copies
             continue
         module, attr, value = ON[name]
         setattr(module, attr, value if on else OFF[name])

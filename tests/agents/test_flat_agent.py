@@ -143,3 +143,30 @@ def test_cpu_agent_tunes_malloc_once():
 
     first = keep_freed_memory()
     assert keep_freed_memory() == first  # idempotent; False only where libc is not glibc
+
+
+@pytest.mark.parametrize("precision", ["fp32", "bf16"])
+@pytest.mark.parametrize("method", ["gas_dreamerv3", "s2hwm_flat"])
+def test_imagination_without_feature_copies_is_the_same_update(method, precision, monkeypatch):
+    """The flat actor reads imagination's feature buffer in place (policy_copies=True: it
+    copies only what its graph keeps): the same update, bit for bit, as with a copy per step."""
+    from s2hwm.world_model.world_model import WorldModel
+
+    imagine = WorldModel.imagine
+
+    def with_copies(self, *args, policy_copies=False, **kw):
+        return imagine(self, *args, policy_copies=False, **kw)
+
+    b = batch(VEC, DISC)
+    results = []
+    for copies in (True, False):
+        agent = agent_for(method, VEC, DISC, train={"precision": precision})
+        if not copies:
+            monkeypatch.setattr(WorldModel, "imagine", with_copies)
+        torch.manual_seed(3)
+        metrics = [agent.train_step(b) for _ in range(2)]
+        results.append((metrics, [p.detach().clone() for p in agent.parameters()]))
+        monkeypatch.undo()
+    (m1, p1), (m2, p2) = results
+    assert m1 == m2
+    assert all(torch.equal(a, c) for a, c in zip(p1, p2))

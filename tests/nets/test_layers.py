@@ -86,9 +86,17 @@ def test_table_rows_input_matches_the_dense_input_and_its_gradients():
     assert torch.allclose(mlp.forward_onehot(index, h, rows.detach()), ref, atol=1e-5)
 
 
+@pytest.mark.parametrize("kernel", [True, False])
 @pytest.mark.parametrize("sizes", [[52], [40, 12], [44, 8]])
-def test_forward_sparse_matches_dense_outputs_and_weight_gradients(sizes):
-    """z (4 one-hots of 10) and the remaining inputs laid over the first layer's parts."""
+def test_forward_sparse_matches_dense_outputs_and_weight_gradients(sizes, kernel, monkeypatch):
+    """z (4 one-hots of 10) and the remaining inputs laid over the first layer's parts; the z
+    weight gradient by the C++ row additions, and by the dense product where they do not apply
+    (its z made again from the indices: the z given is not kept, so a later write to it, as
+    imagination's feature buffer gets, must not change the gradient)."""
+    import s2hwm.nets.layers as layers
+
+    if not kernel:
+        monkeypatch.setattr(layers, "onehot_weight_grad", lambda *a: None)
     torch.manual_seed(0)
     mlp = MLP(sizes, 16, 2, out=5)
     S, K, N = 4, 10, 6
@@ -104,7 +112,10 @@ def test_forward_sparse_matches_dense_outputs_and_weight_gradients(sizes):
     g = torch.randn_like(ref)
     params = list(mlp.parameters())
     want = torch.autograd.grad((ref * g).sum(), params)
-    out = mlp.forward_sparse(index, z[:, None, :].expand(N, 2, S * K)[:, 0], *parts)
+    zbuf = z.clone()
+    out = mlp.forward_sparse(index, zbuf[:, None, :].expand(N, 2, S * K)[:, 0], *parts)
+    with torch.no_grad():
+        zbuf.zero_()  # the buffer is written after the forward pass
     got = torch.autograd.grad((out * g).sum(), params)
     assert torch.allclose(out, ref, atol=1e-5)
     for a, b in zip(want, got):

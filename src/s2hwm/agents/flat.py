@@ -100,17 +100,21 @@ class FlatActorCritic(nn.Module):
             outs = []
             Z = wm.rssm.zsize
 
+            # feat is a view of imagine's buffer (policy_copies=True): copy what the graph keeps
             def policy(feat: Tensor, t: int, extra: dict[str, Tensor]) -> Tensor:
                 if "stoch_index" in extra:  # z through its one-hot indices, same gradients
-                    rest = extra.get("rest", feat[:, Z:])  # the deter part (bf16 if cast)
+                    rest = extra.get("rest")  # the deter part in bf16 (a fresh tensor), or
+                    if rest is None:
+                        rest = feat[:, Z:].clone()  # its fp32 values, kept by the product
+                    # the z part is not kept: its one-hot layer saves the indices only
                     out = self.actor.net.forward_sparse(extra["stoch_index"], feat[:, :Z], rest)
                 else:
-                    out = self.actor.net(feat)
+                    out = self.actor.net(feat.clone())
                 outs.append(out)
                 probs = unimix_probs(out.detach(), self.actor.unimix)
                 return cdf_sample(probs, torch.rand(probs.shape[:-1], device=probs.device))
 
-            traj = wm.imagine(start, policy, self.cfg.horizon, policy_grad=True)
+            traj = wm.imagine(start, policy, self.cfg.horizon, policy_grad=True, policy_copies=True)
             traj["policy_out"] = torch.stack(outs)
             return traj
 

@@ -83,8 +83,9 @@ def onehot_linear(index: Tensor, weight: Tensor, z: Tensor | None = None) -> Ten
     index: int64 [N, S] (positions of the ones in z [N, Z]); weight: [out, Z] -> [N, out].
     A gather-sum (embedding_bag) instead of a dense product with a mostly-zero z: ~10x less
     time in fp32 for z = 32 one-hots of 32. Without `z` no gradient reaches `weight`; with the
-    dense z [N, Z] (a strided view is fine) the weight gets its exact gradient g^T z (no
-    gradient reaches z or index: for inputs that are data, e.g. imagined states).
+    dense z [N, Z] (a strided view is fine; it must be the one-hots at `index`, and it is not
+    kept for the backward pass) the weight gets its exact gradient g^T z (no gradient reaches
+    z or index: for inputs that are data, e.g. imagined states).
     """
     if z is not None and weight.requires_grad and torch.is_grad_enabled():
         return _OneHotLinear.apply(index, z, weight)
@@ -145,21 +146,25 @@ class _TableRows(torch.autograd.Function):
 
 class _OneHotLinear(torch.autograd.Function):
     """Forward: the gather-sum of `onehot_linear`; backward: dW = g^T z, as row additions at
-    the one-hot positions on CPU (`fused.onehot_weight_grad`), else one GEMM with the dense z."""
+    the one-hot positions on CPU (`fused.onehot_weight_grad`), else one GEMM with the dense z
+    made again from the indices. z itself is not kept (it may be a view of a buffer that is
+    written later, e.g. imagination's features)."""
 
     @staticmethod
     def forward(ctx, index: Tensor, z: Tensor, weight: Tensor) -> Tensor:
-        ctx.save_for_backward(index, z)
-        ctx.wdtype = weight.dtype
+        ctx.save_for_backward(index)
+        ctx.Z, ctx.zdtype, ctx.wdtype = z.shape[-1], z.dtype, weight.dtype
         return F.embedding_bag(index, weight.detach().t().contiguous(), mode="sum")
 
     @staticmethod
     def backward(ctx, grad: Tensor):
-        index, z = ctx.saved_tensors
-        grad_t = onehot_weight_grad(index, grad, z.shape[-1])  # [Z, out] or None
+        (index,) = ctx.saved_tensors
+        grad_t = onehot_weight_grad(index, grad, ctx.Z)  # [Z, out] or None
         if grad_t is not None:
             return None, None, grad_t.t().to(ctx.wdtype)
-        return None, None, (grad.t().to(z.dtype) @ z).to(ctx.wdtype)
+        z = torch.zeros(index.shape[0], ctx.Z, dtype=ctx.zdtype, device=index.device)
+        z.scatter_(1, index, 1.0)
+        return None, None, (grad.t().to(ctx.zdtype) @ z).to(ctx.wdtype)
 
 
 class Norm(nn.Module):

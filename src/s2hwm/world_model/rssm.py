@@ -337,6 +337,7 @@ class RSSM(nn.Module):
         horizon: int,
         grad: bool = False,
         policy_grad: bool = False,
+        policy_copies: bool = False,
     ) -> dict[str, Tensor]:
         """Roll the prior forward under `policy(feat_t [N, F], t, extra_t) -> action [N, A]`.
 
@@ -351,8 +352,10 @@ class RSSM(nn.Module):
         grad=False (REINFORCE): the world model runs without autograd and writes into one
         preallocated buffer; the policy runs without autograd too unless policy_grad=True,
         in which case it gets its own copy of feat_t and may keep outputs with gradients
-        (e.g. its logits, so no second actor pass is needed). grad=True: gradients flow
-        through dynamics and policy (dynamics backprop).
+        (e.g. its logits, so no second actor pass is needed); with policy_copies=True it gets
+        a view of the buffer instead and must copy what its graph keeps (later steps write
+        into the buffer: autograd then raises, it does not compute wrong gradients).
+        grad=True: gradients flow through dynamics and policy (dynamics backprop).
         """
         N = start["deter"].shape[0]
         M, dev = self.msize, start["deter"].device
@@ -364,8 +367,9 @@ class RSSM(nn.Module):
             (start["rho"].detach(), start["gate"].detach()) if self.context else (None, None)
         )
         if not grad:
+            copy = policy_grad and not policy_copies
             return self._imagine_fast(
-                h, z, m, rho, gate, policy, horizon, noise, gnoise, policy_grad
+                h, z, m, rho, gate, policy, horizon, noise, gnoise, policy_grad, copy
             )
         feats, actions, keep = [self._cat(z, h, m)], [], {"deter": [h], "stoch": [z]}
         if self.context:
@@ -394,7 +398,9 @@ class RSSM(nn.Module):
     def _cat(self, z: Tensor, h: Tensor, m: Tensor | None) -> Tensor:
         return torch.cat([z, h, m] if m is not None else [z, h], -1)
 
-    def _imagine_fast(self, h, z, m, rho, gate, policy, horizon, noise, gnoise, policy_grad):
+    def _imagine_fast(
+        self, h, z, m, rho, gate, policy, horizon, noise, gnoise, policy_grad, copy_feat
+    ):
         N, Z, D, M = h.shape[0], self.zsize, self.deter, self.msize
         S, K = self.stoch, self.classes
         feat = torch.empty(horizon + 1, N, Z + D + M, device=h.device)
@@ -427,7 +433,7 @@ class RSSM(nn.Module):
                     extra["gate"] = (rhos[t] > 0).float()
                 if policy_grad:  # a fresh input: later writes into `feat` must not touch it
                     with torch.enable_grad():
-                        a = policy(feat[t].clone(), t, extra).detach()
+                        a = policy(feat[t].clone() if copy_feat else feat[t], t, extra).detach()
                 else:
                     a = policy(feat[t], t, extra)
                 if actions is None:

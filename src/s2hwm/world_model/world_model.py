@@ -127,9 +127,10 @@ class WorldModel(nn.Module):
         horizon: int,
         grad: bool = False,
         policy_grad: bool = False,
+        policy_copies: bool = False,
     ) -> dict[str, Tensor]:
         """See RSSM.imagine: start [N] -> time-major trajectory [H+1, N, ...]."""
-        return self.rssm.imagine(start, policy, horizon, grad, policy_grad)
+        return self.rssm.imagine(start, policy, horizon, grad, policy_grad, policy_copies)
 
     # ------------------------------------------------------------ training
 

@@ -25,6 +25,10 @@ The paths (all on by default in the package):
   (fused.gru_update) vs the ATen ops;
 - table_cache (session 8): the bf16 copies of one-hot first-layer weights reused while the
   weights are unchanged (fused.bf16_table) vs a cast per call;
+- rest_linear (session 8): under bf16, a first layer whose one weight spans [z, rest] as one
+  autograd node (fused.onehot_rest_linear_bf16: one [O, Z + R] weight gradient instead of two
+  zero-padded slice gradients and their sum, the rest's bf16 weights cached) vs
+  onehot_linear_bf16 + F.linear;
 - feat_view (session 8): the flat actor reads imagination's feature buffer in place
   (imagine(policy_copies=True), copying only the fp32 deter part its graph keeps) vs a copy
   of the whole feature row per step.
@@ -63,6 +67,7 @@ ON = {
     "onehot_bf16": (fused, "onehot_linear_bf16", fused.onehot_linear_bf16),
     "gru_update": (fused, "gru_update", fused.gru_update),
     "table_cache": (fused, "CACHE_BF16_TABLES", True),
+    "rest_linear": (fused, "onehot_rest_linear_bf16", fused.onehot_rest_linear_bf16),
 }
 OFF = {
     "norm_act": 10**12,
@@ -74,6 +79,7 @@ OFF = {
     "onehot_bf16": lambda *args: None,
     "gru_update": lambda *args: None,
     "table_cache": False,
+    "rest_linear": lambda *args: None,
 }
 
 

@@ -439,16 +439,51 @@ def test_sparse_linear_uses_the_bf16_kernel_only_under_bf16_autocast(monkeypatch
     z = torch.zeros(1024, 64).scatter_(1, index, 1.0)
     rest = torch.randn(1024, 8)
     calls = []
-    real = fused.onehot_linear_bf16
+    real, real_rest = fused.onehot_linear_bf16, fused.onehot_rest_linear_bf16
     monkeypatch.setattr(fused, "onehot_linear_bf16", lambda *a: calls.append(1) or real(*a))
+    monkeypatch.setattr(
+        fused, "onehot_rest_linear_bf16", lambda *a: calls.append(2) or real_rest(*a)
+    )
     fp32 = net.forward_onehot(index, rest)
     assert not calls  # fp32: the gather-sum path as before
     torch.testing.assert_close(fp32, net(torch.cat([z, rest], -1)), rtol=1e-5, atol=1e-5)
     with torch.autocast("cpu", torch.bfloat16):
         fast = net.forward_onehot(index, rest)
         dense = net(torch.cat([z, rest], -1))
-    assert calls == [1]
+    assert calls == [2]  # one weight over [z, rest]: the kernel with the rest's product inside
     torch.testing.assert_close(fast.float(), dense.float(), rtol=0.05, atol=0.05)
+
+
+@pytest.mark.parametrize("rest_dtype", [torch.float32, torch.bfloat16])
+def test_onehot_rest_linear_bf16_is_the_autocast_layer(rest_dtype):
+    """fused.onehot_rest_linear_bf16: W [O, Z + R] over [z, rest] under bf16, against the
+    dense fp32 layer on the bf16-rounded weights and inputs: the output, and the gradients of
+    the weight (one [O, Z + R] tensor), the bias and the rest."""
+    torch.manual_seed(8)
+    N, S, K, R, O = 300, 8, 16, 24, 48
+    Z = S * K
+    index = torch.randint(0, K, (N, S)) + torch.arange(S) * K
+    z = torch.zeros(N, Z).scatter_(1, index, 1.0)
+    w = torch.randn(O, Z + R, requires_grad=True)
+    b = torch.randn(O, requires_grad=True)
+    rest = torch.randn(N, R).to(rest_dtype).requires_grad_()
+    out = fused.onehot_rest_linear_bf16(index, w, b, rest, Z)
+    assert out.dtype == torch.bfloat16 and out.shape == (N, O)
+    w16 = w.detach().bfloat16().float().requires_grad_()
+    b2 = b.detach().clone().requires_grad_()
+    r2 = rest.detach().bfloat16().float().requires_grad_()
+    ref = torch.cat([z, r2], -1) @ w16.t() + b2
+    torch.testing.assert_close(out.float(), ref.detach(), rtol=2e-2, atol=5e-2)
+    g = torch.randn(N, O).bfloat16()
+    out.backward(g)
+    ref.backward(g.float())
+    assert w.grad.shape == w.shape and w.grad.dtype == torch.float32
+    torch.testing.assert_close(w.grad[:, :Z], w16.grad[:, :Z], rtol=1e-5, atol=1e-4)
+    torch.testing.assert_close(w.grad[:, Z:], w16.grad[:, Z:], rtol=1e-2, atol=0.1)
+    torch.testing.assert_close(b.grad, b2.grad, rtol=1e-5, atol=1e-4)
+    assert rest.grad.dtype == rest_dtype
+    torch.testing.assert_close(rest.grad.float(), r2.grad, rtol=1e-2, atol=0.1)
+    assert fused.onehot_rest_linear_bf16(index, w, b, rest[:, 1:], Z) is None  # R mismatch
 
 
 @pytest.mark.parametrize("dtype", [torch.float32, torch.bfloat16])

@@ -289,20 +289,27 @@ _TABLES_MAX = 32
 
 def bf16_table(weight_z: Tensor) -> Tensor:
     """weight_z [O, Z] float32 -> its transpose in bf16 [Z, O], contiguous (cached)."""
+    return _bf16_cached(weight_z, transpose=True)
+
+
+def _bf16_cached(weight: Tensor, transpose: bool) -> Tensor:
+    """bf16 copy of a float32 weight (or of its transpose), contiguous, cached as above."""
     if not CACHE_BF16_TABLES:
-        return weight_z.detach().t().to(torch.bfloat16).contiguous()
-    key = (weight_z.data_ptr(), tuple(weight_z.shape), weight_z.stride(), weight_z._version)
+        w = weight.detach().t() if transpose else weight.detach()
+        return w.to(torch.bfloat16).contiguous()
+    key = (weight.data_ptr(), tuple(weight.shape), weight.stride(), transpose, weight._version)
     hit = _TABLES.get(key)
     if hit is not None:
         return hit[1]
-    table = weight_z.detach().to(torch.bfloat16).t().contiguous()  # the same values
-    stale = [k for k in _TABLES if k[:3] == key[:3]]  # older versions of this weight
+    w16 = weight.detach().to(torch.bfloat16)
+    w16 = (w16.t() if transpose else w16).contiguous()
+    stale = [k for k in _TABLES if k[:4] == key[:4]]  # older versions of this weight
     for k in stale:
         del _TABLES[k]
     if len(_TABLES) >= _TABLES_MAX:
         _TABLES.pop(next(iter(_TABLES)))
-    _TABLES[key] = (weight_z, table)
-    return table
+    _TABLES[key] = (weight, w16)
+    return w16
 
 
 class _OneHotLinearBF16(torch.autograd.Function):
@@ -334,6 +341,68 @@ class _OneHotLinearBF16(torch.autograd.Function):
         if ctx.has_lin and ctx.needs_input_grad[3]:
             d_lin = g.to(ctx.lin_dtype)
         return None, d_w, d_b, d_lin
+
+
+class _OneHotRestLinearBF16(torch.autograd.Function):
+    @staticmethod
+    def forward(ctx, index: Tensor, weight: Tensor, bias, rest: Tensor, Z: int):
+        w_rest = _bf16_cached(weight[:, Z:], transpose=False)  # [O, R], as autocast casts it
+        r16 = rest.to(torch.bfloat16)
+        lin = F.linear(r16, w_rest)  # bf16 [N, O], the product autocast gives
+        ctx.save_for_backward(index, r16, w_rest)
+        ctx.Z, ctx.has_bias, ctx.rest_dtype = Z, bias is not None, rest.dtype
+        empty = torch.empty(0)
+        return extension().onehot_linear_bf16(
+            index,
+            bf16_table(weight[:, :Z]),
+            bias.detach().contiguous() if bias is not None else empty,
+            lin,
+        )
+
+    @staticmethod
+    @torch.autograd.function.once_differentiable
+    def backward(ctx, g: Tensor):
+        index, r16, w_rest = ctx.saved_tensors
+        g = g.contiguous()
+        Z = ctx.Z
+        d_w = d_b = d_r = None
+        if ctx.needs_input_grad[1]:  # one [O, Z + R] gradient, no zero-padded slices to add
+            d_w = torch.empty(g.shape[1], Z + r16.shape[1], dtype=torch.float32)
+            d_w[:, :Z] = extension().onehot_weight_grad(index, g, Z).t()
+            d_w[:, Z:] = g.t().mm(r16)  # bf16 product, as autocast's backward, then fp32
+        if ctx.has_bias and ctx.needs_input_grad[2]:
+            d_b = g.float().sum(0)
+        if ctx.needs_input_grad[3]:
+            d_r = g.mm(w_rest).to(ctx.rest_dtype)
+        return None, d_w, d_b, d_r, None
+
+
+def onehot_rest_linear_bf16(
+    index: Tensor, weight: Tensor, bias: Tensor | None, rest: Tensor, Z: int
+) -> Tensor | None:
+    """bf16(W[:, :Z] z + b + bf16(W[:, Z:] rest)) for one weight W [O, Z + R] over [z, rest],
+    z given by its one-hot positions: `onehot_linear_bf16` with the rest's product inside, so
+    the weight gradient is one [O, Z + R] tensor (autograd would zero-pad the gradient of each
+    slice to the full weight and add them) and the rest's bf16 weights are cached.
+
+    index: int64 [N, S]; weight: float32 [O, Z + R]; bias: [O] float32 or None; rest: [N, R]
+    -> bf16 [N, O], with gradients into weight, bias and rest (the same values as the dense
+    layer under bf16 autocast, float rounding of the bf16 products aside). None where the
+    kernel does not apply.
+    """
+    if (
+        index.device.type != "cpu"
+        or index.dim() != 2
+        or rest.dim() != 2
+        or weight.dtype != torch.float32
+        or weight.shape[1] != Z + rest.shape[1]
+        or (bias is not None and bias.dtype != torch.float32)
+        or rest.dtype not in (torch.float32, torch.bfloat16)
+        or torch.compiler.is_compiling()
+        or extension() is None
+    ):
+        return None
+    return _OneHotRestLinearBF16.apply(index.contiguous(), weight, bias, rest, int(Z))
 
 
 def onehot_linear_bf16(

@@ -301,6 +301,12 @@ def sparse_linear(
     if bf16_autocast(index) and not any(isinstance(r, Rows) for r in rest):
         # bf16 autocast: gather-sum + bias + the rest's products in one fp32 pass, one rounding
         # to bf16 (what the dense layer gives under autocast; fp32 + bf16 adds are slow on CPU)
+        if len(weights) == 1 and len(rest) == 1 and rest[0].shape[-1] == sizes[0] - Z:
+            out = fused.onehot_rest_linear_bf16(
+                flat_index, weights[0], bias, rest[0].reshape(-1, sizes[0] - Z), Z
+            )
+            if out is not None:
+                return out.view(*lead, out_size)
         lin = None
         for r, w in zip(rest, parts):
             if w is not None:

@@ -51,6 +51,31 @@ def test_twohot_nll_matches_dense_cross_entropy():
     assert torch.allclose(twohot_nll(logits, y), dense, atol=1e-5)
 
 
+def test_twohot_gradient_is_that_of_two_gathers():
+    """The critic's two twohot terms on one log-softmax (return target + slow-critic
+    regulariser): the loss and the logits' gradient bit for bit those of plain gathers,
+    targets at and beyond the bin range included."""
+    from s2hwm.nets.distributions import twohot_index, twohot_nll_logp
+
+    def reference(logp, y):
+        k, w = twohot_index(y, logp.shape[-1])
+        lo = logp.gather(-1, k.unsqueeze(-1)).squeeze(-1)
+        hi = logp.gather(-1, (k + 1).unsqueeze(-1)).squeeze(-1)
+        return -((1 - w) * lo + w * hi)
+
+    torch.manual_seed(1)
+    logits = torch.randn(5, 64, 255, requires_grad=True)
+    y1 = torch.randn(5, 64) * 8
+    y1[0, :4] = torch.tensor([-20.0, 20.0, 100.0, -100.0])
+    y2 = y1 + torch.randn(5, 64) * 0.01  # mostly the same bins as y1
+    grads = []
+    for nll in (twohot_nll_logp, reference):
+        logp = torch.log_softmax(logits, -1)
+        loss = (nll(logp, y1) + 0.3 * nll(logp, y2)).mean()
+        grads.append((loss, *torch.autograd.grad(loss, logits)))
+    assert torch.equal(grads[0][0], grads[1][0]) and torch.equal(grads[0][1], grads[1][1])
+
+
 def test_twohot_head_mean_in_symexp_space_and_zero_at_uniform():
     assert TwoHot(torch.zeros(3, 255)).mean.abs().max() < 1e-5
     target = torch.tensor([2.5, -300.0])

@@ -79,9 +79,33 @@ def twohot_nll_logp(
 ) -> Tensor:
     """twohot_nll from log-probabilities logp = log softmax(logits) [..., K]. -> [...]"""
     k, w = twohot_index(y, logp.shape[-1], low, high)
-    lo = logp.gather(-1, k.unsqueeze(-1)).squeeze(-1)
-    hi = logp.gather(-1, (k + 1).unsqueeze(-1)).squeeze(-1)
+    if logp.requires_grad and torch.is_grad_enabled():
+        lo, hi = _BinPair.apply(logp, k)
+    else:
+        lo = logp.gather(-1, k.unsqueeze(-1)).squeeze(-1)
+        hi = logp.gather(-1, (k + 1).unsqueeze(-1)).squeeze(-1)
     return -((1 - w) * lo + w * hi)
+
+
+class _BinPair(torch.autograd.Function):
+    """logp[..., k] and logp[..., k + 1] as one node: its backward scatters both gradients
+    into one zero tensor (two gathers would each zero-fill a [..., K] gradient and autograd
+    would add them; the values are the same: the two positions differ)."""
+
+    @staticmethod
+    def forward(ctx, logp: Tensor, k: Tensor):
+        idx = torch.stack([k, k + 1], -1)  # [..., 2]
+        pair = logp.gather(-1, idx)
+        ctx.save_for_backward(idx)
+        ctx.shape = logp.shape
+        return pair[..., 0], pair[..., 1]
+
+    @staticmethod
+    @torch.autograd.function.once_differentiable
+    def backward(ctx, g_lo: Tensor, g_hi: Tensor):
+        (idx,) = ctx.saved_tensors
+        grad = torch.zeros(ctx.shape, dtype=g_lo.dtype, device=g_lo.device)
+        return grad.scatter_add_(-1, idx, torch.stack([g_lo, g_hi], -1)), None
 
 
 def twohot_expectation(

@@ -29,6 +29,9 @@ The paths (all on by default in the package):
   autograd node (fused.onehot_rest_linear_bf16: one [O, Z + R] weight gradient instead of two
   zero-padded slice gradients and their sum, the rest's bf16 weights cached) vs
   onehot_linear_bf16 + F.linear;
+- encoder_s2d (session 8): under bf16, the encoder's input as 2 x 2 blocks of the padded
+  image written by the pixels kernel, its first conv as a k2 s1 conv on them
+  (layers.space_to_depth) vs oneDNN's k4 s2 conv on 3 channels;
 - feat_view (session 8): the flat actor reads imagination's feature buffer in place
   (imagine(policy_copies=True), copying only the fp32 deter part its graph keeps) vs a copy
   of the whole feature row per step.
@@ -68,6 +71,7 @@ ON = {
     "gru_update": (fused, "gru_update", fused.gru_update),
     "table_cache": (fused, "CACHE_BF16_TABLES", True),
     "rest_linear": (fused, "onehot_rest_linear_bf16", fused.onehot_rest_linear_bf16),
+    "encoder_s2d": (heads, "ENCODER_S2D", True),
 }
 OFF = {
     "norm_act": 10**12,
@@ -80,6 +84,7 @@ OFF = {
     "gru_update": lambda *args: None,
     "table_cache": False,
     "rest_linear": lambda *args: None,
+    "encoder_s2d": False,
 }
 
 

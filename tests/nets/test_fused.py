@@ -316,6 +316,13 @@ def test_pixels_time_major_equals_pixels_and_its_bf16_cast(channels):
     only, same = fused.pixels_time_major(tm, bf16=False)
     assert torch.equal(only, want) and same is only
     assert fused.pixels_time_major(tm.float(), bf16=False) is None  # not uint8: ATen path
+    from s2hwm.nets.layers import space_to_depth
+
+    got, blocks = fused.pixels_time_major(tm, bf16=True, s2d=True)  # the encoder's bf16 blocks
+    ref = space_to_depth(want.bfloat16()).blocks
+    assert torch.equal(got, want) and blocks.shape == (35, 4 * channels, 33, 33)
+    assert torch.equal(blocks, ref) and blocks.stride() == ref.stride()
+    assert fused.pixels_time_major(tm, bf16=False, s2d=True) is None  # s2d is for bf16
 
 
 @pytest.mark.parametrize("dtype", [torch.float32, torch.bfloat16])

@@ -140,3 +140,23 @@ def test_table_rows_gradient_is_a_scatter_add(kernel, monkeypatch):
     (got,) = torch.autograd.grad((layers.table_rows(proj, index) * g).sum(), proj)
     (want,) = torch.autograd.grad((proj[index] * g).sum(), proj)
     assert torch.allclose(got, want, atol=1e-6)
+
+
+def test_encoder_on_space_to_depth_blocks_is_the_k4_s2_conv():
+    """ConvEncoder on `space_to_depth` blocks (its first conv as a k2 s1 conv with the weights
+    rearranged): the same embedding and gradients as on the image, to float rounding."""
+    from s2hwm.nets.layers import ConvEncoder, SpaceToDepth, pixels, space_to_depth
+
+    torch.manual_seed(2)
+    enc = ConvEncoder(3, 4)
+    x = pixels(torch.randint(0, 256, (6, 3, 64, 64), dtype=torch.uint8))
+    g = torch.randn(6, enc.out_size)
+    outs = []
+    for inp in (x, space_to_depth(x)):
+        out = enc.encode_pixels(inp)
+        outs.append((out, torch.autograd.grad((out * g).sum(), list(enc.parameters()))))
+    torch.testing.assert_close(outs[1][0], outs[0][0], rtol=1e-4, atol=1e-5)
+    for a, b in zip(outs[1][1], outs[0][1]):
+        torch.testing.assert_close(a, b, rtol=1e-4, atol=1e-4)
+    with pytest.raises(ValueError, match="33, 33"):
+        enc.encode_pixels(SpaceToDepth(torch.zeros(2, 12, 32, 32)))

@@ -205,12 +205,14 @@ def _pixel_table(dtype: torch.dtype) -> Tensor:
     return _PIXEL_TABLES[key]
 
 
-def pixels_time_major(obs: Tensor, bf16: bool) -> tuple[Tensor, Tensor] | None:
+def pixels_time_major(obs: Tensor, bf16: bool, s2d: bool = False) -> tuple[Tensor, Tensor] | None:
     """`nets.layers.pixels` of a replayed batch in one pass, plus its bf16 copy if asked.
 
     obs: uint8 [T, B, C, H, W] (e.g. a transposed [B, T, ...] batch; each image contiguous)
     -> (float32 [T * B, C, H, W] channels-last, the same in bf16 if `bf16` else the float32
     tensor again), values identical to `pixels(obs.reshape(T * B, C, H, W))` and its bf16 cast.
+    s2d (with bf16, even H and W): the bf16 copy as `layers.space_to_depth` of it instead,
+    [T * B, 4C, H/2 + 1, W/2 + 1] channels-last (the encoder's first conv as a k2 s1 conv).
     None where the kernel does not apply (the caller then runs the ATen ops).
     """
     if (
@@ -218,13 +220,14 @@ def pixels_time_major(obs: Tensor, bf16: bool) -> tuple[Tensor, Tensor] | None:
         or obs.dtype != torch.uint8
         or obs.dim() != 5
         or obs[0, 0].stride() != (obs.shape[3] * obs.shape[4], obs.shape[4], 1)
+        or (s2d and (not bf16 or obs.shape[3] % 2 or obs.shape[4] % 2))
         or torch.compiler.is_compiling()
         or extension() is None
     ):
         return None
     empty = torch.empty(0, dtype=torch.bfloat16)
     lut16 = _pixel_table(torch.bfloat16) if bf16 else empty
-    out, out16 = extension().pixels_cl(obs, _pixel_table(torch.float32), lut16)
+    out, out16 = extension().pixels_cl(obs, _pixel_table(torch.float32), lut16, s2d)
     return out, out16
 
 

@@ -415,17 +415,52 @@ class ConvEncoder(nn.Module):
         """uint8 [N, C, 64, 64] -> [N, E]"""
         return self.encode_pixels(pixels(obs))
 
-    def encode_pixels(self, x: Tensor) -> Tensor:
-        """Preprocessed pixels (`pixels(obs)`) [N, C, 64, 64] -> [N, E]"""
-        if x.shape[-2:] != (64, 64):
+    def encode_pixels(self, x: Tensor | SpaceToDepth) -> Tensor:
+        """Preprocessed pixels (`pixels(obs)`) [N, C, 64, 64] -> [N, E]; or their
+        `space_to_depth` blocks [N, 4C, 33, 33] (the first conv then runs as the k2 s1 conv
+        on them with its weights rearranged: the same sums, in another order)."""
+        s2d = isinstance(x, SpaceToDepth)
+        if s2d:
+            x = x.blocks
+            if x.shape[1:] != (4 * self.convs[0].in_channels, 33, 33):
+                raise ValueError(
+                    f"ConvEncoder expects [N, 4C, 33, 33] blocks, got {tuple(x.shape)}"
+                )
+        elif x.shape[-2:] != (64, 64):
             raise ValueError(f"ConvEncoder expects 64x64 images, got {tuple(x.shape)}")
         for i, (conv, norm) in enumerate(zip(self.convs, self.norms)):
-            if i == 3 and conv.bias is None and patch_grad.applies(x):  # 8x8 -> 4x4 (bf16)
+            if i == 0 and s2d:
+                y = F.conv2d(x, space_to_depth_weight(conv.weight), conv.bias)
+            elif i == 3 and conv.bias is None and patch_grad.applies(x):  # 8x8 -> 4x4 (bf16)
                 y = patch_grad.conv(x, conv.weight, transposed=False)
             else:
                 y = conv(x)
             x = norm.norm_act(y, self.act_name)
         return x.permute(0, 2, 3, 1).reshape(x.shape[0], -1)  # NHWC flatten: no copy
+
+
+class SpaceToDepth(NamedTuple):
+    """A 1-padded image in 2 x 2 blocks: [N, 4C, H/2 + 1, W/2 + 1], channel (a, b, c) =
+    a 2C + b C + c holding padded pixel (2i + a, 2j + b) of channel c (`space_to_depth`). A k4
+    s2 p1 conv of the image is the k2 s1 conv of these blocks with `space_to_depth_weight`."""
+
+    blocks: Tensor
+
+
+def space_to_depth(x: Tensor) -> SpaceToDepth:
+    """[N, C, H, W] (even H, W) -> its 1-padded 2 x 2 blocks, channels-last."""
+    n, c, h, w = x.shape
+    xp = F.pad(x, (1, 1, 1, 1))
+    blocks = xp.reshape(n, c, h // 2 + 1, 2, w // 2 + 1, 2).permute(0, 3, 5, 1, 2, 4)
+    blocks = blocks.reshape(n, 4 * c, h // 2 + 1, w // 2 + 1)
+    return SpaceToDepth(blocks.contiguous(memory_format=torch.channels_last))
+
+
+def space_to_depth_weight(weight: Tensor) -> Tensor:
+    """A k4 s2 p1 conv's weight [O, C, 4, 4] as the k2 s1 conv's on `space_to_depth` blocks:
+    [O, 4C, 2, 2], tap (p, q) of channel (a, b, c) = tap (2p + a, 2q + b) of channel c."""
+    o, c = weight.shape[:2]
+    return weight.view(o, c, 2, 2, 2, 2).permute(0, 3, 5, 1, 2, 4).reshape(o, 4 * c, 2, 2)
 
 
 def pixels(obs: Tensor) -> Tensor:

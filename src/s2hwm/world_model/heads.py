@@ -16,7 +16,7 @@ from s2hwm.nets.fused import (
     squared_error_phases,
     squared_error_sum,
 )
-from s2hwm.nets.layers import MLP, ConvDecoder, ConvEncoder, pixels
+from s2hwm.nets.layers import MLP, ConvDecoder, ConvEncoder, SpaceToDepth, pixels
 
 
 class VectorEncoder(nn.Module):
@@ -71,18 +71,25 @@ def image_target(obs: Tensor) -> Tensor:
     return pixels(obs)
 
 
-def image_inputs(obs: Tensor) -> tuple[Tensor, Tensor]:
+# Under CPU bf16 autocast the encoder reads its input as 2 x 2 blocks (ConvEncoder's first
+# conv as a k2 s1 conv: ~1.5x faster than oneDNN's k4 s2 conv on 3 channels, bench/README.md).
+ENCODER_S2D = True
+
+
+def image_inputs(obs: Tensor) -> tuple[Tensor, Tensor | SpaceToDepth]:
     """Decoder target and encoder input of a time-major uint8 batch [T, B, C, H, W].
 
     -> target float32 [T * B, C, H, W] channels-last (`image_target`), and the encoder input:
-    the same pixels, in bf16 under CPU bf16 autocast (the cast the first conv would make).
-    One fused pass on CPU (`fused.pixels_time_major`), else the ATen ops.
+    the same pixels, in bf16 under CPU bf16 autocast (the cast the first conv would make),
+    there as `SpaceToDepth` blocks of 64 x 64 images (`ENCODER_S2D`). One fused pass on CPU
+    (`fused.pixels_time_major`), else the ATen ops.
     """
     dev = obs.device.type
     bf16 = torch.is_autocast_enabled(dev) and torch.get_autocast_dtype(dev) == torch.bfloat16
-    out = pixels_time_major(obs, bf16)
+    s2d = bf16 and ENCODER_S2D and obs.shape[-2:] == (64, 64)
+    out = pixels_time_major(obs, bf16, s2d)
     if out is not None:
-        return out
+        return (out[0], SpaceToDepth(out[1])) if s2d else out
     target = image_target(obs.reshape(-1, *obs.shape[2:]))
     return target, target
 

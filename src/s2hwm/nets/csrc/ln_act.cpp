@@ -412,7 +412,11 @@ torch::Tensor sse_phases_grad(torch::Tensor y, torch::Tensor t, double scale) {
 // 256-entry table (computed by the caller with the ATen ops it replaces, so the values are
 // identical), and optionally the same pixels in bf16 (the encoder's input under autocast)
 // from a second table: one pass instead of a permuting cast, two in-place passes and a cast.
-std::vector<torch::Tensor> pixels_cl(torch::Tensor obs, torch::Tensor lut, torch::Tensor lut16) {
+// With s2d, the bf16 copy is the 1-padded image in 2 x 2 blocks (space to depth), the input of
+// the encoder's first conv as a k2 s1 conv: [N, 4C, H/2 + 1, W/2 + 1] channels-last, entry
+// [n, (a, b, c), i, j] = padded pixel (2i + a, 2j + b) of channel c (0 on the border).
+std::vector<torch::Tensor> pixels_cl(torch::Tensor obs, torch::Tensor lut, torch::Tensor lut16,
+                                     bool s2d) {
   TORCH_CHECK(obs.device().is_cpu() && obs.scalar_type() == at::kByte && obs.dim() == 5,
               "obs: uint8 CPU [T, B, C, H, W]");
   const int64_t T = obs.size(0), B = obs.size(1), C = obs.size(2), H = obs.size(3), W = obs.size(4);
@@ -422,9 +426,14 @@ std::vector<torch::Tensor> pixels_cl(torch::Tensor obs, torch::Tensor lut, torch
   const bool want16 = lut16.numel() > 0;
   TORCH_CHECK(!want16 || (lut16.scalar_type() == at::kBFloat16 && lut16.numel() == 256 && lut16.is_contiguous()),
               "lut16: bf16 [256] or empty");
+  TORCH_CHECK(!s2d || (want16 && H % 2 == 0 && W % 2 == 0), "s2d: a bf16 table and even H, W");
   auto opts = obs.options().dtype(at::kFloat).memory_format(at::MemoryFormat::ChannelsLast);
   auto out = torch::empty({T * B, C, H, W}, opts);
-  torch::Tensor out16 = want16 ? torch::empty({T * B, C, H, W}, opts.dtype(at::kBFloat16)) : torch::Tensor();
+  const int64_t Hs = H / 2 + 1, Ws = W / 2 + 1;
+  torch::Tensor out16 =
+      !want16 ? torch::Tensor()
+      : s2d   ? torch::empty({T * B, 4 * C, Hs, Ws}, opts.dtype(at::kBFloat16))
+              : torch::empty({T * B, C, H, W}, opts.dtype(at::kBFloat16));
   const uint8_t* src = obs.data_ptr<uint8_t>();
   const int64_t st = obs.stride(0), sb = obs.stride(1), HW = H * W;
   const float* lt = lut.data_ptr<float>();
@@ -435,7 +444,22 @@ std::vector<torch::Tensor> pixels_cl(torch::Tensor obs, torch::Tensor lut, torch
     for (int64_t n = begin; n < end; ++n) {
       const uint8_t* img = src + (n / B) * st + (n % B) * sb;
       float* o = dst + n * HW * C;
-      if (want16) {
+      if (s2d) {  // zero the block image (its border is the padding), then place each pixel
+        c10::BFloat16* o16 = dst16 + n * Hs * Ws * 4 * C;
+        std::memset(static_cast<void*>(o16), 0, sizeof(c10::BFloat16) * Hs * Ws * 4 * C);
+        for (int64_t y = 0; y < H; ++y) {
+          const int64_t i = (y + 1) / 2, a = (y + 1) % 2;
+          for (int64_t x = 0; x < W; ++x) {
+            const int64_t j = (x + 1) / 2, b = (x + 1) % 2, p = y * W + x;
+            c10::BFloat16* q = o16 + (i * Ws + j) * 4 * C + (2 * a + b) * C;
+            for (int64_t c = 0; c < C; ++c) {
+              const uint8_t v = img[c * HW + p];
+              o[p * C + c] = lt[v];
+              q[c] = lt16[v];
+            }
+          }
+        }
+      } else if (want16) {
         c10::BFloat16* o16 = dst16 + n * HW * C;
         for (int64_t p = 0; p < HW; ++p)
           for (int64_t c = 0; c < C; ++c) {

@@ -18,6 +18,20 @@ def test_patches_are_the_conv_windows():
     torch.testing.assert_close(rows, want, rtol=1e-5, atol=1e-5)
 
 
+@pytest.mark.parametrize("dtype", [torch.float32, torch.bfloat16])
+@pytest.mark.parametrize("shape", [(3, 64, 8, 8), (2, 5, 6, 10)])
+def test_patches_kernel_is_the_strided_view(dtype, shape, monkeypatch):
+    """The C++ row copies (conv_patches) give the padded map's strided windows exactly."""
+    from s2hwm.nets import fused
+
+    x = torch.randn(*shape).to(dtype).contiguous(memory_format=torch.channels_last)
+    got = patch_grad.patches(x)
+    monkeypatch.setattr(fused, "extension", lambda: None)
+    want = patch_grad.patches(x)
+    assert got.shape == want.shape == (shape[0] * shape[2] * shape[3] // 4, 16 * shape[1])
+    assert torch.equal(got, want)
+
+
 @pytest.mark.parametrize("transposed", [False, True])
 def test_same_output_and_gradients_as_onednn_under_bf16(transposed):
     torch.manual_seed(1)

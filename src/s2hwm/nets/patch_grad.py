@@ -16,12 +16,23 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor
 
+from s2hwm.nets import fused
+
 
 def patches(x: Tensor) -> Tensor:
     """The 4 x 4 stride-2 windows of a 1-padded channels-last map as rows.
 
-    x: [N, C, H, W] -> [N * H/2 * W/2, 16 * C], columns ordered (ky, kx, c).
+    x: [N, C, H, W] -> [N * H/2 * W/2, 16 * C], columns ordered (ky, kx, c). On CPU one
+    pass of row copies (`fused.extension().conv_patches`), else the padded map's strided view.
     """
+    ext = fused.extension()
+    if (
+        ext is not None
+        and x.device.type == "cpu"
+        and x.is_contiguous(memory_format=torch.channels_last)
+        and not torch.compiler.is_compiling()
+    ):
+        return ext.conv_patches(x)
     n, c, h, w = x.shape
     xp = F.pad(x, (1, 1, 1, 1)).contiguous(memory_format=torch.channels_last)
     hp, wp = h + 2, w + 2

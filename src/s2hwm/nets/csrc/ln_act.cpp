@@ -476,6 +476,44 @@ std::vector<torch::Tensor> pixels_cl(torch::Tensor obs, torch::Tensor lut, torch
   return {out, want16 ? out16 : out};
 }
 
+// The 4 x 4 stride-2 windows of a 1-padded channels-last map as rows (nets/patch_grad.py):
+// x [N, C, H, W] channels-last -> [N * H/2 * W/2, 16 C], columns (ky, kx, c). Each window row
+// ky is up to 4 consecutive pixels of one input row: one copy of <= 4 C entries, zeros at
+// the padding.
+torch::Tensor conv_patches(torch::Tensor x) {
+  TORCH_CHECK(x.device().is_cpu() && x.dim() == 4 && x.is_contiguous(at::MemoryFormat::ChannelsLast),
+              "x: channels-last CPU [N, C, H, W]");
+  const int64_t N = x.size(0), C = x.size(1), H = x.size(2), W = x.size(3);
+  TORCH_CHECK(H % 2 == 0 && W % 2 == 0, "x: even H, W");
+  const int64_t Ho = H / 2, Wo = W / 2, es = x.element_size();
+  auto out = torch::empty({N * Ho * Wo, 16 * C}, x.options());
+  const char* src = static_cast<const char*>(x.data_ptr());
+  char* dst = static_cast<char*>(out.data_ptr());
+  const int64_t row = 16 * C * es, pix = C * es;
+  at::parallel_for(0, N * Ho, 8, [&](int64_t begin, int64_t end) {
+    for (int64_t ni = begin; ni < end; ++ni) {
+      const int64_t n = ni / Ho, i = ni % Ho;
+      for (int64_t j = 0; j < Wo; ++j) {
+        char* o = dst + (ni * Wo + j) * row;
+        for (int64_t ky = 0; ky < 4; ++ky) {
+          char* r = o + ky * 4 * pix;
+          const int64_t y = 2 * i + ky - 1;
+          if (y < 0 || y >= H) {
+            std::memset(r, 0, 4 * pix);
+            continue;
+          }
+          const int64_t x0 = 2 * j - 1;  // window columns x0 .. x0 + 3, clipped to the map
+          const int64_t lo = std::max<int64_t>(x0, 0), hi = std::min<int64_t>(x0 + 4, W);
+          if (lo > x0) std::memset(r, 0, (lo - x0) * pix);
+          std::memcpy(r + (lo - x0) * pix, src + ((n * H + y) * W + lo) * pix, (hi - lo) * pix);
+          if (hi < x0 + 4) std::memset(r + (hi - x0) * pix, 0, (x0 + 4 - hi) * pix);
+        }
+      }
+    }
+  });
+  return out;
+}
+
 // Weight gradient of a linear layer on one-hot blocks: z [N, Z] with ones at index [N, S]
 // (nets.layers.onehot_linear). dW^T = z^T g is out[index[n, s]] += g[n] for every (n, s):
 // N * S row additions instead of a dense [Z, N] x [N, O] product. fp32 accumulation, one
@@ -854,6 +892,7 @@ PYBIND11_MODULE(TORCH_EXTENSION_NAME, m) {
   m.def("sse_grad", &sse_grad, "scale * (pred - target) in pred's dtype");
   m.def("sse_phases", &sse_phases, "sum of squared errors of a phase-layout decoder output");
   m.def("sse_phases_grad", &sse_phases_grad, "its gradient, in the phases' layout");
+  m.def("conv_patches", &conv_patches, "4 x 4 stride-2 windows of a 1-padded channels-last map");
   m.def("pixels_cl", &pixels_cl, "uint8 [T, B, C, H, W] -> float (and bf16) channels-last pixels");
   m.def("unimix_cdf_onehot", &unimix_cdf_onehot, "prior sample of imagination into a one-hot buffer");
   m.def("posterior_forward", &s2hwm_posterior::forward, "RSSM posterior loop, forward");

@@ -127,3 +127,42 @@ def test_categorical_kl_known_value():
     expected = 0.5 * math.log(2.0) + 0.5 * math.log(0.5 / 0.75)
     assert categorical_kl(p, q).item() == pytest.approx(expected, rel=1e-6)
     assert categorical_kl(p, p).item() == pytest.approx(0.0, abs=1e-7)
+
+
+@pytest.mark.parametrize("dtype", [torch.float32, torch.bfloat16])
+def test_twohot_mean_without_autograd_leaves_log_prob_its_gradient(dtype, monkeypatch):
+    """TwoHot.mean under no_grad (the critic's value) and then log_prob with autograd (its
+    loss): the loss still reaches the logits, also where the mean falls back to the fp32
+    logits (no bf16 kernel)."""
+    from s2hwm.nets import fused
+
+    for kernel in (True, False):
+        if not kernel:
+            monkeypatch.setattr(fused, "twohot_mean_bf16", lambda *a: None)
+        raw = torch.randn(4, 255).to(dtype).requires_grad_()
+        dist = TwoHot(raw)
+        with torch.no_grad():
+            mean = dist.mean
+        want = TwoHot(raw.detach()).mean
+        torch.testing.assert_close(mean, want, rtol=1e-4, atol=1e-4)
+        (grad,) = torch.autograd.grad(-dist.log_prob(torch.ones(4)).sum(), raw)
+        assert grad.abs().sum() > 0
+
+
+@pytest.mark.parametrize("dtype", [torch.float32, torch.bfloat16])
+def test_onehot_categorical_log_prob_and_entropy_are_unimix_logps(dtype):
+    """OneHotCategorical takes log p from its unimix probabilities (one softmax): the REINFORCE
+    loss and its gradient bit for bit those of unimix_logp's own softmax."""
+    from s2hwm.nets.distributions import OneHotCategorical, categorical_entropy
+
+    torch.manual_seed(0)
+    raw = torch.randn(15, 64, 9).to(dtype).requires_grad_()
+    a = torch.nn.functional.one_hot(torch.randint(0, 9, (15, 64)), 9).float()
+    adv = torch.randn(15, 64)
+    dist = OneHotCategorical(raw, 0.01)
+    got = -(dist.log_prob(a) * adv + 3e-4 * dist.entropy()).mean()
+    logp = unimix_logp(raw, 0.01)
+    want = -((logp * a).sum(-1) * adv + 3e-4 * categorical_entropy(logp)).mean()
+    (g_got,) = torch.autograd.grad(got, raw)
+    (g_want,) = torch.autograd.grad(want, raw)
+    assert torch.equal(got, want) and torch.equal(g_got, g_want)

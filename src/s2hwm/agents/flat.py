@@ -154,12 +154,12 @@ class FlatActorCritic(nn.Module):
         else:
             critic_dist = self.critic(sfeat[:H])
         if self.reinforce:
-            with torch.no_grad():
+            with torch.no_grad():  # (the critic's mean without autograd: one pass under bf16)
                 if sparse:
                     last = self.critic.forward_onehot(index[H:], rest[H:]).mean
                 else:
                     last = self.critic(sfeat[H:]).mean
-            value = torch.cat([critic_dist.mean.detach(), last], 0)  # [H+1, N]
+                value = torch.cat([critic_dist.mean, last], 0)  # [H+1, N]
         else:
             value = self.critic(feat).mean  # gradients reach the actor through feat
         returns = lambda_returns(reward, cont, value, cfg.gamma, cfg.lam)  # [H, N]

@@ -127,10 +127,14 @@ class TwoHot:
 
     @property
     def logits(self) -> Tensor:
-        """fp32 logits [..., K] (cast once, when first needed)."""
-        if self._logits is None:
-            self._logits = self.raw.float()
-        return self._logits
+        """fp32 logits [..., K] (cast once, when first needed; a cast made without autograd
+        from logits that have a graph is not kept, so later log_probs still get gradients)."""
+        if self._logits is not None:
+            return self._logits
+        logits = self.raw.float()
+        if torch.is_grad_enabled() or not self.raw.requires_grad:
+            self._logits = logits
+        return logits
 
     @property
     def mean(self) -> Tensor:
@@ -305,7 +309,8 @@ class OneHotCategorical:
     def __init__(self, logits: Tensor, unimix: float = 0.0):
         self.unimix = unimix
         self.probs = unimix_probs(logits, unimix)
-        self.logp = unimix_logp(logits, unimix)
+        # unimix_logp's value, from the probabilities above (one softmax instead of two)
+        self.logp = torch.log(self.probs) if unimix > 0 else unimix_logp(logits, unimix)
 
     @property
     def mode(self) -> Tensor:

@@ -461,13 +461,14 @@ def test_sparse_linear_uses_the_bf16_kernel_only_under_bf16_autocast(monkeypatch
     torch.testing.assert_close(fast.float(), dense.float(), rtol=0.05, atol=0.05)
 
 
+@pytest.mark.parametrize("N", [300, 1500])  # 1500 rows: the z gradient summed over 2 chunks
 @pytest.mark.parametrize("rest_dtype", [torch.float32, torch.bfloat16])
-def test_onehot_rest_linear_bf16_is_the_autocast_layer(rest_dtype):
+def test_onehot_rest_linear_bf16_is_the_autocast_layer(rest_dtype, N):
     """fused.onehot_rest_linear_bf16: W [O, Z + R] over [z, rest] under bf16, against the
     dense fp32 layer on the bf16-rounded weights and inputs: the output, and the gradients of
     the weight (one [O, Z + R] tensor), the bias and the rest."""
     torch.manual_seed(8)
-    N, S, K, R, O = 300, 8, 16, 24, 48
+    S, K, R, O = 8, 16, 24, 48
     Z = S * K
     index = torch.randint(0, K, (N, S)) + torch.arange(S) * K
     z = torch.zeros(N, Z).scatter_(1, index, 1.0)

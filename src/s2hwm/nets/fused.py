@@ -249,6 +249,7 @@ def onehot_weight_grad(index: Tensor, grad: Tensor, size: int) -> Tensor | None:
         index.reshape(-1, index.shape[-1]).contiguous(),
         grad.reshape(-1, grad.shape[-1]).contiguous(),
         int(size),
+        torch.empty(0),
     )
 
 
@@ -338,7 +339,7 @@ class _OneHotLinearBF16(torch.autograd.Function):
         g = g.contiguous()
         d_w = d_b = d_lin = None
         if ctx.needs_input_grad[1]:  # dW_z^T = z^T g as row additions at the one-hot positions
-            d_w = extension().onehot_weight_grad(index, g, ctx.Z).t()
+            d_w = extension().onehot_weight_grad(index, g, ctx.Z, torch.empty(0)).t()
         if ctx.has_bias and ctx.needs_input_grad[2]:
             d_b = g.float().sum(0)
         if ctx.has_lin and ctx.needs_input_grad[3]:
@@ -371,7 +372,7 @@ class _OneHotRestLinearBF16(torch.autograd.Function):
         d_w = d_b = d_r = None
         if ctx.needs_input_grad[1]:  # one [O, Z + R] gradient, no zero-padded slices to add
             d_w = torch.empty(g.shape[1], Z + r16.shape[1], dtype=torch.float32)
-            d_w[:, :Z] = extension().onehot_weight_grad(index, g, Z).t()
+            extension().onehot_weight_grad(index, g, Z, d_w[:, :Z])  # written transposed
             d_w[:, Z:] = g.t().mm(r16)  # bf16 product, as autocast's backward, then fp32
         if ctx.has_bias and ctx.needs_input_grad[2]:
             d_b = g.float().sum(0)

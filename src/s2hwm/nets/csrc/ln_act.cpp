@@ -536,7 +536,11 @@ void onehot_grad_rows(const int64_t* __restrict__ index, const T* __restrict__ g
   }
 }
 
-torch::Tensor onehot_weight_grad(torch::Tensor index, torch::Tensor g, int64_t Z) {
+// out_t: empty, or a float [O, Z] view with unit column stride (e.g. the z columns of a whole
+// weight's gradient), which then receives the result transposed (and nothing is returned):
+// the chunks' sum written once, in the weight's layout.
+torch::Tensor onehot_weight_grad(torch::Tensor index, torch::Tensor g, int64_t Z,
+                                 torch::Tensor out_t) {
   TORCH_CHECK(index.device().is_cpu() && g.device().is_cpu(), "CPU tensors");
   TORCH_CHECK(index.dim() == 2 && index.scalar_type() == at::kLong && index.is_contiguous(),
               "index: contiguous int64 [N, S]");
@@ -564,7 +568,25 @@ torch::Tensor onehot_weight_grad(torch::Tensor index, torch::Tensor g, int64_t Z
     }
   });
   for (char b : bad) TORCH_CHECK(!b, "one-hot index outside [0, ", Z, ")");
-  return chunks == 1 ? buf[0] : buf.sum(0);
+  if (out_t.numel() == 0) return chunks == 1 ? buf[0] : buf.sum(0);
+  TORCH_CHECK(out_t.scalar_type() == at::kFloat && out_t.dim() == 2 && out_t.size(0) == O &&
+                  out_t.size(1) == Z && out_t.stride(1) == 1,
+              "out_t: float [O, Z] with unit column stride");
+  const float* src = buf.data_ptr<float>();
+  float* dst = out_t.data_ptr<float>();
+  const int64_t ld = out_t.stride(0), blk = 16;
+  at::parallel_for(0, (O + blk - 1) / blk, 1, [&](int64_t b0, int64_t b1) {
+    for (int64_t ob = b0; ob < b1; ++ob) {
+      const int64_t o0 = ob * blk, o1 = std::min(O, o0 + blk);
+      for (int64_t z = 0; z < Z; ++z)
+        for (int64_t o = o0; o < o1; ++o) {
+          float s = src[z * O + o];  // the chunks summed in order, as buf.sum(0) for two
+          for (int64_t k = 1; k < chunks; ++k) s += src[(k * Z + z) * O + o];
+          dst[o * ld + z] = s;
+        }
+    }
+  });
+  return torch::Tensor();
 }
 
 // The imagination step's prior sample (nets.distributions: unimix_probs + cdf_index, then the

@@ -23,8 +23,9 @@ The paths (all on by default in the package):
   embedding_bag, fp32 + bf16 adds and casts;
 - gru_update (session 7): imagination's GRU gates and update (no context) as one kernel
   (fused.gru_update) vs the ATen ops;
-- table_cache (session 8): the bf16 copies of one-hot first-layer weights reused while the
-  weights are unchanged (fused.bf16_table) vs a cast per call;
+- table_cache (session 8): the tables (transposes, bf16 or fp32) of one-hot first-layer
+  weights reused while the weights are unchanged (fused.bf16_table, fused.weight_table) vs a
+  copy per call;
 - rest_linear (session 8): under bf16, a first layer whose one weight spans [z, rest] as one
   autograd node (fused.onehot_rest_linear_bf16: one [O, Z + R] weight gradient instead of two
   zero-padded slice gradients and their sum, the rest's bf16 weights cached) vs
@@ -69,7 +70,7 @@ ON = {
     "observe_loop": (observe_loop, "applies", observe_loop.applies),
     "onehot_bf16": (fused, "onehot_linear_bf16", fused.onehot_linear_bf16),
     "gru_update": (fused, "gru_update", fused.gru_update),
-    "table_cache": (fused, "CACHE_BF16_TABLES", True),
+    "table_cache": (fused, "CACHE_TABLES", True),
     "rest_linear": (fused, "onehot_rest_linear_bf16", fused.onehot_rest_linear_bf16),
     "encoder_s2d": (heads, "ENCODER_S2D", True),
 }

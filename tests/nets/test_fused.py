@@ -405,9 +405,11 @@ def test_onehot_linear_bf16_is_the_autocast_layer(with_bias, lin_dtype):
         fused.onehot_linear_bf16(index + S * K, w, b, lin)
 
 
-def test_bf16_tables_follow_every_in_place_weight_change():
-    """fused.bf16_table caches the bf16 copy of a one-hot layer's weights: an optimiser step,
-    an EMA lerp or load_state_dict must each give the new weights' table, never the old one."""
+def test_weight_tables_are_reused_only_inside_a_region_and_follow_the_weights():
+    """fused.bf16_table / weight_table (the tables of one-hot first layers) are reused inside
+    a table_cache() region only: after an optimiser step (fused Adam too, which changes the
+    weights without bumping their version counters), an EMA lerp or load_state_dict the next
+    region gets the new weights' tables, never the old ones."""
     torch.manual_seed(7)
     N, S, K, O = 64, 4, 8, 16
     index = torch.randint(0, K, (N, S)) + torch.arange(S) * K
@@ -417,20 +419,29 @@ def test_bf16_tables_follow_every_in_place_weight_change():
     def fresh():
         return w.detach().t().to(torch.bfloat16).contiguous()
 
-    assert torch.equal(fused.bf16_table(w), fresh())
-    assert fused.bf16_table(w) is fused.bf16_table(w)  # reused while unchanged
-    out0 = fused.onehot_linear_bf16(index, w, None, None)
-    opt = torch.optim.Adam(lin.parameters(), lr=0.1)
-    out0.float().sum().backward()
-    opt.step()
-    assert torch.equal(fused.bf16_table(w), fresh())
+    def check():
+        with fused.table_cache():
+            assert torch.equal(fused.bf16_table(w), fresh())
+            assert fused.bf16_table(w) is fused.bf16_table(w)  # reused inside the region
+            assert torch.equal(fused.weight_table(w), w.detach().t())  # the fp32 table
+            assert fused.weight_table(w).dtype == torch.float32
+            return fused.onehot_linear_bf16(index, w, None, None)
+
+    assert fused.bf16_table(w) is not fused.bf16_table(w)  # outside a region: fresh copies
+    out0 = check()
+    for kw in ({"fused": True}, {"foreach": True}):
+        opt = torch.optim.Adam(lin.parameters(), lr=0.1, **kw)
+        with fused.table_cache():
+            loss = fused.onehot_linear_bf16(index, w, None, None).float().sum()
+        loss.backward()
+        opt.step()
+        check()
     other = torch.nn.Linear(S * K + 3, O)
     with torch.no_grad():
         torch._foreach_lerp_([lin.weight], [other.weight], 0.5)
-    assert torch.equal(fused.bf16_table(w), fresh())
+    check()
     lin.load_state_dict(other.state_dict())
-    assert torch.equal(fused.bf16_table(w), fresh())
-    out1 = fused.onehot_linear_bf16(index, w, None, None)
+    out1 = check()
     z = torch.zeros(N, S * K).scatter_(1, index, 1.0)
     ref = (z @ other.weight[:, : S * K].detach().bfloat16().float().t()).bfloat16()
     torch.testing.assert_close(out1.float(), ref.float(), rtol=8e-3, atol=1e-2)

@@ -17,6 +17,7 @@ from torch import Tensor, nn
 
 from s2hwm.agents.flat import FlatActorCritic
 from s2hwm.config import Config
+from s2hwm.nets import fused
 from s2hwm.world_model.world_model import WorldModel
 
 _MALLOC_TUNED = False
@@ -170,7 +171,7 @@ class DreamerAgent(nn.Module):
         self.train()
         batch = self._to_device(batch)
         cfg = self.cfg
-        with self._autocast():
+        with self._autocast(), fused.table_cache():  # weights fixed until the optimiser step
             post, _, metrics, wm_loss = self.wm.loss(batch)
         self.opt_wm.zero_grad(set_to_none=True)
         wm_loss.backward()
@@ -180,7 +181,7 @@ class DreamerAgent(nn.Module):
         B, T = batch["is_first"].shape
         start = {k: v.detach().reshape(B * T, *v.shape[2:]) for k, v in post.items()}
         start_cont = 1.0 - batch["is_terminal"].reshape(B * T).float()
-        with self._autocast():
+        with self._autocast(), fused.table_cache():
             actor_loss, critic_loss, ac_metrics, _ = self.ac.loss(self.wm, start, start_cont)
         metrics.update(ac_metrics)
         self.opt_actor.zero_grad(set_to_none=True)

@@ -20,6 +20,7 @@ with S2HWM_FUSED=0 the plain ATen ops run instead.
 
 from __future__ import annotations
 
+import contextlib
 import hashlib
 import os
 from pathlib import Path
@@ -280,34 +281,63 @@ def unimix_cdf_onehot(
     return True
 
 
-# bf16 [Z, O] copies of one-hot first-layer weights, reused while the weights are unchanged
-# (autocast caches its weight casts the same way, within one autocast region). Keyed by the
-# weight's memory, layout and version counter: every in-place change of a parameter (optimiser
-# steps, the slow critic's EMA, load_state_dict) bumps the version, so the key changes; writes
-# that do not (through `.data`, or inside torch.inference_mode) would not be seen, and no code
-# here changes weights that way. The entry holds the weight, so its memory is not reused.
-CACHE_BF16_TABLES = True
+# [Z, O] tables (transposes, in fp32 or bf16) of one-hot first-layer weights, reused within a
+# `table_cache()` region, as autocast reuses its weight casts within one autocast region: the
+# agent opens one around each loss computation, where the weights do not change, and closes
+# it before the optimiser steps (fused Adam changes the weights in place without bumping their
+# version counters, so versions alone cannot tell a stale table). Outside a region every call
+# makes a fresh copy. Entries are also keyed by the version counter, as a second guard, and
+# hold the weight, so its memory is not reused while they exist.
+CACHE_TABLES = True
 _TABLES: dict[tuple, tuple[Tensor, Tensor]] = {}
-_TABLES_MAX = 32
+_TABLES_MAX = 64
+_REGIONS = 0
+
+
+@contextlib.contextmanager
+def table_cache():
+    """A region in which the weights of one-hot first layers do not change: their tables are
+    made once per weight and reused; all are dropped when the outermost region ends."""
+    global _REGIONS
+    _REGIONS += 1
+    try:
+        yield
+    finally:
+        _REGIONS -= 1
+        if _REGIONS == 0:
+            _TABLES.clear()
 
 
 def bf16_table(weight_z: Tensor) -> Tensor:
     """weight_z [O, Z] float32 -> its transpose in bf16 [Z, O], contiguous (cached)."""
-    return _bf16_cached(weight_z, transpose=True)
+    return _cached_copy(weight_z, transpose=True)
 
 
-def _bf16_cached(weight: Tensor, transpose: bool) -> Tensor:
-    """bf16 copy of a float32 weight (or of its transpose), contiguous, cached as above."""
-    if not CACHE_BF16_TABLES:
+def weight_table(weight_z: Tensor) -> Tensor:
+    """weight_z [O, Z] -> its transpose [Z, O] in its dtype, contiguous (cached): the table
+    of embedding_bag for one-hot first layers (nets.layers.onehot_linear)."""
+    return _cached_copy(weight_z, transpose=True, dtype=weight_z.dtype)
+
+
+def _cached_copy(weight: Tensor, transpose: bool, dtype=torch.bfloat16) -> Tensor:
+    """A copy of a weight (or of its transpose) in `dtype`, contiguous, cached as above."""
+    if not (CACHE_TABLES and _REGIONS):
         w = weight.detach().t() if transpose else weight.detach()
-        return w.to(torch.bfloat16).contiguous()
-    key = (weight.data_ptr(), tuple(weight.shape), weight.stride(), transpose, weight._version)
+        return w.to(dtype).contiguous()
+    key = (
+        weight.data_ptr(),
+        tuple(weight.shape),
+        weight.stride(),
+        transpose,
+        dtype,
+        weight._version,
+    )
     hit = _TABLES.get(key)
     if hit is not None:
         return hit[1]
-    w16 = weight.detach().to(torch.bfloat16)
+    w16 = weight.detach().to(dtype)
     w16 = (w16.t() if transpose else w16).contiguous()
-    stale = [k for k in _TABLES if k[:4] == key[:4]]  # older versions of this weight
+    stale = [k for k in _TABLES if k[:5] == key[:5]]  # older versions of this weight
     for k in stale:
         del _TABLES[k]
     if len(_TABLES) >= _TABLES_MAX:
@@ -350,7 +380,7 @@ class _OneHotLinearBF16(torch.autograd.Function):
 class _OneHotRestLinearBF16(torch.autograd.Function):
     @staticmethod
     def forward(ctx, index: Tensor, weight: Tensor, bias, rest: Tensor, Z: int):
-        w_rest = _bf16_cached(weight[:, Z:], transpose=False)  # [O, R], as autocast casts it
+        w_rest = _cached_copy(weight[:, Z:], transpose=False)  # [O, R], as autocast casts it
         r16 = rest.to(torch.bfloat16)
         lin = F.linear(r16, w_rest)  # bf16 [N, O], the product autocast gives
         ctx.save_for_backward(index, r16, w_rest)

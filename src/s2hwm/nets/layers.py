@@ -89,7 +89,7 @@ def onehot_linear(index: Tensor, weight: Tensor, z: Tensor | None = None) -> Ten
     """
     if z is not None and weight.requires_grad and torch.is_grad_enabled():
         return _OneHotLinear.apply(index, z, weight)
-    return F.embedding_bag(index, weight.detach().t().contiguous(), mode="sum")
+    return F.embedding_bag(index, fused.weight_table(weight), mode="sum")
 
 
 class Rows(NamedTuple):
@@ -154,7 +154,7 @@ class _OneHotLinear(torch.autograd.Function):
     def forward(ctx, index: Tensor, z: Tensor, weight: Tensor) -> Tensor:
         ctx.save_for_backward(index)
         ctx.Z, ctx.zdtype, ctx.wdtype = z.shape[-1], z.dtype, weight.dtype
-        return F.embedding_bag(index, weight.detach().t().contiguous(), mode="sum")
+        return F.embedding_bag(index, fused.weight_table(weight), mode="sum")
 
     @staticmethod
     def backward(ctx, grad: Tensor):

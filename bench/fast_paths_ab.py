@@ -33,6 +33,9 @@ The paths (all on by default in the package):
 - encoder_s2d (session 8): under bf16, the encoder's input as 2 x 2 blocks of the padded
   image written by the pixels kernel, its first conv as a k2 s1 conv on them
   (layers.space_to_depth) vs oneDNN's k4 s2 conv on 3 channels;
+- onehot_node (session 8): fp32 one-hot first layers with one weight over [z, rest] as one
+  autograd node (layers.ONEHOT_REST_NODE: the same calls, one [O, Z + R] weight gradient,
+  in-place adds; bit for bit the general path) vs the general path;
 - feat_view (session 8): the flat actor reads imagination's feature buffer in place
   (imagine(policy_copies=True), copying only the fp32 deter part its graph keeps) vs a copy
   of the whole feature row per step.
@@ -73,6 +76,7 @@ ON = {
     "table_cache": (fused, "CACHE_TABLES", True),
     "rest_linear": (fused, "onehot_rest_linear_bf16", fused.onehot_rest_linear_bf16),
     "encoder_s2d": (heads, "ENCODER_S2D", True),
+    "onehot_node": (layers, "ONEHOT_REST_NODE", True),
 }
 OFF = {
     "norm_act": 10**12,
@@ -86,6 +90,7 @@ OFF = {
     "table_cache": False,
     "rest_linear": lambda *args: None,
     "encoder_s2d": False,
+    "onehot_node": False,
 }
 
 

@@ -224,3 +224,22 @@ def test_bf16_precision_trains_and_acts(method):
     action, state, extras = agent.policy(obs, np.array([True, True]), state, mode="train")
     assert action.shape == (2,) and state["goal"].dtype == torch.float32
     assert extras["gate"].dtype == np.float32
+
+
+@pytest.mark.parametrize("method", ["s2hwm", "gas_dreamerv3"])
+def test_fp32_one_hot_layer_node_gives_the_same_updates_bit_for_bit(method, monkeypatch):
+    """The fp32 one-hot first layers as one autograd node (layers.ONEHOT_REST_NODE) against
+    the general path, on KeyDoor's debug-preset agents (the learning test's models): the same
+    metrics and weights after three updates, bit for bit (fp32 numerics left as they were)."""
+    import s2hwm.nets.layers as layers
+
+    results = []
+    for node in (True, False):
+        monkeypatch.setattr(layers, "ONEHOT_REST_NODE", node)
+        agent, _ = agent_for(method)
+        torch.manual_seed(5)
+        metrics = [agent.train_step(batch(seed=i)) for i in range(3)]
+        results.append((metrics, [p.detach().clone() for p in agent.parameters()]))
+    (m1, p1), (m2, p2) = results
+    assert m1 == m2
+    assert all(torch.equal(a, b) for a, b in zip(p1, p2))

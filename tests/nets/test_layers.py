@@ -160,3 +160,33 @@ def test_encoder_on_space_to_depth_blocks_is_the_k4_s2_conv():
         torch.testing.assert_close(a, b, rtol=1e-4, atol=1e-4)
     with pytest.raises(ValueError, match="33, 33"):
         enc.encode_pixels(SpaceToDepth(torch.zeros(2, 12, 32, 32)))
+
+
+@pytest.mark.parametrize("norm", ["layer", "none"])  # first layer without / with a bias
+@pytest.mark.parametrize("N", [300, 1500])  # 1500 rows: the z gradient summed over 2 chunks
+@pytest.mark.parametrize("lead3", [False, True])
+def test_fp32_one_hot_rest_node_is_the_general_path_bit_for_bit(norm, N, lead3, monkeypatch):
+    """layers.ONEHOT_REST_NODE (one weight over [z, rest] as one autograd node, fp32): the
+    outputs (with and without autograd) and the gradients of every weight and of the rest
+    input bit for bit those of sparse_linear's general path."""
+    import s2hwm.nets.layers as layers
+
+    S, K, R = 8, 16, 24
+    torch.manual_seed(N)
+    net = MLP([S * K + R], 32, 2, out=7, norm=norm)
+    results = []
+    for node in (True, False):
+        monkeypatch.setattr(layers, "ONEHOT_REST_NODE", node)
+        torch.manual_seed(1)
+        index = torch.randint(0, K, (N, S)) + torch.arange(S) * K
+        z = torch.zeros(N, S * K).scatter_(1, index, 1.0)
+        rest = torch.randn(N, R, requires_grad=True)
+        shape = (15, N // 15) if lead3 else (N,)
+        i, zz, r = index.view(*shape, S), z.view(*shape, S * K), rest.view(*shape, R)
+        out = net.forward_sparse(i, zz, r)
+        g = torch.randn_like(out)
+        grads = torch.autograd.grad((out * g).sum(), [*net.parameters(), rest])
+        results.append((out, net.forward_onehot(i, r.detach()), grads))
+    (a, a0, ga), (b, b0, gb) = results
+    assert torch.equal(a, b) and torch.equal(a0, b0)
+    assert all(torch.equal(x, y) for x, y in zip(ga, gb))

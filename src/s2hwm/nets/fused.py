@@ -254,6 +254,28 @@ def onehot_weight_grad(index: Tensor, grad: Tensor, size: int) -> Tensor | None:
     )
 
 
+def onehot_weight_grad_into(index: Tensor, grad: Tensor, out_t: Tensor) -> bool | None:
+    """`onehot_weight_grad` written transposed into out_t, a float32 [O, size] view with unit
+    column stride (e.g. the z columns of a whole weight's gradient). None where the kernel
+    does not apply (nothing written)."""
+    if (
+        index.device.type != "cpu"
+        or grad.dtype not in (torch.float32, torch.bfloat16)
+        or out_t.dtype != torch.float32
+        or out_t.stride(-1) != 1
+        or torch.compiler.is_compiling()
+        or extension() is None
+    ):
+        return None
+    extension().onehot_weight_grad(
+        index.reshape(-1, index.shape[-1]).contiguous(),
+        grad.reshape(-1, grad.shape[-1]).contiguous(),
+        int(out_t.shape[1]),
+        out_t,
+    )
+    return True
+
+
 def unimix_cdf_onehot(
     logits: Tensor, noise: Tensor, unimix: float, onehot: Tensor, index: Tensor
 ) -> bool:

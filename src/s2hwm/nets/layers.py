@@ -315,6 +315,20 @@ def sparse_linear(
         out = fused.onehot_linear_bf16(flat_index, weights[0][:, :Z], bias, flat_lin)
         if out is not None:
             return out.view(*lead, out_size)
+    single = (
+        ONEHOT_REST_NODE
+        and len(weights) == 1
+        and len(rest) == 1
+        and isinstance(rest[0], Tensor)
+        and rest[0].shape[-1] == sizes[0] - Z
+    )
+    if single and (z is not None or not torch.is_grad_enabled()):
+        r = rest[0].reshape(-1, sizes[0] - Z)
+        if z is not None and torch.is_grad_enabled():
+            out = _OneHotRestLinear.apply(flat_index, weights[0], bias, r, Z)
+        else:
+            out = _onehot_rest_forward(flat_index, weights[0], bias, r, Z)
+        return out.view(*lead, out_size)
     flat_z = z.reshape(-1, Z) if z is not None else None
     pre = onehot_linear(flat_index, weights[0][:, :Z], flat_z)
     pre = pre.view(*lead, out_size)
@@ -328,6 +342,54 @@ def sparse_linear(
         else:
             pre = pre + F.linear(r, w)
     return pre
+
+
+# fp32 one-hot first layers over [z, rest] with one weight as one autograd node (below);
+# False runs the general path (the same values; for benchmarks and tests).
+ONEHOT_REST_NODE = True
+
+
+def _onehot_rest_forward(index: Tensor, weight: Tensor, bias, rest: Tensor, Z: int):
+    """(W_z z + b) + W_r rest for one weight W = [W_z, W_r] over [z, rest], z by its one-hot
+    indices: the ops and the order of `sparse_linear`'s general path (the same values), with
+    the two adds in place. index [N, S], rest [N, R] -> [N, O]"""
+    w = weight.detach()
+    out = F.embedding_bag(index, fused.weight_table(w[:, :Z]), mode="sum")
+    if bias is not None:
+        out.add_(bias.detach())
+    return out.add_(torch.mm(rest.detach(), w[:, Z:].t()))
+
+
+class _OneHotRestLinear(torch.autograd.Function):
+    """`_onehot_rest_forward` as one autograd node. Its gradients are those autograd gives the
+    general path, computed by the same calls (the z part's by the one-hot row additions, the
+    rest's by the product `mm`'s backward makes), written into one [O, Z + R] weight gradient
+    instead of two zero-padded slice gradients and their sum."""
+
+    @staticmethod
+    def forward(ctx, index: Tensor, weight: Tensor, bias, rest: Tensor, Z: int):
+        ctx.save_for_backward(index, weight, rest)
+        ctx.Z, ctx.has_bias = Z, bias is not None
+        return _onehot_rest_forward(index, weight, bias, rest, Z)
+
+    @staticmethod
+    @torch.autograd.function.once_differentiable
+    def backward(ctx, g: Tensor):
+        index, weight, rest = ctx.saved_tensors
+        Z = ctx.Z
+        g = g.contiguous()
+        d_w = d_b = d_r = None
+        if ctx.needs_input_grad[1]:
+            d_w = torch.empty_like(weight)
+            if fused.onehot_weight_grad_into(index, g, d_w[:, :Z]) is None:
+                z = torch.zeros(index.shape[0], Z, dtype=g.dtype, device=g.device)
+                d_w[:, :Z] = g.t().mm(z.scatter_(1, index, 1.0))
+            d_w[:, Z:] = rest.t().mm(g).t()  # mm's backward for its second input
+        if ctx.has_bias and ctx.needs_input_grad[2]:
+            d_b = g.sum(0)
+        if ctx.needs_input_grad[3]:
+            d_r = g.mm(weight.detach()[:, Z:])
+        return None, d_w, d_b, d_r, None
 
 
 def _rest_weights(rest, sizes: list[int], Z: int, weights) -> list[Tensor | None]:

@@ -99,6 +99,10 @@ inline std::vector<Tensor> forward(Tensor e_proj, Tensor a_proj, Tensor keep,
          raws = at::empty({T, B, Z}, opts);
   Tensor h = h0, z = z0;
   auto f = [](const Tensor& x) { return x.data_ptr<float>(); };
+  // step t's rows of a saved buffer, by pointer (no tensor view per use)
+  float* base[NSAVED];
+  for (int i = 0; i < NSAVED; ++i) base[i] = sv[i].data_ptr<float>();
+  auto p = [&](int i, int64_t t) { return base[i] + t * B * width[i]; };
   const float fmix = static_cast<float>(unimix / K), fkeep = static_cast<float>(1.0 - unimix);
   const float feps = static_cast<float>(eps);
   for (int64_t t = 0; t < T; ++t) {
@@ -113,24 +117,22 @@ inline std::vector<Tensor> forward(Tensor e_proj, Tensor a_proj, Tensor keep,
       zin.copy_(z);
     }
     at::addmm_out(pre1, a_proj[t], zin, WzT);
-    ln_forward_rows(f(pre1), f(w1), f(b1), f(x), f(sv[M1][t]), f(sv[R1][t]), B, H, feps, true);
+    ln_forward_rows(f(pre1), f(w1), f(b1), f(x), p(M1, t), p(R1, t), B, H, feps, true);
     if (bi.numel())
       at::addmm_out(pre2, bi, x, WiT);
     else
       at::mm_out(pre2, x, WiT);
     pre2.addmm_(hin, R);
-    ln_forward_rows(f(pre2), f(w2), f(b2), f(sv[G][t]), f(sv[M2][t]), f(sv[R2][t]), B, 3 * D,
-                    feps, false);
+    ln_forward_rows(f(pre2), f(w2), f(b2), p(G, t), p(M2, t), p(R2, t), B, 3 * D, feps, false);
     h = hs[t];
-    gru_forward(f(sv[G][t]), f(hin), f(sv[RESET][t]), f(sv[CAND][t]), f(sv[UPDATE][t]), f(h), B,
-                blocks, d);
+    gru_forward(p(G, t), f(hin), p(RESET, t), p(CAND, t), p(UPDATE, t), f(h), B, blocks, d);
     at::addmm_out(pre3, e_proj[t], h, WphT);
-    ln_forward_rows(f(pre3), f(w3), f(b3), f(y), f(sv[M3][t]), f(sv[R3][t]), B, H, feps, true);
+    ln_forward_rows(f(pre3), f(w3), f(b3), f(y), p(M3, t), p(R3, t), B, H, feps, true);
     Tensor raw = raws[t];
     at::addmm_out(raw, bpo, y, WpoT);
     z = zs[t];
-    sample_forward(f(raw), f(noise[t]), fmix, unimix > 0 ? fkeep : 1.0f, f(sv[SOFT][t]), f(z),
-                   B * S, K);
+    sample_forward(f(raw), f(noise[t]), fmix, unimix > 0 ? fkeep : 1.0f, p(SOFT, t), f(z), B * S,
+                   K);
   }
   std::vector<Tensor> out = {hs, zs, raws};
   out.insert(out.end(), sv.begin(), sv.end());
@@ -202,25 +204,31 @@ inline std::vector<Tensor> backward(Tensor dhs, Tensor dzs, Tensor draws, Tensor
   const Tensor RT = R.t();
   const float mixkeep = unimix > 0 ? static_cast<float>(1.0 - unimix) : 1.0f;
   auto f = [](const Tensor& x) { return x.data_ptr<float>(); };
+  const int64_t width[NSAVED] = {Z, D, H, 1, 1, H, 3 * D, 1, 1, 3 * D, D, D, D, H, 1, 1, H, Z};
+  float* base[NSAVED];
+  for (int i = 0; i < NSAVED; ++i) base[i] = sv[i].data_ptr<float>();
+  float *dpre3 = DPRE3.data_ptr<float>(), *dpre2 = DPRE2.data_ptr<float>(),
+        *dpre1 = DPRE1.data_ptr<float>();
   for (int64_t t = T - 1; t >= 0; --t) {
-    auto at_t = [&](int i) { return sv[i][t]; };
+    auto at_t = [&](int i) { return base[i] + t * B * width[i]; };  // step t's saved rows
     const Tensor g_h = dhs[t] + dh;
     const Tensor g_z = (dzs[t] + dz).contiguous();
     Tensor g_raw = DRAW[t];
-    sample_backward(f(g_z), f(at_t(SOFT)), f(draws[t]), f(g_raw), B * S, K, mixkeep);
+    sample_backward(f(g_z), at_t(SOFT), f(draws[t]), f(g_raw), B * S, K, mixkeep);
     const Tensor g_y = at::mm(g_raw, Wpo);
-    ln_backward_rows(f(at_t(PRE3)), f(g_y), f(w3), f(b3), f(at_t(M3)), f(at_t(R3)), f(DPRE3[t]),
+    const Tensor dpre3_t = DPRE3[t], dpre2_t = DPRE2[t], dpre1_t = DPRE1[t];
+    ln_backward_rows(at_t(PRE3), f(g_y), f(w3), f(b3), at_t(M3), at_t(R3), dpre3 + t * B * H,
                      ac + 4 * 3 * D, ac + 5 * 3 * D, B, H, true);
-    const Tensor g_hout = at::addmm(g_h, DPRE3[t], Wph);
-    gru_backward(f(g_hout), f(at_t(HIN)), f(at_t(RESET)), f(at_t(CAND)), f(at_t(UPDATE)),
-                 f(at_t(G)), f(g_hin), f(g_gates), B, blocks, d);
-    ln_backward_rows(f(at_t(PRE2)), f(g_gates), f(w2), f(b2), f(at_t(M2)), f(at_t(R2)),
-                     f(DPRE2[t]), ac + 2 * 3 * D, ac + 3 * 3 * D, B, 3 * D, false);
-    Tensor g_prev = at::addmm(g_hin, DPRE2[t], RT);
-    const Tensor g_x = at::mm(DPRE2[t], Wi);
-    ln_backward_rows(f(at_t(PRE1)), f(g_x), f(w1), f(b1), f(at_t(M1)), f(at_t(R1)), f(DPRE1[t]),
-                     ac, ac + 3 * D, B, H, true);
-    Tensor g_zin = at::mm(DPRE1[t], Wz);
+    const Tensor g_hout = at::addmm(g_h, dpre3_t, Wph);
+    gru_backward(f(g_hout), at_t(HIN), at_t(RESET), at_t(CAND), at_t(UPDATE), at_t(G), f(g_hin),
+                 f(g_gates), B, blocks, d);
+    ln_backward_rows(at_t(PRE2), f(g_gates), f(w2), f(b2), at_t(M2), at_t(R2),
+                     dpre2 + t * B * 3 * D, ac + 2 * 3 * D, ac + 3 * 3 * D, B, 3 * D, false);
+    Tensor g_prev = at::addmm(g_hin, dpre2_t, RT);
+    const Tensor g_x = at::mm(dpre2_t, Wi);
+    ln_backward_rows(at_t(PRE1), f(g_x), f(w1), f(b1), at_t(M1), at_t(R1), dpre1 + t * B * H, ac,
+                     ac + 3 * D, B, H, true);
+    Tensor g_zin = at::mm(dpre1_t, Wz);
     if (resets[t]) {
       const Tensor k = keep[t];
       g_prev = g_prev * k;

@@ -232,48 +232,32 @@ def pixels_time_major(obs: Tensor, bf16: bool, s2d: bool = False) -> tuple[Tenso
     return out, out16
 
 
-def onehot_weight_grad(index: Tensor, grad: Tensor, size: int) -> Tensor | None:
+def onehot_weight_grad(
+    index: Tensor, grad: Tensor, size: int, out_t: Tensor | None = None
+) -> Tensor | None:
     """z^T grad for z [N, size] made of one-hot blocks at `index` [N, S]: [size, O] float32.
 
     out[index[n, s]] += grad[n] for every (n, s): N * S row additions instead of the dense
     [size, N] x [N, O] product (~8 GFLOP for the critic's 15360 imagined states and z = 32
-    one-hots of 32). None where the kernel does not apply (the caller then runs the GEMM).
+    one-hots of 32). With out_t, a float32 [O, size] view with unit column stride (e.g. the z
+    columns of a whole weight's gradient), the result is written there transposed instead
+    and out_t returned. None where the kernel does not apply (the caller then runs the GEMM).
     """
     if (
         index.device.type != "cpu"
         or grad.dtype not in (torch.float32, torch.bfloat16)
+        or (out_t is not None and (out_t.dtype != torch.float32 or out_t.stride(-1) != 1))
         or torch.compiler.is_compiling()
         or extension() is None
     ):
         return None
-    return extension().onehot_weight_grad(
+    out = extension().onehot_weight_grad(
         index.reshape(-1, index.shape[-1]).contiguous(),
         grad.reshape(-1, grad.shape[-1]).contiguous(),
         int(size),
-        torch.empty(0),
+        out_t if out_t is not None else torch.empty(0),
     )
-
-
-def onehot_weight_grad_into(index: Tensor, grad: Tensor, out_t: Tensor) -> bool | None:
-    """`onehot_weight_grad` written transposed into out_t, a float32 [O, size] view with unit
-    column stride (e.g. the z columns of a whole weight's gradient). None where the kernel
-    does not apply (nothing written)."""
-    if (
-        index.device.type != "cpu"
-        or grad.dtype not in (torch.float32, torch.bfloat16)
-        or out_t.dtype != torch.float32
-        or out_t.stride(-1) != 1
-        or torch.compiler.is_compiling()
-        or extension() is None
-    ):
-        return None
-    extension().onehot_weight_grad(
-        index.reshape(-1, index.shape[-1]).contiguous(),
-        grad.reshape(-1, grad.shape[-1]).contiguous(),
-        int(out_t.shape[1]),
-        out_t,
-    )
-    return True
+    return out_t if out_t is not None else out
 
 
 def unimix_cdf_onehot(

@@ -381,7 +381,7 @@ class _OneHotRestLinear(torch.autograd.Function):
         d_w = d_b = d_r = None
         if ctx.needs_input_grad[1]:
             d_w = torch.empty_like(weight)
-            if fused.onehot_weight_grad_into(index, g, d_w[:, :Z]) is None:
+            if onehot_weight_grad(index, g, Z, d_w[:, :Z]) is None:  # written transposed
                 z = torch.zeros(index.shape[0], Z, dtype=g.dtype, device=g.device)
                 d_w[:, :Z] = g.t().mm(z.scatter_(1, index, 1.0))
             d_w[:, Z:] = rest.t().mm(g).t()  # mm's backward for its second input

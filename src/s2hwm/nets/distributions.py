@@ -79,11 +79,7 @@ def twohot_nll_logp(
 ) -> Tensor:
     """twohot_nll from log-probabilities logp = log softmax(logits) [..., K]. -> [...]"""
     k, w = twohot_index(y, logp.shape[-1], low, high)
-    if logp.requires_grad and torch.is_grad_enabled():
-        lo, hi = _BinPair.apply(logp, k)
-    else:
-        lo = logp.gather(-1, k.unsqueeze(-1)).squeeze(-1)
-        hi = logp.gather(-1, (k + 1).unsqueeze(-1)).squeeze(-1)
+    lo, hi = _BinPair.apply(logp, k)
     return -((1 - w) * lo + w * hi)
 
 

@@ -162,9 +162,14 @@ class _OneHotLinear(torch.autograd.Function):
         grad_t = onehot_weight_grad(index, grad, ctx.Z)  # [Z, out] or None
         if grad_t is not None:
             return None, None, grad_t.t().to(ctx.wdtype)
-        z = torch.zeros(index.shape[0], ctx.Z, dtype=ctx.zdtype, device=index.device)
-        z.scatter_(1, index, 1.0)
+        z = _dense_onehot(index, ctx.Z, ctx.zdtype)
         return None, None, (grad.t().to(ctx.zdtype) @ z).to(ctx.wdtype)
+
+
+def _dense_onehot(index: Tensor, Z: int, dtype: torch.dtype) -> Tensor:
+    """The one-hot blocks z [N, Z] with ones at index [N, S] (the dense fallbacks' input)."""
+    z = torch.zeros(index.shape[0], Z, dtype=dtype, device=index.device)
+    return z.scatter_(1, index, 1.0)
 
 
 class Norm(nn.Module):
@@ -298,10 +303,17 @@ def sparse_linear(
     out_size = weights[0].shape[0]
     parts = _rest_weights(rest, sizes, Z, weights)
     flat_index = index.reshape(-1, index.shape[-1])
+    # one weight over [z, rest] with one dense input: the first layers of the MLP heads
+    single = (
+        len(weights) == 1
+        and len(rest) == 1
+        and isinstance(rest[0], Tensor)
+        and rest[0].shape[-1] == sizes[0] - Z
+    )
     if bf16_autocast(index) and not any(isinstance(r, Rows) for r in rest):
         # bf16 autocast: gather-sum + bias + the rest's products in one fp32 pass, one rounding
         # to bf16 (what the dense layer gives under autocast; fp32 + bf16 adds are slow on CPU)
-        if len(weights) == 1 and len(rest) == 1 and rest[0].shape[-1] == sizes[0] - Z:
+        if single:
             out = fused.onehot_rest_linear_bf16(
                 flat_index, weights[0], bias, rest[0].reshape(-1, sizes[0] - Z), Z
             )
@@ -315,14 +327,7 @@ def sparse_linear(
         out = fused.onehot_linear_bf16(flat_index, weights[0][:, :Z], bias, flat_lin)
         if out is not None:
             return out.view(*lead, out_size)
-    single = (
-        ONEHOT_REST_NODE
-        and len(weights) == 1
-        and len(rest) == 1
-        and isinstance(rest[0], Tensor)
-        and rest[0].shape[-1] == sizes[0] - Z
-    )
-    if single and (z is not None or not torch.is_grad_enabled()):
+    if ONEHOT_REST_NODE and single and (z is not None or not torch.is_grad_enabled()):
         r = rest[0].reshape(-1, sizes[0] - Z)
         if z is not None and torch.is_grad_enabled():
             out = _OneHotRestLinear.apply(flat_index, weights[0], bias, r, Z)
@@ -382,8 +387,7 @@ class _OneHotRestLinear(torch.autograd.Function):
         if ctx.needs_input_grad[1]:
             d_w = torch.empty_like(weight)
             if onehot_weight_grad(index, g, Z, d_w[:, :Z]) is None:  # written transposed
-                z = torch.zeros(index.shape[0], Z, dtype=g.dtype, device=g.device)
-                d_w[:, :Z] = g.t().mm(z.scatter_(1, index, 1.0))
+                d_w[:, :Z] = g.t().mm(_dense_onehot(index, Z, g.dtype))
             d_w[:, Z:] = rest.t().mm(g).t()  # mm's backward for its second input
         if ctx.has_bias and ctx.needs_input_grad[2]:
             d_b = g.sum(0)

@@ -204,29 +204,27 @@ inline std::vector<Tensor> backward(Tensor dhs, Tensor dzs, Tensor draws, Tensor
   const Tensor RT = R.t();
   const float mixkeep = unimix > 0 ? static_cast<float>(1.0 - unimix) : 1.0f;
   auto f = [](const Tensor& x) { return x.data_ptr<float>(); };
-  const int64_t width[NSAVED] = {Z, D, H, 1, 1, H, 3 * D, 1, 1, 3 * D, D, D, D, H, 1, 1, H, Z};
   float* base[NSAVED];
   for (int i = 0; i < NSAVED; ++i) base[i] = sv[i].data_ptr<float>();
-  float *dpre3 = DPRE3.data_ptr<float>(), *dpre2 = DPRE2.data_ptr<float>(),
-        *dpre1 = DPRE1.data_ptr<float>();
   for (int64_t t = T - 1; t >= 0; --t) {
-    auto at_t = [&](int i) { return base[i] + t * B * width[i]; };  // step t's saved rows
+    // step t's saved rows (the buffers are contiguous [T, B, width])
+    auto at_t = [&](int i) { return base[i] + t * sv[i].stride(0); };
     const Tensor g_h = dhs[t] + dh;
     const Tensor g_z = (dzs[t] + dz).contiguous();
     Tensor g_raw = DRAW[t];
     sample_backward(f(g_z), at_t(SOFT), f(draws[t]), f(g_raw), B * S, K, mixkeep);
     const Tensor g_y = at::mm(g_raw, Wpo);
     const Tensor dpre3_t = DPRE3[t], dpre2_t = DPRE2[t], dpre1_t = DPRE1[t];
-    ln_backward_rows(at_t(PRE3), f(g_y), f(w3), f(b3), at_t(M3), at_t(R3), dpre3 + t * B * H,
+    ln_backward_rows(at_t(PRE3), f(g_y), f(w3), f(b3), at_t(M3), at_t(R3), f(dpre3_t),
                      ac + 4 * 3 * D, ac + 5 * 3 * D, B, H, true);
     const Tensor g_hout = at::addmm(g_h, dpre3_t, Wph);
     gru_backward(f(g_hout), at_t(HIN), at_t(RESET), at_t(CAND), at_t(UPDATE), at_t(G), f(g_hin),
                  f(g_gates), B, blocks, d);
-    ln_backward_rows(at_t(PRE2), f(g_gates), f(w2), f(b2), at_t(M2), at_t(R2),
-                     dpre2 + t * B * 3 * D, ac + 2 * 3 * D, ac + 3 * 3 * D, B, 3 * D, false);
+    ln_backward_rows(at_t(PRE2), f(g_gates), f(w2), f(b2), at_t(M2), at_t(R2), f(dpre2_t),
+                     ac + 2 * 3 * D, ac + 3 * 3 * D, B, 3 * D, false);
     Tensor g_prev = at::addmm(g_hin, dpre2_t, RT);
     const Tensor g_x = at::mm(dpre2_t, Wi);
-    ln_backward_rows(at_t(PRE1), f(g_x), f(w1), f(b1), at_t(M1), at_t(R1), dpre1 + t * B * H, ac,
+    ln_backward_rows(at_t(PRE1), f(g_x), f(w1), f(b1), at_t(M1), at_t(R1), f(dpre1_t), ac,
                      ac + 3 * D, B, H, true);
     Tensor g_zin = at::mm(dpre1_t, Wz);
     if (resets[t]) {

@@ -294,7 +294,9 @@ def test_image_head_uses_phases_on_cpu_and_matches_the_fallback(monkeypatch):
     target = heads.image_target(torch.randint(0, 256, (4, 3, 64, 64), dtype=torch.uint8))
     calls = []
     real = head.net.phases
-    monkeypatch.setattr(head.net, "phases", lambda f: calls.append(1) or real(f))
+    monkeypatch.setattr(
+        head.net, "phases", lambda f, onehot=None: calls.append(1) or real(f, onehot)
+    )
     fast = head.nll(feat, target)
     assert calls == [1]
     monkeypatch.setattr(heads, "can_fuse_phases", lambda t: False)

@@ -190,3 +190,77 @@ def test_fp32_one_hot_rest_node_is_the_general_path_bit_for_bit(norm, N, lead3, 
     (a, a0, ga), (b, b0, gb) = results
     assert torch.equal(a, b) and torch.equal(a0, b0)
     assert all(torch.equal(x, y) for x, y in zip(ga, gb))
+
+
+@pytest.mark.parametrize("bias", [False, True])
+def test_onehot_prefix_linear_is_the_dense_layer(bias):
+    """layers.onehot_prefix_linear (z at the front of x read by its one-hot indices): in fp32
+    the dense layer's output and gradients (x, weight, bias) within float rounding; under CPU
+    bf16 autocast the autocast layer itself; bad sizes raise."""
+    from s2hwm.nets.layers import OneHotPrefix, onehot_prefix_linear
+
+    torch.manual_seed(3)
+    N, S, K, R, O = 500, 8, 16, 24, 40
+    Z = S * K
+    index = torch.randint(0, K, (N, S)) + torch.arange(S) * K
+    x0 = torch.cat([torch.zeros(N, Z).scatter_(1, index, 1.0), torch.randn(N, R)], -1)
+    w = torch.randn(O, Z + R, requires_grad=True)
+    b = torch.randn(O, requires_grad=True) if bias else None
+    params = [w] + ([b] if bias else [])
+    g = torch.randn(N, O)
+    for bf16 in (False, True):
+        res = []
+        for sparse in (True, False):
+            x = x0.clone().requires_grad_()
+            with torch.autocast("cpu", torch.bfloat16, enabled=bf16):
+                if sparse:
+                    out = onehot_prefix_linear(x, OneHotPrefix(index, Z), w, b)
+                else:
+                    out = torch.nn.functional.linear(x, w, b)
+            grads = torch.autograd.grad((out.float() * g).sum(), [x, *params])
+            res.append((out, grads))
+        (a, ga), (c, gc) = res
+        if bf16:
+            assert a.dtype == torch.bfloat16 and torch.equal(a, c)
+            assert all(torch.equal(u, v) for u, v in zip(ga, gc))
+            continue
+        torch.testing.assert_close(a, c, rtol=1e-5, atol=1e-4)
+        for u, v in zip(ga, gc):
+            torch.testing.assert_close(u, v, rtol=1e-5, atol=1e-4)
+    with pytest.raises(ValueError, match="one-hot prefix of 200"):
+        onehot_prefix_linear(x0, OneHotPrefix(index, 200), w, b)
+
+
+def test_world_model_decoder_reads_z_by_its_indices(monkeypatch):
+    """world_model.heads.DECODER_ONEHOT: the fp32 image world model's loss and every gradient
+    with the decoder's first layer on z's one-hot indices are the dense layer's, within float
+    rounding (each gradient to 1e-4 of its largest entry)."""
+    import gymnasium as gym
+
+    from s2hwm.config import make_config
+    from s2hwm.world_model import heads
+    from s2hwm.world_model.world_model import WorldModel
+
+    over = {"world_model": {"deter": 64, "hidden": 64, "units": 64, "stoch": 8, "classes": 8}}
+    cfg = make_config("gas_dreamerv3", "debug", over).world_model
+    torch.manual_seed(0)
+    wm = WorldModel(cfg, gym.spaces.Box(0, 255, (3, 64, 64), "uint8"), gym.spaces.Discrete(5))
+    B, T = 3, 6
+    batch = {
+        "obs": torch.randint(0, 256, (B, T, 3, 64, 64), dtype=torch.uint8),
+        "action": torch.randint(0, 5, (B, T)),
+        "reward": torch.randn(B, T),
+        "is_first": torch.zeros(B, T, dtype=torch.bool),
+        "is_terminal": torch.zeros(B, T, dtype=torch.bool),
+    }
+    res = []
+    for on in (True, False):
+        monkeypatch.setattr(heads, "DECODER_ONEHOT", on)
+        torch.manual_seed(1)
+        _, _, metrics, loss = wm.loss(batch)
+        grads = torch.autograd.grad(loss, list(wm.parameters()), allow_unused=True)
+        res.append([metrics["wm/image_loss"].reshape(1)] + [g for g in grads if g is not None])
+    sparse, dense = res
+    assert len(sparse) == len(dense)
+    for u, v in zip(sparse, dense):
+        assert (u - v).abs().max() <= 1e-4 * v.abs().max()

@@ -369,12 +369,16 @@ class _OneHotRestLinear(torch.autograd.Function):
     """`_onehot_rest_forward` as one autograd node. Its gradients are those autograd gives the
     general path, computed by the same calls (the z part's by the one-hot row additions, the
     rest's by the product `mm`'s backward makes), written into one [O, Z + R] weight gradient
-    instead of two zero-padded slice gradients and their sum."""
+    instead of two zero-padded slice gradients and their sum. x: rest [N, R], or the whole
+    input [N, Z + R] whose first Z columns are the one-hots at index (`onehot_prefix_linear`:
+    then the input gradient is the dense layer's, g W, into all of x)."""
 
     @staticmethod
-    def forward(ctx, index: Tensor, weight: Tensor, bias, rest: Tensor, Z: int):
+    def forward(ctx, index: Tensor, weight: Tensor, bias, x: Tensor, Z: int):
+        full = x.shape[1] == weight.shape[1]
+        rest = x[:, Z:] if full else x
         ctx.save_for_backward(index, weight, rest)
-        ctx.Z, ctx.has_bias = Z, bias is not None
+        ctx.Z, ctx.has_bias, ctx.full = Z, bias is not None, full
         return _onehot_rest_forward(index, weight, bias, rest, Z)
 
     @staticmethod
@@ -383,7 +387,7 @@ class _OneHotRestLinear(torch.autograd.Function):
         index, weight, rest = ctx.saved_tensors
         Z = ctx.Z
         g = g.contiguous()
-        d_w = d_b = d_r = None
+        d_w = d_b = d_x = None
         if ctx.needs_input_grad[1]:
             d_w = torch.empty_like(weight)
             if onehot_weight_grad(index, g, Z, d_w[:, :Z]) is None:  # written transposed
@@ -392,8 +396,47 @@ class _OneHotRestLinear(torch.autograd.Function):
         if ctx.has_bias and ctx.needs_input_grad[2]:
             d_b = g.sum(0)
         if ctx.needs_input_grad[3]:
-            d_r = g.mm(weight.detach()[:, Z:])
-        return None, d_w, d_b, d_r, None
+            w = weight.detach()
+            d_x = g.mm(w if ctx.full else w[:, Z:])
+        return None, d_w, d_b, d_x, None
+
+
+class OneHotPrefix(NamedTuple):
+    """The first `size` columns of a layer's input are one-hot blocks with their ones at the
+    flat positions `index` [..., S] (e.g. the sampled z_t at the front of f = [z, h, m])."""
+
+    index: Tensor
+    size: int
+
+
+def onehot_prefix_applies(x: Tensor) -> bool:
+    """Whether `onehot_prefix_linear` reads the one-hot prefix of x (fp32 on CPU, no autocast)
+    rather than running the dense layer."""
+    dev = x.device.type
+    return dev == "cpu" and x.dtype == torch.float32 and not torch.is_autocast_enabled(dev)
+
+
+def onehot_prefix_linear(
+    x: Tensor, onehot: OneHotPrefix, weight: Tensor, bias: Tensor | None = None
+) -> Tensor:
+    """F.linear(x, weight, bias) for x [..., Z + R] whose first Z columns are the one-hots
+    at onehot.index, with gradients into x (all of it: g W, as the dense layer), weight and
+    bias: the z part's product as a gather-sum and its weight gradient as row additions at
+    the one-hot positions (32 of Z = 1024 columns are ones), the rest's as dense products.
+    Same maths as the dense layer, float rounding aside. fp32 on CPU only: under bf16
+    autocast the dense AMX product is as fast (paired 1.02 with a bf16 gather-sum node,
+    bench/README.md, Session 9) and runs as is, as on other devices. -> [..., O]"""
+    Z = onehot.size
+    if x.shape[-1] != weight.shape[1] or not 0 < Z < x.shape[-1]:
+        raise ValueError(
+            f"onehot_prefix_linear: input of size {x.shape[-1]} with a one-hot prefix of "
+            f"{Z} does not fit a weight of {tuple(weight.shape)}"
+        )
+    if not onehot_prefix_applies(x):
+        return F.linear(x, weight, bias)
+    index = onehot.index.reshape(-1, onehot.index.shape[-1])
+    out = _OneHotRestLinear.apply(index, weight, bias, x.reshape(-1, x.shape[-1]), Z)
+    return out.view(*x.shape[:-1], -1)
 
 
 def _rest_weights(rest, sizes: list[int], Z: int, weights) -> list[Tensor | None]:
@@ -567,10 +610,11 @@ class ConvDecoder(nn.Module):
         x = self.deconvs[3](self._hidden(feat))
         return x.float() if fp32 else x
 
-    def phases(self, feat: Tensor) -> Tensor:
+    def phases(self, feat: Tensor, onehot: OneHotPrefix | None = None) -> Tensor:
         """The last layer as one k2 s1 conv (padding 1) that writes the four output phases as
         channels: [N, F] -> [N, 4C, 33, 33] channels-last, in the autocast dtype, holding
-        pixel (2i+a, 2j+b, c) of `forward`'s image at [n, (2a+b)C + c, i+a, j+b].
+        pixel (2i+a, 2j+b, c) of `forward`'s image at [n, (2a+b)C + c, i+a, j+b]. onehot: the
+        one-hot prefix of feat (z), for its first layer (`_hidden`).
 
         Same maths as the transposed conv (each output pixel sums the same four products, and
         the weights are the same parameters, rearranged), with ~6% more products (the [33, 33]
@@ -580,12 +624,19 @@ class ConvDecoder(nn.Module):
         """
         dc = self.deconvs[3]
         bias = dc.bias.repeat(4) if dc.bias is not None else None
-        return F.conv2d(self._hidden(feat), phase_weight(dc.weight), bias, 1, 1)
+        return F.conv2d(self._hidden(feat, onehot), phase_weight(dc.weight), bias, 1, 1)
 
-    def _hidden(self, feat: Tensor) -> Tensor:
-        """[N, F] -> the last deconv's input [N, depth, 32, 32] (channels-last)."""
+    def _hidden(self, feat: Tensor, onehot: OneHotPrefix | None = None) -> Tensor:
+        """[N, F] -> the last deconv's input [N, depth, 32, 32] (channels-last). With onehot
+        (feat's first columns one-hot blocks, z) the first layer reads them by their indices
+        (`onehot_prefix_linear`: 32 of 1024 columns are ones)."""
         n = feat.shape[0]
-        x = self.linear(feat).view(n, 4, 4, 8 * self.depth)  # NHWC
+        if onehot is not None:
+            lin = self.linear
+            x = onehot_prefix_linear(feat, onehot, lin.weights[0], lin.bias)
+        else:
+            x = self.linear(feat)
+        x = x.view(n, 4, 4, 8 * self.depth)  # NHWC
         n0 = self.norm0
         if n0.kind == "layer" and self.act_name == "silu":
             x = layer_norm_act(x, n0.weight, n0.bias, n0.eps, True)

@@ -16,7 +16,14 @@ from s2hwm.nets.fused import (
     squared_error_phases,
     squared_error_sum,
 )
-from s2hwm.nets.layers import MLP, ConvDecoder, ConvEncoder, SpaceToDepth, pixels
+from s2hwm.nets.layers import (
+    MLP,
+    ConvDecoder,
+    ConvEncoder,
+    OneHotPrefix,
+    SpaceToDepth,
+    pixels,
+)
 
 
 class VectorEncoder(nn.Module):
@@ -51,17 +58,18 @@ class ImageHead(nn.Module):
         pred = self.net(feat.reshape(-1, feat.shape[-1]))
         return MSE(pred.reshape(*lead, *pred.shape[1:]), dims=3)
 
-    def nll(self, feat: Tensor, target: Tensor) -> Tensor:
+    def nll(self, feat: Tensor, target: Tensor, onehot: OneHotPrefix | None = None) -> Tensor:
         """Mean over samples of -log_prob: sum over C, H, W of squared errors, averaged over N.
 
         One fused pass forward and one backward over the 12.6 M pixels of an update, reading
         the bf16 prediction directly under autocast (no fp32 copy, no zero-filled gradient
         buffer). On CPU the decoder's last layer runs as a phase conv
         (`ConvDecoder.phases`, `fused.squared_error_phases`), else as the transposed conv
-        (`fused.squared_error_sum`). feat: [N, F]; target: [N, C, H, W] -> []
+        (`fused.squared_error_sum`). onehot: feat's one-hot prefix (z), read by its indices in
+        the first layer on CPU. feat: [N, F]; target: [N, C, H, W] -> []
         """
         if can_fuse_phases(target):  # CPU: the last layer as a phase conv, no pixel shuffle
-            return squared_error_phases(self.net.phases(feat), target) / feat.shape[0]
+            return squared_error_phases(self.net.phases(feat, onehot), target) / feat.shape[0]
         pred = self.net(feat, fp32=False)
         return squared_error_sum(pred, target) / pred.shape[0]
 
@@ -74,6 +82,11 @@ def image_target(obs: Tensor) -> Tensor:
 # Under CPU bf16 autocast the encoder reads its input as 2 x 2 blocks (ConvEncoder's first
 # conv as a k2 s1 conv: ~1.5x faster than oneDNN's k4 s2 conv on 3 channels, bench/README.md).
 ENCODER_S2D = True
+
+# The image decoder's first layer reads z (the one-hot prefix of f = [z, h, m]) by its indices
+# (`layers.onehot_prefix_linear`: a gather-sum forward and row-addition weight gradient
+# instead of two [N, F] x [F, 16 * 8d] products over a 97% zero input; same maths).
+DECODER_ONEHOT = True
 
 
 def image_inputs(obs: Tensor) -> tuple[Tensor, Tensor | SpaceToDepth]:

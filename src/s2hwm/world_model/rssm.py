@@ -113,6 +113,13 @@ class RSSM(nn.Module):
         hard = (probs == probs.amax(-1, keepdim=True)).to(probs.dtype)
         return straight_through(hard, probs).view(n, self.zsize)
 
+    def onehot_index(self, z: Tensor) -> Tensor:
+        """Flat positions of the ones of one-hot latents (samples, not argmax ties):
+        z [..., S * K] -> int64 [..., S], entry s = k + s K."""
+        S, K = self.stoch, self.classes
+        offsets = torch.arange(S, device=z.device) * K
+        return z.detach().view(*z.shape[:-1], S, K).argmax(-1) + offsets
+
     def _logp(self, raw: Tensor) -> Tensor:
         """Raw logits [..., Z] -> unimix log-probabilities [..., S, K]."""
         return unimix_logp(raw.view(*raw.shape[:-1], self.stoch, self.classes), self.unimix)
@@ -422,7 +429,7 @@ class RSSM(nn.Module):
         # step's recurrent product (each would cast the same fp32 h_t again).
         cast = bf16_autocast(h)
         with torch.no_grad():
-            idx = z.view(N, S, K).argmax(-1) + offsets
+            idx = self.onehot_index(z)
             write(0, idx, h, m, rho)
             h16 = h.to(torch.bfloat16) if cast else None
             for t in range(horizon):

@@ -23,7 +23,8 @@ import torch.nn.functional as F
 from torch import Tensor, nn
 
 from s2hwm.config import WorldModelConfig
-from s2hwm.nets.layers import autocast_input
+from s2hwm.nets.layers import OneHotPrefix, autocast_input, onehot_prefix_applies
+from s2hwm.world_model import heads as heads_mod
 from s2hwm.world_model.heads import (
     ContHead,
     ImageHead,
@@ -178,6 +179,7 @@ class WorldModel(nn.Module):
         cont = 1.0 - batch["is_terminal"].transpose(0, 1).float()
         prev_action = self.prev_actions(batch["action"].transpose(0, 1), is_first)
         T, B = is_first.shape
+        Z = self.rssm.zsize
         calls = self._tick()  # 0 without the buffer (no context, or neither knob set)
         if cfg.context:
             self.rssm.gate_grad = self.gate_grad(calls)
@@ -195,7 +197,12 @@ class WorldModel(nn.Module):
         recon = "image" if self.image else "vector"
         scale = cfg.image_scale if self.image else cfg.vector_scale
         # Image: the batch mean of the per-step NLL (a scalar term, fused kernel); vectors: [T, B]
-        terms[recon] = (_steps(self.heads["decoder"].nll(flat, target), T, B), scale)
+        onehot = None  # the image decoder's first layer reads z by its one-hot indices
+        if self.image and heads_mod.DECODER_ONEHOT and onehot_prefix_applies(flat):
+            onehot = OneHotPrefix(self.rssm.onehot_index(post["stoch"]).view(T * B, -1), Z)
+        dec = self.heads["decoder"]
+        nll = dec.nll(flat, target, onehot) if onehot is not None else dec.nll(flat, target)
+        terms[recon] = (_steps(nll, T, B), scale)
         rew = -self.heads["reward"](flat).log_prob(reward.reshape(T * B)).view(T, B)
         terms["reward"] = (rew, cfg.reward_scale)
         con = -self.heads["cont"](flat).log_prob(cont.reshape(T * B)).view(T, B)

@@ -3,9 +3,10 @@
 The Python loop runs ~40 small ops per step on B = 16 rows; on CPU their Python and autograd
 overhead (~1 ms per step forward, more backward) is most of the loop's time, and the loop does
 not get faster with more threads. `posterior_loop` runs each step in C++
-(nets/csrc/posterior_loop.h): the GEMMs as ATen calls, the LayerNorms, gates and sample as row
-loops, forward and backward by hand; the weight gradients as one GEMM each over all T * B
-rows. Same maths as the Python loop, float rounding aside (tests/world_model/test_rssm.py).
+(nets/csrc/posterior_loop.h): the dense GEMMs as ATen calls, the LayerNorms, gates and sample
+as row loops, z_{t-1} as the gather-sum of its one-hot rows and the recurrent product on the
+GRU's blocks, forward and backward by hand; the weight gradients after the loop over all
+T * B rows. Same maths as the Python loop, float rounding aside (tests/world_model/test_rssm.py).
 Where it does not apply (context, other norms or activations,
 argmax instead of sampling, other devices, no extension) `RSSM.observe` runs the Python loop.
 """
@@ -35,16 +36,17 @@ def applies(rssm, embed: Tensor, sample: bool) -> bool:
     )
 
 
-def weights(rssm, rec: Tensor) -> list[Tensor]:
-    """The loop's parameters in the extension's order (rec: the dense GRU matrix [D, 3D])."""
+def weights(rssm) -> list[Tensor]:
+    """The loop's parameters in the extension's order (the GRU's recurrent blocks [G, d, 3d]
+    as they are: the loop multiplies by the blocks, not by the dense block-diagonal matrix)."""
     gru_bias = rssm.gru.inp.bias
     return [
         rssm.img_in.weights[0],
         rssm.img_in_norm.weight,
         rssm.img_in_norm.bias,
         rssm.gru.inp.weights[0],
-        gru_bias if gru_bias is not None else torch.empty(0, device=rec.device),
-        rec,
+        gru_bias if gru_bias is not None else torch.empty(0, device=rssm.gru.rec.device),
+        rssm.gru.rec,
         rssm.gru.norm.weight,
         rssm.gru.norm.bias,
         rssm.post_hid.weights[0],
@@ -62,17 +64,17 @@ class _PosteriorLoop(torch.autograd.Function):
         out = fused.extension().posterior_forward(
             e_proj, a_proj, keep, resets, noise, h0, z0, list(W), S, K, blocks, unimix, eps
         )
-        hs, zs, raws, saved = out[0], out[1], out[2], out[3:]
+        hs, zs, raws, idx, saved = out[0], out[1], out[2], out[3], out[4:]
         ctx.meta = meta
         ctx.n_saved = len(saved)
-        ctx.save_for_backward(keep, hs, *saved, *W)
+        ctx.save_for_backward(keep, hs, idx, z0, *saved, *W)
         return hs, zs, raws
 
     @staticmethod
     @torch.autograd.function.once_differentiable
     def backward(ctx, dhs, dzs, draws):
         resets, S, K, blocks, unimix, _ = ctx.meta
-        keep, hs, *rest = ctx.saved_tensors
+        keep, hs, idx, z0, *rest = ctx.saved_tensors
         saved, W = rest[: ctx.n_saved], rest[ctx.n_saved :]
         T, B = keep.shape[:2]
         dev = keep.device
@@ -87,6 +89,8 @@ class _PosteriorLoop(torch.autograd.Function):
             dzs.contiguous(),
             draws.contiguous(),
             hs,
+            idx,
+            z0,
             list(saved),
             keep,
             resets,
@@ -118,7 +122,6 @@ def posterior_loop(
     z0 [B, Z], all float32 -> hs [T, B, D], zs [T, B, Z], raws [T, B, Z]. Call only where
     `applies`.
     """
-    rec = rssm.gru.dense_recurrent()
     meta = (
         list(resets),
         rssm.stoch,
@@ -137,5 +140,5 @@ def posterior_loop(
         noise.contiguous(),
         h0,
         z0,
-        *weights(rssm, rec),
+        *weights(rssm),
     )

@@ -1,15 +1,18 @@
 // The RSSM posterior loop (world_model/rssm.py: observe without context) as one C++ forward and
 // one C++ backward, without the Python and autograd overhead of ~40 small ops per step on B
-// rows (~1 ms per step). Per step, forward: the GEMMs as ATen calls, the rest as row loops (the
-// LayerNorm kernels of ln_act.cpp, the gates, the sample) into preallocated [T, B, ...]
-// buffers; backward: the inputs' gradients by the GEMMs and row loops of the derivatives,
-// the five weight gradients as one GEMM each over all T * B rows after the loop. Same maths
-// as the Python loop, float rounding aside. Included by ln_act.cpp (one extension module).
-// See world_model/observe_loop.py.
+// rows (~1 ms per step). Per step, forward: the dense GEMMs as ATen calls, the rest as row loops
+// (the LayerNorm kernels of ln_act.cpp, the gates, the sample; z_{t-1} enters as the gather-sum
+// of its one-hot rows and the recurrent product runs on the G blocks, not on the dense
+// block-diagonal matrix) into preallocated [T, B, ...] buffers; backward: the inputs'
+// gradients by the GEMMs and row loops of the derivatives, the weight gradients after the loop
+// over all T * B rows (one GEMM each; the recurrent blocks' as one batched product, z's as row
+// additions at the one-hot positions). Same maths as the Python loop, float rounding aside.
+// Included by ln_act.cpp (one extension module). See world_model/observe_loop.py.
 #pragma once
 
 #include <torch/extension.h>
 
+#include <algorithm>
 #include <vector>
 
 namespace s2hwm_posterior {
@@ -18,7 +21,7 @@ using torch::Tensor;
 
 // Step tensors saved by the forward, [T, B, ...] (statistics [T, B, 1]).
 enum Saved {
-  ZIN, HIN, PRE1, M1, R1, X, PRE2, M2, R2, G, RESET, CAND, UPDATE, PRE3, M3, R3, Y, SOFT, NSAVED
+  HIN, PRE1, M1, R1, X, PRE2, M2, R2, G, RESET, CAND, UPDATE, PRE3, M3, R3, Y, SOFT, NSAVED
 };
 
 // The GRU's gates and update on the normalised gates g [B, G, 3, d] (BlockGRU.step):
@@ -46,10 +49,11 @@ inline void gru_forward(const float* __restrict__ gates, const float* __restrict
 
 // The posterior sample of rows of K logits (RSSM._sample, nets.distributions): soft =
 // softmax(raw), q = mix + keep soft, F = cumsum(q) (double accumulation, as ATen's CPU
-// cumsum), k = min(#{j : F_j <= u}, K - 1); z = one-hot(k).
+// cumsum), k = min(#{j : F_j <= u}, K - 1); z = one-hot(k), idx = k + s K (row r = n S + s:
+// the flat position of the one in z's row n).
 inline void sample_forward(const float* __restrict__ raw, const float* __restrict__ noise,
                            float mix, float keep, float* __restrict__ soft, float* __restrict__ z,
-                           int64_t rows, int64_t K) {
+                           int64_t* __restrict__ idx, int64_t rows, int64_t S, int64_t K) {
   for (int64_t r = 0; r < rows; ++r) {
     const float* l = raw + r * K;
     float* p = soft + r * K;
@@ -70,14 +74,71 @@ inline void sample_forward(const float* __restrict__ raw, const float* __restric
     }
     float* zr = z + r * K;
     for (int64_t k = 0; k < K; ++k) zr[k] = 0.0f;
-    zr[std::min(count, K - 1)] = 1.0f;
+    const int64_t k = std::min(count, K - 1);
+    zr[k] = 1.0f;
+    idx[r] = k + (r % S) * K;
   }
 }
 
-// weights: Wz [H, Z], w1, b1 [H], Wi [3D, H], bi [3D] or empty, R [D, 3D], w2, b2 [3D],
-// Wph [H, D], w3, b3 [H], Wpo [SK, H], bpo [SK].
-// -> {hs [T, B, D], zs [T, B, Z], raws [T, B, SK], saved...}. Each step writes its results
-// into the [T, B, ...] buffers (out= ops; no stacking after the loop).
+// pre1 = a + W_z zin for rows whose zin is the previous step's sample (one-hot at idx [B, S]),
+// or zero where keep is 0: the S rows of WzT [Z, H] at idx added to a's row in order (a
+// gather-sum: 32 of 1024 entries of zin are ones), instead of the dense [B, Z] x [Z, H] product.
+inline void onehot_input_rows(const float* __restrict__ a, const float* __restrict__ WzT,
+                              const int64_t* __restrict__ idx, const float* __restrict__ keep,
+                              float* __restrict__ pre, int64_t B, int64_t S, int64_t H) {
+  for (int64_t n = 0; n < B; ++n) {
+    float* o = pre + n * H;
+    const float* an = a + n * H;
+    for (int64_t j = 0; j < H; ++j) o[j] = an[j];
+    if (keep != nullptr && keep[n] == 0.0f) continue;
+    for (int64_t s = 0; s < S; ++s) {
+      const float* w = WzT + idx[n * S + s] * H;
+      for (int64_t j = 0; j < H; ++j) o[j] += w[j];
+    }
+  }
+}
+
+// pre[n, g 3d + j] += sum_i h[n, g d + i] rec[g, i, j]: the block-diagonal recurrent product
+// (BlockGRU: G blocks [d, 3d]) on B rows, without the dense [D, 3D] matrix's zero blocks.
+inline void block_product_add(const float* __restrict__ h, const float* __restrict__ rec,
+                              float* __restrict__ pre, int64_t B, int64_t G, int64_t d) {
+  const int64_t d3 = 3 * d;
+  for (int64_t n = 0; n < B; ++n)
+    for (int64_t g = 0; g < G; ++g) {
+      float* o = pre + n * G * d3 + g * d3;
+      const float* hb = h + n * G * d + g * d;
+      const float* rb = rec + g * d * d3;
+      for (int64_t i = 0; i < d; ++i) {
+        const float x = hb[i];
+        const float* r = rb + i * d3;
+        for (int64_t j = 0; j < d3; ++j) o[j] += x * r[j];
+      }
+    }
+}
+
+// out[n, g d + i] += sum_j gp[n, g 3d + j] rec[g, i, j], with recT [G, 3d, d] the blocks
+// transposed: the recurrent product's input gradient.
+inline void block_product_grad_add(const float* __restrict__ gp, const float* __restrict__ recT,
+                                   float* __restrict__ out, int64_t B, int64_t G, int64_t d) {
+  const int64_t d3 = 3 * d;
+  for (int64_t n = 0; n < B; ++n)
+    for (int64_t g = 0; g < G; ++g) {
+      float* o = out + n * G * d + g * d;
+      const float* gb = gp + n * G * d3 + g * d3;
+      const float* rb = recT + g * d3 * d;
+      for (int64_t j = 0; j < d3; ++j) {
+        const float x = gb[j];
+        const float* r = rb + j * d;
+        for (int64_t i = 0; i < d; ++i) o[i] += x * r[i];
+      }
+    }
+}
+
+// weights: Wz [H, Z], w1, b1 [H], Wi [3D, H], bi [3D] or empty, R [G, d, 3d] (the recurrent
+// blocks), w2, b2 [3D], Wph [H, D], w3, b3 [H], Wpo [SK, H], bpo [SK].
+// -> {hs [T, B, D], zs [T, B, Z], raws [T, B, SK], idx [T, B, S] (int64: the flat positions
+// of zs's ones), saved...}. Each step writes its results into the [T, B, ...] buffers (out=
+// ops; no stacking after the loop). z enters step t >= 1 as the previous sample's indices.
 inline std::vector<Tensor> forward(Tensor e_proj, Tensor a_proj, Tensor keep,
                                    std::vector<bool> resets, Tensor noise, Tensor h0, Tensor z0,
                                    std::vector<Tensor> W, int64_t S, int64_t K, int64_t blocks,
@@ -88,16 +149,18 @@ inline std::vector<Tensor> forward(Tensor e_proj, Tensor a_proj, Tensor keep,
   const int64_t T = e_proj.size(0), B = e_proj.size(1), H = e_proj.size(2), D = h0.size(1);
   const int64_t Z = S * K, d = D / blocks;
   TORCH_CHECK(static_cast<int64_t>(resets.size()) == T, "resets: one flag per step");
+  TORCH_CHECK(R.dim() == 3 && R.size(0) == blocks && R.size(1) == d && R.size(2) == 3 * d,
+              "R: the recurrent blocks [G, d, 3d]");
   const Tensor WzT = Wz.t(), WiT = Wi.t(), WphT = Wph.t(), WpoT = Wpo.t();
-  const Tensor classes = at::arange(K, h0.options().dtype(at::kLong));
-  const Tensor mix = at::scalar_tensor(unimix / K, h0.options());
+  const Tensor WzTc = WzT.contiguous(), Rc = R.contiguous();
   const auto opts = h0.options();
-  const int64_t width[NSAVED] = {Z, D, H, 1, 1, H, 3 * D, 1, 1, 3 * D, D, D, D, H, 1, 1, H, Z};
+  const int64_t width[NSAVED] = {D, H, 1, 1, H, 3 * D, 1, 1, 3 * D, D, D, D, H, 1, 1, H, Z};
   std::vector<Tensor> sv(NSAVED);
   for (int i = 0; i < NSAVED; ++i) sv[i] = at::empty({T, B, width[i]}, opts);
   Tensor hs = at::empty({T, B, D}, opts), zs = at::empty({T, B, Z}, opts),
-         raws = at::empty({T, B, Z}, opts);
-  Tensor h = h0, z = z0;
+         raws = at::empty({T, B, Z}, opts), idx = at::empty({T, B, S}, opts.dtype(at::kLong));
+  int64_t* ip = idx.data_ptr<int64_t>();
+  Tensor h = h0;
   auto f = [](const Tensor& x) { return x.data_ptr<float>(); };
   // step t's rows of a saved buffer, by pointer (no tensor view per use)
   float* base[NSAVED];
@@ -106,23 +169,26 @@ inline std::vector<Tensor> forward(Tensor e_proj, Tensor a_proj, Tensor keep,
   const float fmix = static_cast<float>(unimix / K), fkeep = static_cast<float>(1.0 - unimix);
   const float feps = static_cast<float>(eps);
   for (int64_t t = 0; t < T; ++t) {
-    Tensor zin = sv[ZIN][t], hin = sv[HIN][t], pre1 = sv[PRE1][t], x = sv[X][t],
-           pre2 = sv[PRE2][t], pre3 = sv[PRE3][t], y = sv[Y][t];
+    Tensor hin = sv[HIN][t], pre1 = sv[PRE1][t], x = sv[X][t], pre2 = sv[PRE2][t],
+           pre3 = sv[PRE3][t], y = sv[Y][t];
     if (resets[t]) {
       const Tensor k = keep[t];
       at::mul_out(hin, h, k);
-      at::mul_out(zin, z, k);
     } else {
       hin.copy_(h);
-      zin.copy_(z);
     }
-    at::addmm_out(pre1, a_proj[t], zin, WzT);
+    if (t == 0) {  // the start state's z: any values
+      at::addmm_out(pre1, a_proj[0], resets[0] ? z0 * keep[0] : z0, WzT);
+    } else {
+      onehot_input_rows(f(a_proj[t]), f(WzTc), ip + (t - 1) * B * S,
+                        resets[t] ? keep[t].data_ptr<float>() : nullptr, f(pre1), B, S, H);
+    }
     ln_forward_rows(f(pre1), f(w1), f(b1), f(x), p(M1, t), p(R1, t), B, H, feps, true);
     if (bi.numel())
       at::addmm_out(pre2, bi, x, WiT);
     else
       at::mm_out(pre2, x, WiT);
-    pre2.addmm_(hin, R);
+    block_product_add(f(hin), f(Rc), f(pre2), B, blocks, d);
     ln_forward_rows(f(pre2), f(w2), f(b2), p(G, t), p(M2, t), p(R2, t), B, 3 * D, feps, false);
     h = hs[t];
     gru_forward(p(G, t), f(hin), p(RESET, t), p(CAND, t), p(UPDATE, t), f(h), B, blocks, d);
@@ -130,11 +196,10 @@ inline std::vector<Tensor> forward(Tensor e_proj, Tensor a_proj, Tensor keep,
     ln_forward_rows(f(pre3), f(w3), f(b3), f(y), p(M3, t), p(R3, t), B, H, feps, true);
     Tensor raw = raws[t];
     at::addmm_out(raw, bpo, y, WpoT);
-    z = zs[t];
-    sample_forward(f(raw), f(noise[t]), fmix, unimix > 0 ? fkeep : 1.0f, p(SOFT, t), f(z), B * S,
-                   K);
+    sample_forward(f(raw), f(noise[t]), fmix, unimix > 0 ? fkeep : 1.0f, p(SOFT, t), f(zs[t]),
+                   ip + t * B * S, B * S, S, K);
   }
-  std::vector<Tensor> out = {hs, zs, raws};
+  std::vector<Tensor> out = {hs, zs, raws, idx};
   out.insert(out.end(), sv.begin(), sv.end());
   return out;
 }
@@ -185,9 +250,10 @@ inline void gru_backward(const float* __restrict__ g_h, const float* __restrict_
 // db3, dWpo, dbpo}. Per step: five [B, .] GEMMs for the inputs' gradients and four loops (the
 // sample, the two LayerNorm + SiLU and the gates' LayerNorm: ln_act.cpp's row kernels, their
 // weight / bias gradients summed in fp64 over all steps); the weight gradients after the loop.
-inline std::vector<Tensor> backward(Tensor dhs, Tensor dzs, Tensor draws, Tensor hs, std::vector<Tensor> sv,
-                                    Tensor keep, std::vector<bool> resets, std::vector<Tensor> W,
-                                    int64_t S, int64_t K, int64_t blocks, double unimix) {
+inline std::vector<Tensor> backward(Tensor dhs, Tensor dzs, Tensor draws, Tensor hs, Tensor idx,
+                                    Tensor z0, std::vector<Tensor> sv, Tensor keep,
+                                    std::vector<bool> resets, std::vector<Tensor> W, int64_t S,
+                                    int64_t K, int64_t blocks, double unimix) {
   const Tensor &Wz = W[0], &w1 = W[1], &b1 = W[2], &Wi = W[3], &bi = W[4], &R = W[5],
                &w2 = W[6], &b2 = W[7], &Wph = W[8], &w3 = W[9], &b3 = W[10], &Wpo = W[11];
   const int64_t T = dhs.size(0), B = dhs.size(1), D = dhs.size(2), H = Wz.size(0);
@@ -201,7 +267,7 @@ inline std::vector<Tensor> backward(Tensor dhs, Tensor dzs, Tensor draws, Tensor
   Tensor g_gates = at::empty({B, 3 * D}, opts), g_ln = at::empty({B, H}, opts),
          g_hin = at::empty({B, D}, opts);
   Tensor dh = at::zeros({B, D}, opts), dz = at::zeros({B, Z}, opts);
-  const Tensor RT = R.t();
+  const Tensor RT = R.transpose(1, 2).contiguous();  // [G, 3d, d]
   const float mixkeep = unimix > 0 ? static_cast<float>(1.0 - unimix) : 1.0f;
   auto f = [](const Tensor& x) { return x.data_ptr<float>(); };
   float* base[NSAVED];
@@ -222,7 +288,8 @@ inline std::vector<Tensor> backward(Tensor dhs, Tensor dzs, Tensor draws, Tensor
                  f(g_gates), B, blocks, d);
     ln_backward_rows(at_t(PRE2), f(g_gates), f(w2), f(b2), at_t(M2), at_t(R2), f(dpre2_t),
                      ac + 2 * 3 * D, ac + 3 * 3 * D, B, 3 * D, false);
-    Tensor g_prev = at::addmm(g_hin, dpre2_t, RT);
+    Tensor g_prev = g_hin.clone();
+    block_product_grad_add(f(dpre2_t), f(RT), f(g_prev), B, blocks, d);
     const Tensor g_x = at::mm(dpre2_t, Wi);
     ln_backward_rows(at_t(PRE1), f(g_x), f(w1), f(b1), at_t(M1), at_t(R1), f(dpre1_t), ac,
                      ac + 3 * D, B, H, true);
@@ -239,10 +306,22 @@ inline std::vector<Tensor> backward(Tensor dhs, Tensor dzs, Tensor draws, Tensor
   const Tensor dWpo = at::mm(flat(DRAW).t(), flat(sv[Y]));
   const Tensor dbpo = flat(DRAW).sum(0);
   const Tensor dWph = at::mm(flat(DPRE3).t(), flat(hs));
-  const Tensor dR = at::mm(flat(sv[HIN]).t(), flat(DPRE2));
+  // dR[g] = hin_g^T dpre2_g over all T * B rows (block-major views of the two buffers)
+  const Tensor dR = at::bmm(flat(sv[HIN]).view({T * B, blocks, d}).permute({1, 2, 0}),
+                            flat(DPRE2).view({T * B, blocks, 3 * d}).transpose(0, 1));
   const Tensor dWi = at::mm(flat(DPRE2).t(), flat(sv[X]));
   const Tensor dbi = bi.numel() ? flat(DPRE2).sum(0) : at::empty({0}, opts);
-  const Tensor dWz = at::mm(flat(DPRE1).t(), flat(sv[ZIN]));
+  // dWz = sum_t dpre1_t^T zin_t: step 0 (the start state's z) as a product, steps >= 1 as
+  // row additions at the previous samples' one-hot positions (rows with keep 0: zero)
+  const Tensor z0in = resets[0] ? z0 * keep[0] : z0;
+  Tensor dWz = at::mm(DPRE1[0].t(), z0in);
+  if (T > 1) {
+    Tensor g1 = DPRE1.narrow(0, 1, T - 1).reshape({(T - 1) * B, H});
+    if (std::any_of(resets.begin() + 1, resets.end(), [](bool r) { return r; }))
+      g1 = g1 * keep.narrow(0, 1, T - 1).reshape({(T - 1) * B, 1});
+    const Tensor i1 = idx.narrow(0, 0, T - 1).reshape({(T - 1) * B, S});
+    dWz.add_(onehot_weight_grad(i1, g1.contiguous(), Z, torch::Tensor()).t());
+  }
   const Tensor a32 = acc.to(at::kFloat);
   auto part = [&](int i, int64_t n) { return a32[i].narrow(0, 0, n).clone(); };
   return {DPRE3, DPRE1, dh, dz, dWz, part(0, H), part(1, H), dWi, dbi, dR, part(2, 3 * D),

@@ -516,12 +516,13 @@ torch::Tensor conv_patches(torch::Tensor x) {
 
 // Weight gradient of a linear layer on one-hot blocks: z [N, Z] with ones at index [N, S]
 // (nets.layers.onehot_linear). dW^T = z^T g is out[index[n, s]] += g[n] for every (n, s):
-// N * S row additions instead of a dense [Z, N] x [N, O] product. fp32 accumulation, one
-// [Z, O] buffer per chunk of rows (no write conflicts), summed at the end.
+// N * S row additions instead of a dense [Z, N] x [N, O] product, fp32 accumulation; here for
+// rows [begin, end) and the entries of out in [z_lo, z_hi) (out: [Z, O], no write conflicts
+// between callers with disjoint rows of out).
 template <typename T>
 void onehot_grad_rows(const int64_t* __restrict__ index, const T* __restrict__ g,
                       float* __restrict__ out, int64_t begin, int64_t end, int64_t S, int64_t Z,
-                      int64_t O, bool* bad) {
+                      int64_t O, bool* bad, int64_t z_lo, int64_t z_hi) {
   for (int64_t n = begin; n < end; ++n) {
     const T* __restrict__ src = g + n * O;
     for (int64_t s = 0; s < S; ++s) {
@@ -530,6 +531,7 @@ void onehot_grad_rows(const int64_t* __restrict__ index, const T* __restrict__ g
         *bad = true;
         continue;
       }
+      if (j < z_lo || j >= z_hi) continue;
       float* __restrict__ dst = out + j * O;
       for (int64_t o = 0; o < O; ++o) dst[o] += static_cast<float>(src[o]);
     }
@@ -537,8 +539,10 @@ void onehot_grad_rows(const int64_t* __restrict__ index, const T* __restrict__ g
 }
 
 // out_t: empty, or a float [O, Z] view with unit column stride (e.g. the z columns of a whole
-// weight's gradient), which then receives the result transposed (and nothing is returned):
-// the chunks' sum written once, in the weight's layout.
+// weight's gradient), which then receives the result transposed (and nothing is returned).
+// The Z entries are split between the threads: each adds every row's additions that fall in
+// its range, in row order (the same sums for any number of threads; no per-thread buffers to
+// sum), and writes its range transposed where out_t is given.
 torch::Tensor onehot_weight_grad(torch::Tensor index, torch::Tensor g, int64_t Z,
                                  torch::Tensor out_t) {
   TORCH_CHECK(index.device().is_cpu() && g.device().is_cpu(), "CPU tensors");
@@ -547,46 +551,48 @@ torch::Tensor onehot_weight_grad(torch::Tensor index, torch::Tensor g, int64_t Z
   TORCH_CHECK(g.dim() == 2 && g.size(0) == index.size(0) && g.is_contiguous() &&
                   (g.scalar_type() == at::kFloat || g.scalar_type() == at::kBFloat16),
               "g: contiguous float or bf16 [N, O]");
-  const int64_t N = index.size(0), S = index.size(1), O = g.size(1);
-  const int64_t chunks = std::max<int64_t>(1, std::min<int64_t>(at::get_num_threads(), N / 512));
-  const int64_t per = (N + chunks - 1) / chunks;
-  auto buf = torch::zeros({chunks, Z, O}, g.options().dtype(at::kFloat));
-  std::vector<char> bad(chunks, 0);
-  at::parallel_for(0, chunks, 1, [&](int64_t cb, int64_t ce) {
-    for (int64_t k = cb; k < ce; ++k) {
-      const int64_t begin = k * per, end = std::min(N, begin + per);
+  const int64_t N = index.size(0), O = g.size(1);
+  const bool transposed = out_t.numel() > 0;
+  if (transposed)
+    TORCH_CHECK(out_t.scalar_type() == at::kFloat && out_t.dim() == 2 && out_t.size(0) == O &&
+                    out_t.size(1) == Z && out_t.stride(1) == 1,
+                "out_t: float [O, Z] with unit column stride");
+  const int64_t tz = 32, to = 64;  // transpose tiles, below
+  const int64_t parts =
+      std::max<int64_t>(1, std::min<int64_t>(at::get_num_threads(), (Z + tz - 1) / tz));
+  const int64_t span = ((Z + parts - 1) / parts + tz - 1) / tz * tz;  // z entries per part
+  auto buf = torch::empty({Z, O}, g.options().dtype(at::kFloat));
+  float* src = buf.data_ptr<float>();
+  float* dst = transposed ? out_t.data_ptr<float>() : nullptr;
+  const int64_t ld = transposed ? out_t.stride(0) : 0;
+  const bool bf16 = g.scalar_type() == at::kBFloat16;
+  std::vector<char> bad(parts, 0);
+  at::parallel_for(0, parts, 1, [&](int64_t p0, int64_t p1) {
+    for (int64_t p = p0; p < p1; ++p) {
+      const int64_t z_lo = std::min(Z, p * span), z_hi = std::min(Z, z_lo + span);
+      std::memset(src + z_lo * O, 0, (z_hi - z_lo) * O * sizeof(float));
       bool b = false;
-      float* out = buf.data_ptr<float>() + k * Z * O;
-      if (g.scalar_type() == at::kFloat) {
-        onehot_grad_rows<float>(index.data_ptr<int64_t>(), g.data_ptr<float>(), out, begin, end,
-                                S, Z, O, &b);
-      } else {
+      if (bf16)
         onehot_grad_rows<c10::BFloat16>(index.data_ptr<int64_t>(), g.data_ptr<c10::BFloat16>(),
-                                        out, begin, end, S, Z, O, &b);
-      }
-      bad[k] = b;
-    }
-  });
-  for (char b : bad) TORCH_CHECK(!b, "one-hot index outside [0, ", Z, ")");
-  if (out_t.numel() == 0) return chunks == 1 ? buf[0] : buf.sum(0);
-  TORCH_CHECK(out_t.scalar_type() == at::kFloat && out_t.dim() == 2 && out_t.size(0) == O &&
-                  out_t.size(1) == Z && out_t.stride(1) == 1,
-              "out_t: float [O, Z] with unit column stride");
-  const float* src = buf.data_ptr<float>();
-  float* dst = out_t.data_ptr<float>();
-  const int64_t ld = out_t.stride(0), blk = 16;
-  at::parallel_for(0, (O + blk - 1) / blk, 1, [&](int64_t b0, int64_t b1) {
-    for (int64_t ob = b0; ob < b1; ++ob) {
-      const int64_t o0 = ob * blk, o1 = std::min(O, o0 + blk);
-      for (int64_t z = 0; z < Z; ++z)
-        for (int64_t o = o0; o < o1; ++o) {
-          float s = src[z * O + o];  // the chunks summed in order, as buf.sum(0) for two
-          for (int64_t k = 1; k < chunks; ++k) s += src[(k * Z + z) * O + o];
-          dst[o * ld + z] = s;
+                                        src, 0, N, index.size(1), Z, O, &b, z_lo, z_hi);
+      else
+        onehot_grad_rows<float>(index.data_ptr<int64_t>(), g.data_ptr<float>(), src, 0, N,
+                                index.size(1), Z, O, &b, z_lo, z_hi);
+      bad[p] = b;
+      if (!transposed) continue;
+      // transposed in tiles of 32 z x 64 o: a tile's source rows stay in L1 while its
+      // destination rows each get 32 contiguous floats (an element-at-a-time column sweep
+      // touched a new page per element once O is large: 20 -> 6.5 ms for O = 2048)
+      for (int64_t z0 = z_lo; z0 < z_hi; z0 += tz)
+        for (int64_t o0 = 0; o0 < O; o0 += to) {
+          const int64_t z1 = std::min(z_hi, z0 + tz), o1 = std::min(O, o0 + to);
+          for (int64_t o = o0; o < o1; ++o)
+            for (int64_t z = z0; z < z1; ++z) dst[o * ld + z] = src[z * O + o];
         }
     }
   });
-  return torch::Tensor();
+  for (char b : bad) TORCH_CHECK(!b, "one-hot index outside [0, ", Z, ")");
+  return transposed ? torch::Tensor() : buf;
 }
 
 // The imagination step's prior sample (nets.distributions: unimix_probs + cdf_index, then the

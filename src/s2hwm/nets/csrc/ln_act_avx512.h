@@ -28,6 +28,12 @@ inline __m512 load(const c10::BFloat16* p) {
 }
 inline void store(float* p, __m512 v) { _mm512_storeu_ps(p, v); }
 inline void store(c10::BFloat16* p, __m512 v) {
+#ifdef __AVX512BF16__
+  // one instruction, round to nearest even: c10::BFloat16's bits except for NaN payloads and
+  // denormals (flushed to zero), which LayerNorm outputs and gradients do not produce
+  _mm256_storeu_si256(reinterpret_cast<__m256i*>(p), (__m256i)_mm512_cvtneps_pbh(v));
+  return;
+#endif
   const __m512i u = _mm512_castps_si512(v);
   const __m512i lsb = _mm512_and_si512(_mm512_srli_epi32(u, 16), _mm512_set1_epi32(1));
   __m512i r = _mm512_srli_epi32(_mm512_add_epi32(u, _mm512_add_epi32(lsb, _mm512_set1_epi32(0x7FFF))), 16);

@@ -39,9 +39,11 @@ The paths (all on by default in the package):
 - feat_view (session 8): the flat actor reads imagination's feature buffer in place
   (imagine(policy_copies=True), copying only the fp32 deter part its graph keeps) vs a copy
   of the whole feature row per step;
-- decoder_onehot (session 9): the image decoder's first layer reads z by its one-hot indices
-  (layers.onehot_prefix_linear: gather-sum forward, row-addition weight gradient, the dense
-  input gradient g W) vs the dense [N, F] x [F, 2048] layer.
+- decoder_onehot (session 9): fp32: the image decoder's first layer reads z by its one-hot
+  indices (layers.onehot_prefix_linear: gather-sum forward, row-addition weight gradient, the
+  dense input gradient g W) vs the dense [N, F] x [F, 2048] layer;
+- heads_onehot (session 9): fp32, without context: the same for the world-model loss's reward
+  and continue heads.
 Not switchable here (no alternative code path kept): the posterior loop's row loops (its
 first version ran ATen ops), the single bf16 cast of h_t per imagination step (bitwise the
 same rollout).
@@ -81,6 +83,7 @@ ON = {
     "encoder_s2d": (heads, "ENCODER_S2D", True),
     "onehot_node": (layers, "ONEHOT_REST_NODE", True),
     "decoder_onehot": (heads, "DECODER_ONEHOT", True),
+    "heads_onehot": (heads, "HEADS_ONEHOT", True),
 }
 OFF = {
     "norm_act": 10**12,
@@ -96,6 +99,7 @@ OFF = {
     "encoder_s2d": False,
     "onehot_node": False,
     "decoder_onehot": False,
+    "heads_onehot": False,
 }
 
 

@@ -231,10 +231,14 @@ def test_onehot_prefix_linear_is_the_dense_layer(bias):
         onehot_prefix_linear(x0, OneHotPrefix(index, 200), w, b)
 
 
-def test_world_model_decoder_reads_z_by_its_indices(monkeypatch):
-    """world_model.heads.DECODER_ONEHOT: the fp32 image world model's loss and every gradient
-    with the decoder's first layer on z's one-hot indices are the dense layer's, within float
-    rounding (each gradient to 1e-4 of its largest entry)."""
+@pytest.mark.parametrize(
+    "method, image", [("gas_dreamerv3", True), ("gas_dreamerv3", False), ("s2hwm", False)]
+)
+def test_world_model_loss_reads_z_by_its_indices(method, image, monkeypatch):
+    """world_model.heads.DECODER_ONEHOT / HEADS_ONEHOT: the fp32 world model's loss and every
+    gradient with the first layers of the image decoder and (without context) the reward and
+    continue heads on z's one-hot indices are the dense layers', within float rounding (each
+    gradient to 1e-4 of its largest entry); with context (S2-HWM) bit for bit the same."""
     import gymnasium as gym
 
     from s2hwm.config import make_config
@@ -242,12 +246,20 @@ def test_world_model_decoder_reads_z_by_its_indices(monkeypatch):
     from s2hwm.world_model.world_model import WorldModel
 
     over = {"world_model": {"deter": 64, "hidden": 64, "units": 64, "stoch": 8, "classes": 8}}
-    cfg = make_config("gas_dreamerv3", "debug", over).world_model
+    cfg = make_config(method, "debug", over).world_model
+    obs_space = (
+        gym.spaces.Box(0, 255, (3, 64, 64), "uint8") if image else gym.spaces.Box(-1, 1, (7,))
+    )
     torch.manual_seed(0)
-    wm = WorldModel(cfg, gym.spaces.Box(0, 255, (3, 64, 64), "uint8"), gym.spaces.Discrete(5))
+    wm = WorldModel(cfg, obs_space, gym.spaces.Discrete(5))
     B, T = 3, 6
+    obs = (
+        torch.randint(0, 256, (B, T, 3, 64, 64), dtype=torch.uint8)
+        if image
+        else torch.randn(B, T, 7)
+    )
     batch = {
-        "obs": torch.randint(0, 256, (B, T, 3, 64, 64), dtype=torch.uint8),
+        "obs": obs,
         "action": torch.randint(0, 5, (B, T)),
         "reward": torch.randn(B, T),
         "is_first": torch.zeros(B, T, dtype=torch.bool),
@@ -256,11 +268,16 @@ def test_world_model_decoder_reads_z_by_its_indices(monkeypatch):
     res = []
     for on in (True, False):
         monkeypatch.setattr(heads, "DECODER_ONEHOT", on)
+        monkeypatch.setattr(heads, "HEADS_ONEHOT", on)
         torch.manual_seed(1)
         _, _, metrics, loss = wm.loss(batch)
         grads = torch.autograd.grad(loss, list(wm.parameters()), allow_unused=True)
-        res.append([metrics["wm/image_loss"].reshape(1)] + [g for g in grads if g is not None])
+        res.append([metrics["wm/loss"].reshape(1)] + [g for g in grads if g is not None])
     sparse, dense = res
     assert len(sparse) == len(dense)
+    if cfg.context:
+        assert all(torch.equal(u, v) for u, v in zip(sparse, dense))
+        return
+    assert not all(torch.equal(u, v) for u, v in zip(sparse, dense))  # another path ran
     for u, v in zip(sparse, dense):
         assert (u - v).abs().max() <= 1e-4 * v.abs().max()

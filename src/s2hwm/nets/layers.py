@@ -259,6 +259,15 @@ class MLP(nn.Module):
             x = norm.act(layer(x), self.act_name)
         return self.out(x) if self.out is not None else x
 
+    def forward_prefix(self, x: Tensor, onehot: OneHotPrefix | None) -> Tensor:
+        """forward(x) for one input x whose first columns are one-hot blocks (z), the first
+        layer reading them by their indices (`onehot_prefix_linear`; gradients into x and
+        every weight, as forward). onehot None: forward(x)."""
+        w = self.first.weights
+        if onehot is None or len(w) != 1:
+            return self(x)
+        return self._rest(onehot_prefix_linear(x, onehot, w[0], self.first.bias))
+
     @torch.no_grad()
     def forward_onehot(self, index: Tensor, *rest: Tensor) -> Tensor:
         """forward([z, *rest]) without autograd, for a first input whose leading Z entries z

@@ -83,10 +83,14 @@ def image_target(obs: Tensor) -> Tensor:
 # conv as a k2 s1 conv: ~1.5x faster than oneDNN's k4 s2 conv on 3 channels, bench/README.md).
 ENCODER_S2D = True
 
-# The image decoder's first layer reads z (the one-hot prefix of f = [z, h, m]) by its indices
-# (`layers.onehot_prefix_linear`: a gather-sum forward and row-addition weight gradient
-# instead of two [N, F] x [F, 16 * 8d] products over a 97% zero input; same maths).
+# The world-model loss's first layers read z (the one-hot prefix of f = [z, h, m]) by its
+# indices in fp32 on CPU (`layers.onehot_prefix_linear`: a gather-sum forward and row-addition
+# weight gradient instead of two [N, F] x [F, O] products over a 97% zero input; same maths,
+# float rounding aside): the image decoder's, and without context the reward and continue
+# heads' (S2-HWM's fp32 numerics are kept as they are: its KeyDoor learning test is one
+# seed's draw).
 DECODER_ONEHOT = True
+HEADS_ONEHOT = True
 
 
 def image_inputs(obs: Tensor) -> tuple[Tensor, Tensor | SpaceToDepth]:
@@ -143,8 +147,9 @@ class ScalarHead(nn.Module):
             zero_out=self.twohot,
         )
 
-    def forward(self, feat: Tensor) -> TwoHot | MSE:
-        return self.dist(self.net(feat))
+    def forward(self, feat: Tensor, onehot: OneHotPrefix | None = None) -> TwoHot | MSE:
+        """onehot: feat's one-hot prefix (z), read by its indices (MLP.forward_prefix)."""
+        return self.dist(self.net.forward_prefix(feat, onehot))
 
     def forward_onehot(self, index: Tensor, *rest: Tensor) -> TwoHot | MSE:
         """forward(feat) without autograd, feat = [z given by flat one-hot indices, *rest]."""
@@ -165,8 +170,9 @@ class ContHead(nn.Module):
         super().__init__()
         self.net = MLP([in_size], cfg.units, cfg.mlp_layers, out=1, act=cfg.act, norm=cfg.norm)
 
-    def forward(self, feat: Tensor) -> Bernoulli:
-        return Bernoulli(self.net(feat).squeeze(-1))
+    def forward(self, feat: Tensor, onehot: OneHotPrefix | None = None) -> Bernoulli:
+        """onehot: feat's one-hot prefix (z), read by its indices (MLP.forward_prefix)."""
+        return Bernoulli(self.net.forward_prefix(feat, onehot).squeeze(-1))
 
     def forward_onehot(self, index: Tensor, rest: Tensor) -> Bernoulli:
         """forward(feat) without autograd, feat = [z given by flat one-hot indices, rest]."""

@@ -197,15 +197,22 @@ class WorldModel(nn.Module):
         recon = "image" if self.image else "vector"
         scale = cfg.image_scale if self.image else cfg.vector_scale
         # Image: the batch mean of the per-step NLL (a scalar term, fused kernel); vectors: [T, B]
-        onehot = None  # the image decoder's first layer reads z by its one-hot indices
-        if self.image and heads_mod.DECODER_ONEHOT and onehot_prefix_applies(flat):
+        # first layers that read z by its one-hot indices (heads.DECODER_ONEHOT, HEADS_ONEHOT)
+        dec_onehot = self.image and heads_mod.DECODER_ONEHOT
+        head_onehot = not cfg.context and heads_mod.HEADS_ONEHOT
+        onehot = None
+        if (dec_onehot or head_onehot) and onehot_prefix_applies(flat):
             onehot = OneHotPrefix(self.rssm.onehot_index(post["stoch"]).view(T * B, -1), Z)
         dec = self.heads["decoder"]
-        nll = dec.nll(flat, target, onehot) if onehot is not None else dec.nll(flat, target)
+        if dec_onehot and onehot is not None:
+            nll = dec.nll(flat, target, onehot)
+        else:
+            nll = dec.nll(flat, target)
         terms[recon] = (_steps(nll, T, B), scale)
-        rew = -self.heads["reward"](flat).log_prob(reward.reshape(T * B)).view(T, B)
+        h_onehot = onehot if head_onehot else None
+        rew = -self.heads["reward"](flat, h_onehot).log_prob(reward.reshape(T * B)).view(T, B)
         terms["reward"] = (rew, cfg.reward_scale)
-        con = -self.heads["cont"](flat).log_prob(cont.reshape(T * B)).view(T, B)
+        con = -self.heads["cont"](flat, h_onehot).log_prob(cont.reshape(T * B)).view(T, B)
         terms["cont"] = (con, cfg.cont_scale)
         kl, dyn, rep = kl_loss(post["logits"], prior["logits"], cfg)
         terms["kl"] = (kl, 1.0)

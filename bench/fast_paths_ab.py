@@ -43,7 +43,9 @@ The paths (all on by default in the package):
   indices (layers.onehot_prefix_linear: gather-sum forward, row-addition weight gradient, the
   dense input gradient g W) vs the dense [N, F] x [F, 2048] layer;
 - heads_onehot (session 9): fp32, without context: the same for the world-model loss's reward
-  and continue heads.
+  and continue heads;
+- fp32_norms (session 9): fp32 LayerNorm + SiLU of the flat actor-critic's loss and
+  imagination (>= 1024 rows) as the fused kernel (layers.fused_fp32_norms) vs ATen's two ops.
 Not switchable here (no alternative code path kept): the posterior loop's row loops (its
 first version ran ATen ops), the single bf16 cast of h_t per imagination step (bitwise the
 same rollout).
@@ -53,6 +55,7 @@ same rollout).
 from __future__ import annotations
 
 import argparse
+import contextlib
 import os
 import statistics
 import sys
@@ -63,7 +66,7 @@ import gymnasium as gym
 import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from s2hwm.agents import make_agent  # noqa: E402
+from s2hwm.agents import flat, make_agent  # noqa: E402
 from s2hwm.nets import fused, layers, patch_grad  # noqa: E402
 from s2hwm.world_model import heads, observe_loop  # noqa: E402
 from s2hwm.world_model.world_model import WorldModel  # noqa: E402
@@ -103,7 +106,7 @@ OFF = {
 }
 
 
-PATHS = (*ON, "simd_ln", "feat_view")
+PATHS = (*ON, "simd_ln", "feat_view", "fp32_norms")
 _IMAGINE = WorldModel.imagine
 
 
@@ -115,6 +118,9 @@ def switch(paths: list[str], on: bool) -> None:
     for name in paths:
         if name == "simd_ln":
             fused.extension().set_simd(on)
+            continue
+        if name == "fp32_norms":
+            flat.fused_fp32_norms = layers.fused_fp32_norms if on else contextlib.nullcontext
             continue
         if name == "feat_view":
             WorldModel.imagine = _IMAGINE if on else _imagine_with_copies

@@ -281,3 +281,42 @@ def test_world_model_loss_reads_z_by_its_indices(method, image, monkeypatch):
     assert not all(torch.equal(u, v) for u, v in zip(sparse, dense))  # another path ran
     for u, v in zip(sparse, dense):
         assert (u - v).abs().max() <= 1e-4 * v.abs().max()
+
+
+def test_fused_fp32_norms_region():
+    """layers.fused_fp32_norms: inside the region fp32 LayerNorm + SiLU of >= FUSE_MIN_ROWS rows
+    runs as the fused kernel (the ATen values and gradients within float rounding); outside,
+    and after it, the ATen ops bit for bit; fewer rows stay on ATen inside too."""
+    import torch.nn.functional as F
+
+    from s2hwm.nets import fused, layers
+    from s2hwm.nets.layers import Norm, fused_fp32_norms
+
+    if fused.extension() is None:
+        pytest.skip("extension not built")
+    torch.manual_seed(4)
+    norm = Norm(64)
+    with torch.no_grad():
+        norm.weight.normal_()
+        norm.bias.normal_()
+    x = torch.randn(layers.FUSE_MIN_ROWS, 64, requires_grad=True)
+    g = torch.randn_like(x)
+
+    def run(inp):
+        y = norm.act(inp, "silu")
+        return y, torch.autograd.grad((y * g[: len(inp)]).sum(), [inp, norm.weight, norm.bias])
+
+    ref = F.silu(F.layer_norm(x, (64,), norm.weight, norm.bias, norm.eps))
+    y0, g0 = run(x)
+    assert torch.equal(y0, ref)
+    with fused_fp32_norms():
+        y1, g1 = run(x)
+        small = x[:16].detach().requires_grad_()
+        y_small, _ = run(small)
+    y2, g2 = run(x)
+    assert not torch.equal(y1, y0)  # the kernel ran
+    torch.testing.assert_close(y1, y0, rtol=1e-5, atol=1e-5)
+    for a, b in zip(g1, g0):
+        torch.testing.assert_close(a, b, rtol=1e-4, atol=1e-4)
+    assert torch.equal(y_small, ref[:16])
+    assert torch.equal(y2, y0) and all(torch.equal(a, b) for a, b in zip(g2, g0))

@@ -25,7 +25,7 @@ from s2hwm.nets.distributions import (
     onehot_mode,
     unimix_probs,
 )
-from s2hwm.nets.layers import MLP, autocast_input
+from s2hwm.nets.layers import MLP, autocast_input, fused_fp32_norms
 from s2hwm.world_model.heads import ScalarHead
 from s2hwm.world_model.world_model import WorldModel
 
@@ -130,7 +130,13 @@ class FlatActorCritic(nn.Module):
 
         start: posterior states [N] (detached inside); start_cont: 1 - is_terminal [N].
         -> actor_loss [], critic_loss [], metrics (detached), trajectory [H+1, N, ...]
+        fp32 LayerNorm + SiLU of imagination's batches run as the fused kernel
+        (`layers.fused_fp32_norms`: the flat agents' numerics, not S2-HWM's).
         """
+        with fused_fp32_norms():
+            return self._loss(wm, start, start_cont)
+
+    def _loss(self, wm, start, start_cont):
         cfg = self.cfg
         traj = self.imagine(wm, start)
         feat = traj["feat"]  # [H+1, N, F]

@@ -9,6 +9,7 @@ change precision.
 
 from __future__ import annotations
 
+import contextlib
 import math
 from collections.abc import Sequence
 from typing import NamedTuple
@@ -203,14 +204,15 @@ class Norm(nn.Module):
         bf16 LayerNorm + SiLU of at least `FUSE_MIN_ROWS` rows run as one fused kernel on CPU
         (`nets.fused.layer_norm_act`: one pass forward, one backward, instead of four). Fewer
         rows (the posterior loop's B = 16) stay on ATen, whose per-call overhead is lower, and
-        so does fp32: no gain over a whole update there (bench/README.md, Session 6), and fp32
-        results stay bitwise those of ATen.
+        so does fp32 by default: fp32 results stay bitwise those of ATen (bench/README.md,
+        Session 6).
+        Inside a `fused_fp32_norms()` region fp32 rows take the fused kernel too.
         """
         if (
             self.kind == "layer"
             and act == "silu"
             and not self.fp32
-            and x.dtype == torch.bfloat16
+            and (x.dtype == torch.bfloat16 or (_FP32_REGIONS and x.dtype == torch.float32))
             and x.numel() >= FUSE_MIN_ROWS * x.shape[-1]
         ):
             return layer_norm_act(x.contiguous(), self.weight, self.bias, self.eps, True)
@@ -221,6 +223,22 @@ class Norm(nn.Module):
 # units, 2 threads (bench/README.md, Session 6): 16-256 rows (fp32) ATen 58-139 us vs fused
 # 87-218 us; 1024 rows bf16 0.60 vs 0.35 ms; 15360 rows bf16 7.5 vs 3.7 ms.
 FUSE_MIN_ROWS = 1024
+_FP32_REGIONS = 0
+
+
+@contextlib.contextmanager
+def fused_fp32_norms():
+    """A region in which fp32 LayerNorm + SiLU of >= FUSE_MIN_ROWS rows (Norm.act) run as the
+    fused kernel too (forward 1024 rows x 256: 0.14-0.18 -> 0.07-0.11 ms; 15360 rows: 2.0-2.2
+    -> 1.3 ms; bench/README.md, Session 9). Same maths, other float rounding than ATen's: the
+    flat actor-critic's loss and imagination without context open it; S2-HWM's fp32 paths do
+    not (its KeyDoor learning test is one seed's draw, kept bit for bit)."""
+    global _FP32_REGIONS
+    _FP32_REGIONS += 1
+    try:
+        yield
+    finally:
+        _FP32_REGIONS -= 1
 
 
 class MLP(nn.Module):

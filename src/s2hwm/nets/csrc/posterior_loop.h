@@ -98,38 +98,22 @@ inline void onehot_input_rows(const float* __restrict__ a, const float* __restri
   }
 }
 
-// pre[n, g 3d + j] += sum_i h[n, g d + i] rec[g, i, j]: the block-diagonal recurrent product
-// (BlockGRU: G blocks [d, 3d]) on B rows, without the dense [D, 3D] matrix's zero blocks.
-inline void block_product_add(const float* __restrict__ h, const float* __restrict__ rec,
-                              float* __restrict__ pre, int64_t B, int64_t G, int64_t d) {
-  const int64_t d3 = 3 * d;
+// out[n, g Wo + j] += sum_k x[n, g Wi + k] M[g, k, j]: a block-diagonal product on B rows
+// (G blocks M [G, Wi, Wo]) without the dense matrix's zero blocks. The GRU's recurrent product
+// is (Wi, Wo) = (d, 3d) with M the blocks; its input gradient (3d, d) with the blocks
+// transposed.
+inline void block_product_add(const float* __restrict__ x, const float* __restrict__ M,
+                              float* __restrict__ out, int64_t B, int64_t G, int64_t Wi,
+                              int64_t Wo) {
   for (int64_t n = 0; n < B; ++n)
     for (int64_t g = 0; g < G; ++g) {
-      float* o = pre + n * G * d3 + g * d3;
-      const float* hb = h + n * G * d + g * d;
-      const float* rb = rec + g * d * d3;
-      for (int64_t i = 0; i < d; ++i) {
-        const float x = hb[i];
-        const float* r = rb + i * d3;
-        for (int64_t j = 0; j < d3; ++j) o[j] += x * r[j];
-      }
-    }
-}
-
-// out[n, g d + i] += sum_j gp[n, g 3d + j] rec[g, i, j], with recT [G, 3d, d] the blocks
-// transposed: the recurrent product's input gradient.
-inline void block_product_grad_add(const float* __restrict__ gp, const float* __restrict__ recT,
-                                   float* __restrict__ out, int64_t B, int64_t G, int64_t d) {
-  const int64_t d3 = 3 * d;
-  for (int64_t n = 0; n < B; ++n)
-    for (int64_t g = 0; g < G; ++g) {
-      float* o = out + n * G * d + g * d;
-      const float* gb = gp + n * G * d3 + g * d3;
-      const float* rb = recT + g * d3 * d;
-      for (int64_t j = 0; j < d3; ++j) {
-        const float x = gb[j];
-        const float* r = rb + j * d;
-        for (int64_t i = 0; i < d; ++i) o[i] += x * r[i];
+      float* o = out + (n * G + g) * Wo;
+      const float* xb = x + (n * G + g) * Wi;
+      const float* mb = M + g * Wi * Wo;
+      for (int64_t k = 0; k < Wi; ++k) {
+        const float v = xb[k];
+        const float* m = mb + k * Wo;
+        for (int64_t j = 0; j < Wo; ++j) o[j] += v * m[j];
       }
     }
 }
@@ -188,7 +172,7 @@ inline std::vector<Tensor> forward(Tensor e_proj, Tensor a_proj, Tensor keep,
       at::addmm_out(pre2, bi, x, WiT);
     else
       at::mm_out(pre2, x, WiT);
-    block_product_add(f(hin), f(Rc), f(pre2), B, blocks, d);
+    block_product_add(f(hin), f(Rc), f(pre2), B, blocks, d, 3 * d);
     ln_forward_rows(f(pre2), f(w2), f(b2), p(G, t), p(M2, t), p(R2, t), B, 3 * D, feps, false);
     h = hs[t];
     gru_forward(p(G, t), f(hin), p(RESET, t), p(CAND, t), p(UPDATE, t), f(h), B, blocks, d);
@@ -289,7 +273,7 @@ inline std::vector<Tensor> backward(Tensor dhs, Tensor dzs, Tensor draws, Tensor
     ln_backward_rows(at_t(PRE2), f(g_gates), f(w2), f(b2), at_t(M2), at_t(R2), f(dpre2_t),
                      ac + 2 * 3 * D, ac + 3 * 3 * D, B, 3 * D, false);
     Tensor g_prev = g_hin.clone();
-    block_product_grad_add(f(dpre2_t), f(RT), f(g_prev), B, blocks, d);
+    block_product_add(f(dpre2_t), f(RT), f(g_prev), B, blocks, 3 * d, d);
     const Tensor g_x = at::mm(dpre2_t, Wi);
     ln_backward_rows(at_t(PRE1), f(g_x), f(w1), f(b1), at_t(M1), at_t(R1), f(dpre1_t), ac,
                      ac + 3 * D, B, H, true);

@@ -231,8 +231,8 @@ def fused_fp32_norms():
     """A region in which fp32 LayerNorm + SiLU of >= FUSE_MIN_ROWS rows (Norm.act) run as the
     fused kernel too (forward 1024 rows x 256: 0.14-0.18 -> 0.07-0.11 ms; 15360 rows: 2.0-2.2
     -> 1.3 ms; bench/README.md, Session 9). Same maths, other float rounding than ATen's: the
-    flat actor-critic's loss and imagination without context open it; S2-HWM's fp32 paths do
-    not (its KeyDoor learning test is one seed's draw, kept bit for bit)."""
+    flat actor-critic's loss (its imagination included) opens it; the hierarchical agent
+    (S2-HWM) does not (its KeyDoor learning test is one seed's draw, kept bit for bit)."""
     global _FP32_REGIONS
     _FP32_REGIONS += 1
     try:

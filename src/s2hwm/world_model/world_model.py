@@ -204,10 +204,7 @@ class WorldModel(nn.Module):
         if (dec_onehot or head_onehot) and onehot_prefix_applies(flat):
             onehot = OneHotPrefix(self.rssm.onehot_index(post["stoch"]).view(T * B, -1), Z)
         dec = self.heads["decoder"]
-        if dec_onehot and onehot is not None:
-            nll = dec.nll(flat, target, onehot)
-        else:
-            nll = dec.nll(flat, target)
+        nll = dec.nll(flat, target, onehot) if dec_onehot else dec.nll(flat, target)
         terms[recon] = (_steps(nll, T, B), scale)
         h_onehot = onehot if head_onehot else None
         rew = -self.heads["reward"](flat, h_onehot).log_prob(reward.reshape(T * B)).view(T, B)

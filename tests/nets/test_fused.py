@@ -114,6 +114,31 @@ def test_layer_norm_act_simd_blocks_equal_the_scalar_loops(channels, dtype, silu
     torch.testing.assert_close(gb, gb2, rtol=1e-4, atol=1e-4)
 
 
+@pytest.mark.skipif(
+    fused.extension() is None or not fused.extension().has_simd, reason="no AVX-512 build"
+)
+@pytest.mark.parametrize("channels", [16, 256])
+@pytest.mark.parametrize("dtype", [torch.float32, torch.bfloat16])
+def test_layer_norm_act_simd_sigmoid_at_extreme_inputs(channels, dtype, scalar_loops):
+    """LayerNorm + SiLU with pre-activations far beyond +-87 (a large weight): finite outputs
+    and gradients, equal to the scalar loops' within one rounding step (the SIMD sigmoids'
+    exp saturation: e^-z must stay finite where the reciprocal's Newton step would give NaN)."""
+    torch.manual_seed(5)
+    x = torch.randn(512, channels).to(dtype)
+    w, b = torch.full((channels,), 60.0), torch.zeros(channels)
+    gy = torch.randn(512, channels).to(dtype)
+    ext = fused.extension()
+
+    def run():
+        y, mean, rstd = ext.forward(x, w, b, 1e-3, True)
+        return (y, *ext.backward(gy, x, w, b, mean, rstd, True))
+
+    got, want = run(), scalar_loops(run)
+    for a, e in zip(got, want):
+        assert torch.isfinite(a.float()).all()
+        torch.testing.assert_close(a.float(), e.float(), rtol=1e-2, atol=1e-2)
+
+
 def test_conv_stacks_same_loss_and_gradients(monkeypatch):
     torch.manual_seed(0)
     enc, dec = ConvEncoder(3, 8), ConvDecoder(64, 3, 8)
@@ -505,6 +530,25 @@ def test_onehot_rest_linear_bf16_is_the_autocast_layer(rest_dtype, N):
     assert rest.grad.dtype == rest_dtype
     torch.testing.assert_close(rest.grad.float(), r2.grad, rtol=1e-2, atol=0.1)
     assert fused.onehot_rest_linear_bf16(index, w, b, rest[:, 1:], Z) is None  # R mismatch
+
+
+def test_gru_update_at_extreme_gates():
+    """fused.gru_update with gates far beyond +-87 (a large LayerNorm weight): finite, and the
+    ATen ops' values (the kernel keeps e^-g finite; under -ffast-math an infinite one gave
+    NaN)."""
+    torch.manual_seed(0)
+    N, D, G = 64, 256, 8
+    gx, rec, h = torch.randn(N, 3 * D), torch.randn(N, 3 * D), torch.randn(N, D)
+    w, b = torch.full((3 * D,), 80.0), torch.zeros(3 * D)
+    with torch.no_grad():
+        out = fused.gru_update(gx, rec, h, w, b, 1e-3, G)
+    g = F.layer_norm(gx + rec, (3 * D,), w, b, 1e-3).view(N, G, 3, D // G)
+    r = torch.sigmoid(g[:, :, 0])
+    c = torch.tanh(r * g[:, :, 1])
+    u = torch.sigmoid(g[:, :, 2] - 1.0)
+    ref = torch.lerp(h, c.reshape(N, D), u.reshape(N, D))
+    assert torch.isfinite(out).all()
+    torch.testing.assert_close(out, ref, rtol=1e-5, atol=1e-5)
 
 
 @pytest.mark.parametrize("dtype", [torch.float32, torch.bfloat16])

@@ -57,9 +57,9 @@ void forward_rows(const T* __restrict__ x, const float* __restrict__ w,
       rstd[i] = r;
       T* __restrict__ yr = y + i * C;
       if (silu) {
-        for (int64_t c = 0; c < C; ++c) {
+        for (int64_t c = 0; c < C; ++c) {  // e^-z kept finite: -ffast-math assumes no inf
           const float z = v[c] * r * w[c] + b[c];
-          yr[c] = static_cast<T>(z / (1.0f + std::exp(-z)));
+          yr[c] = static_cast<T>(z / (1.0f + std::exp(-std::max(z, -87.0f))));
         }
       } else {
         for (int64_t c = 0; c < C; ++c) yr[c] = static_cast<T>(v[c] * r * w[c] + b[c]);
@@ -112,7 +112,7 @@ void backward_rows(const T* __restrict__ x, const T* __restrict__ gy, const floa
           if (silu) {
             for (int64_t c = 0; c < C; ++c) {
               const float z = xh[c] * w[c] + b[c];
-              const float sg = 1.0f / (1.0f + std::exp(-z));
+              const float sg = 1.0f / (1.0f + std::exp(-std::max(z, -87.0f)));
               dz[c] *= sg * (1.0f + z * (1.0f - sg));
             }
           }

@@ -100,12 +100,14 @@ inline __m512 silu(__m512 z) { return _mm512_mul_ps(z, sigmoid(z)); }
 
 // The sigmoid for bf16 outputs (8-bit significands: a relative step of 2^-8): e^-z by a
 // degree-5 polynomial after a one-constant range reduction (truncation < 2.5e-6 relative),
-// no clamps (scalef saturates to 0 / inf, and 1 / inf = 0), the reciprocal as above: ~3e-6
+// one clamp (z >= -87: e^-z stays finite, where the Newton step would make inf * 0 = NaN;
+// large z needs none, scalef goes to 0), the reciprocal as above: ~3e-6
 // relative, far below a bf16 step: the bf16 LayerNorm + SiLU outputs differ from those of the
 // scalar loops (expf) in ~0.007% of values, by one bf16 step (65536 x 64 normal inputs).
-// 14 operations instead of 19: the bf16 kernels 15-25% faster.
-inline __m512 sigmoid_bf16(__m512 z) {
+// 15 operations instead of 19: the bf16 kernels 15-25% faster.
+inline __m512 sigmoid_bf16(__m512 z_in) {
   const __m512 one = _mm512_set1_ps(1.0f);
+  const __m512 z = _mm512_max_ps(z_in, _mm512_set1_ps(-87.0f));
   const __m512 n = _mm512_roundscale_ps(_mm512_mul_ps(z, _mm512_set1_ps(-1.44269504088896341f)),
                                         _MM_FROUND_TO_NEAREST_INT | _MM_FROUND_NO_EXC);
   // r = -z - n ln2

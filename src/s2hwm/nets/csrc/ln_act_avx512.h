@@ -96,8 +96,6 @@ inline __m512 sigmoid(__m512 z) {
   return _mm512_mul_ps(r, _mm512_fnmadd_ps(y, r, _mm512_set1_ps(2.0f)));
 }
 
-inline __m512 silu(__m512 z) { return _mm512_mul_ps(z, sigmoid(z)); }
-
 // The sigmoid for bf16 outputs (8-bit significands: a relative step of 2^-8): e^-z by a
 // degree-5 polynomial after a one-constant range reduction (truncation < 2.5e-6 relative),
 // one clamp (z >= -87: e^-z stays finite, where the Newton step would make inf * 0 = NaN;
@@ -124,12 +122,15 @@ inline __m512 sigmoid_bf16(__m512 z_in) {
   return _mm512_mul_ps(rc, _mm512_fnmadd_ps(y, rc, _mm512_set1_ps(2.0f)));
 }
 
-// sigmoid at the precision the output type T keeps.
+// sigmoid and SiLU at the precision the output type T keeps.
 template <typename T>
 inline __m512 sigmoid_t(__m512 z) {
   if constexpr (std::is_same_v<T, c10::BFloat16>) return sigmoid_bf16(z);
   else return sigmoid(z);
 }
+
+template <typename T>
+inline __m512 silu(__m512 z) { return _mm512_mul_ps(z, sigmoid_t<T>(z)); }
 
 // Forward of rows [i0, i0 + 16): y, mean, rstd. buf: 16 * C floats.
 template <typename T, int K>
@@ -172,7 +173,7 @@ inline void forward_block(const T* __restrict__ x, const float* __restrict__ w,
     for (int k = 0; k < K; ++k) {
       __m512 z = _mm512_mul_ps(_mm512_loadu_ps(buf + r * C + 16 * k), sr);
       z = _mm512_fmadd_ps(z, _mm512_loadu_ps(w + 16 * k), _mm512_loadu_ps(b + 16 * k));
-      store(y + r * C + 16 * k, act ? _mm512_mul_ps(z, sigmoid_t<T>(z)) : z);
+      store(y + r * C + 16 * k, act ? silu<T>(z) : z);
     }
   }
 }

@@ -70,6 +70,14 @@ class SplitLinear(nn.Module):
             raise ValueError("SplitLinear got no non-empty input")
         return y
 
+    def prefix(self, x: Tensor, onehot: OneHotPrefix | None) -> Tensor:
+        """forward(x) for one input x whose first columns are one-hot blocks (z), read by
+        their indices (`onehot_prefix_linear`: gradients into x and every weight, as forward).
+        onehot None, or several input parts: forward(x)."""
+        if onehot is None or len(self.weights) != 1:
+            return self(x)
+        return onehot_prefix_linear(x, onehot, self.weights[0], self.bias)
+
     def accumulate(self, y: Tensor, i: int, x: Tensor) -> Tensor:
         """y + W_i x_i with the add fused into the GEMM (addmm) when shapes allow."""
         w = self.weights[i]
@@ -278,13 +286,8 @@ class MLP(nn.Module):
         return self.out(x) if self.out is not None else x
 
     def forward_prefix(self, x: Tensor, onehot: OneHotPrefix | None) -> Tensor:
-        """forward(x) for one input x whose first columns are one-hot blocks (z), the first
-        layer reading them by their indices (`onehot_prefix_linear`; gradients into x and
-        every weight, as forward). onehot None: forward(x)."""
-        w = self.first.weights
-        if onehot is None or len(w) != 1:
-            return self(x)
-        return self._rest(onehot_prefix_linear(x, onehot, w[0], self.first.bias))
+        """forward(x) with the first layer reading x's one-hot prefix (SplitLinear.prefix)."""
+        return self._rest(self.first.prefix(x, onehot))
 
     @torch.no_grad()
     def forward_onehot(self, index: Tensor, *rest: Tensor) -> Tensor:
@@ -658,12 +661,7 @@ class ConvDecoder(nn.Module):
         (feat's first columns one-hot blocks, z) the first layer reads them by their indices
         (`onehot_prefix_linear`: 32 of 1024 columns are ones)."""
         n = feat.shape[0]
-        if onehot is not None:
-            lin = self.linear
-            x = onehot_prefix_linear(feat, onehot, lin.weights[0], lin.bias)
-        else:
-            x = self.linear(feat)
-        x = x.view(n, 4, 4, 8 * self.depth)  # NHWC
+        x = self.linear.prefix(feat, onehot).view(n, 4, 4, 8 * self.depth)  # NHWC
         n0 = self.norm0
         if n0.kind == "layer" and self.act_name == "silu":
             x = layer_norm_act(x, n0.weight, n0.bias, n0.eps, True)

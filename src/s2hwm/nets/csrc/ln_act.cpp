@@ -21,6 +21,10 @@ namespace {
 // loops instead (tests compare the two; bench/fast_paths_ab.py times them).
 bool g_simd = true;
 
+// 1 / (1 + e^-z) with e^-z kept finite (z >= -87, where the sigmoid is below 2e-38): under
+// -ffast-math an infinite e^-z gives NaN instead of 0. The scalar loops' and the GRU gates'.
+inline float sigmoid_finite(float z) { return 1.0f / (1.0f + std::exp(-std::max(z, -87.0f))); }
+
 // CC > 0: the row length as a compile-time constant (rows in stack arrays, unrolled loops).
 template <typename T, int64_t CC>
 void forward_rows(const T* __restrict__ x, const float* __restrict__ w,
@@ -112,7 +116,7 @@ void backward_rows(const T* __restrict__ x, const T* __restrict__ gy, const floa
           if (silu) {
             for (int64_t c = 0; c < C; ++c) {
               const float z = xh[c] * w[c] + b[c];
-              const float sg = 1.0f / (1.0f + std::exp(-std::max(z, -87.0f)));
+              const float sg = sigmoid_finite(z);
               dz[c] *= sg * (1.0f + z * (1.0f - sg));
             }
           }

@@ -35,12 +35,9 @@ inline void gru_forward(const float* __restrict__ gates, const float* __restrict
     for (int64_t b = 0; b < blocks; ++b) {
       const int64_t o = (n * blocks + b) * d, og = (n * blocks + b) * 3 * d;
       for (int64_t j = 0; j < d; ++j) {
-        // e^-g kept finite (g >= -87, where sigmoid is below 2e-38): under -ffast-math an
-        // infinite e^-g gives NaN instead of 0
-        const float r = 1.0f / (1.0f + std::exp(-std::max(gates[og + j], -87.0f)));
+        const float r = sigmoid_finite(gates[og + j]);  // ln_act.cpp
         const float c = std::tanh(r * gates[og + d + j]);
-        const float u =
-            1.0f / (1.0f + std::exp(-std::max(gates[og + 2 * d + j] - 1.0f, -87.0f)));
+        const float u = sigmoid_finite(gates[og + 2 * d + j] - 1.0f);
         const float s = hin[o + j];
         reset[o + j] = r;
         cand[o + j] = c;

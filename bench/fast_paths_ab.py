@@ -44,6 +44,9 @@ The paths (all on by default in the package):
   dense input gradient g W) vs the dense [N, F] x [F, 2048] layer;
 - heads_onehot (session 9): fp32, without context: the same for the world-model loss's reward
   and continue heads;
+- phase_sse (session 10): the image decoder's last layer (the phase conv), the image loss and
+  their gradients as one AVX-512 kernel (fused.phase_conv_sse) vs the oneDNN conv, the loss
+  kernel and the conv's backward;
 - fp32_norms (session 9): fp32 LayerNorm + SiLU of the flat actor-critic's loss and
   imagination (>= 1024 rows) as the fused kernel (layers.fused_fp32_norms) vs ATen's two ops.
 Not switchable here (no alternative code path kept): the posterior loop's row loops (its
@@ -87,6 +90,7 @@ ON = {
     "onehot_node": (layers, "ONEHOT_REST_NODE", True),
     "decoder_onehot": (heads, "DECODER_ONEHOT", True),
     "heads_onehot": (heads, "HEADS_ONEHOT", True),
+    "phase_sse": (heads, "PHASE_SSE", True),
 }
 OFF = {
     "norm_act": 10**12,
@@ -103,6 +107,7 @@ OFF = {
     "onehot_node": False,
     "decoder_onehot": False,
     "heads_onehot": False,
+    "phase_sse": False,
 }
 
 

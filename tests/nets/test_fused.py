@@ -318,16 +318,137 @@ def test_image_head_uses_phases_on_cpu_and_matches_the_fallback(monkeypatch):
     feat = torch.randn(4, 48)
     target = heads.image_target(torch.randint(0, 256, (4, 3, 64, 64), dtype=torch.uint8))
     calls = []
-    real = head.net.phases
-    monkeypatch.setattr(
-        head.net, "phases", lambda f, onehot=None: calls.append(1) or real(f, onehot)
-    )
+    real = head.net._phase_conv  # cnn_depth 4: not the fused kernel's 16k input channels
+    monkeypatch.setattr(head.net, "_phase_conv", lambda x: calls.append(1) or real(x))
     fast = head.nll(feat, target)
     assert calls == [1]
     monkeypatch.setattr(heads, "can_fuse_phases", lambda t: False)
     slow = head.nll(feat, target)
     assert calls == [1]
     torch.testing.assert_close(fast, slow, rtol=1e-5, atol=0)
+
+
+_needs_simd = pytest.mark.skipif(
+    not getattr(fused.extension(), "has_simd", False), reason="AVX-512 kernel not built"
+)
+
+
+def _phase_case(n, cin, h, c, dtype, seed=0):
+    """x [n, cin, h, h] channels-last, a transposed conv's weight [cin, c, 4, 4] and bias,
+    and a target image [n, c, 2h, 2h] channels-last."""
+    g = torch.Generator().manual_seed(seed)
+    x = torch.randn(n, cin, h, h, generator=g).contiguous(memory_format=torch.channels_last)
+    w = torch.randn(cin, c, 4, 4, generator=g) * 0.2
+    b = torch.randn(c, generator=g) * 0.1
+    t = torch.rand(n, c, 2 * h, 2 * h, generator=g) - 0.5
+    return x.to(dtype), w, b, t.contiguous(memory_format=torch.channels_last)
+
+
+def _phase_sse_grads(x, w, b, t, upstream=1.0):
+    from s2hwm.nets.layers import phase_weight
+
+    x, w, b = (v.detach().clone().requires_grad_() for v in (x, w, b))
+    loss = fused.phase_conv_sse(x, phase_weight(w), b.repeat(4), t, 1.0 / x.shape[0])
+    (loss * upstream).backward()
+    return loss.detach(), x.grad, w.grad, b.grad
+
+
+@_needs_simd
+@pytest.mark.parametrize("dtype", [torch.float32, torch.bfloat16])
+@pytest.mark.parametrize(
+    "n, cin, h, c", [(5, 16, 32, 3), (3, 32, 8, 4), (2, 16, 5, 1), (9, 16, 13, 2)]
+)
+def test_phase_conv_sse_is_the_transposed_conv_and_its_loss(dtype, n, cin, h, c):
+    """The fused last layer + loss against the decoder's transposed conv and MSE in fp64:
+    the loss and the gradients of x, the weight and the bias (an upstream factor 0.7)."""
+    x, w, b, t = _phase_case(n, cin, h, c, dtype)
+    xr, wr, br = (v.detach().double().requires_grad_() for v in (x, w, b))
+    img = F.conv_transpose2d(xr, wr, br, 2, 1)
+    want = ((img - t.double()) ** 2).sum() / n
+    (0.7 * want).backward()
+    loss, dx, dw, db = _phase_sse_grads(x, w, b, t, upstream=0.7)
+    assert loss.dtype == torch.float32 and dx.dtype == dtype
+    assert dx.is_contiguous(memory_format=torch.channels_last)
+
+    def rel(a, e):
+        return ((a.double() - e).abs().max() / e.abs().max()).item()
+
+    assert rel(loss, want.detach()) < 1e-6
+    assert rel(dw, wr.grad) < 1e-5 and rel(db, br.grad) < 1e-5
+    assert rel(dx, xr.grad) < (1e-5 if dtype == torch.float32 else 8e-3)  # dx stored in bf16
+
+
+@_needs_simd
+def test_phase_conv_sse_same_bits_for_any_thread_count_and_without_grad():
+    x, w, b, t = _phase_case(37, 16, 32, 3, torch.float32, seed=1)
+    threads = torch.get_num_threads()
+    try:
+        torch.set_num_threads(1)
+        one = _phase_sse_grads(x, w, b, t)
+        torch.set_num_threads(2)
+        two = _phase_sse_grads(x, w, b, t)
+    finally:
+        torch.set_num_threads(threads)
+    for a, e in zip(one, two):
+        assert torch.equal(a, e)
+    from s2hwm.nets.layers import phase_weight
+
+    with torch.no_grad():
+        loss = fused.phase_conv_sse(x, phase_weight(w), b.repeat(4), t, 1.0 / 37)
+    assert torch.equal(loss, one[0])
+
+
+@_needs_simd
+def test_phase_conv_sse_rejects_what_it_cannot_compute():
+    from s2hwm.nets.layers import phase_weight
+
+    x, w, b, t = _phase_case(2, 16, 8, 3, torch.float32)
+    assert fused.phase_sse_applies(x, t)
+    assert not fused.phase_sse_applies(x[:, :8].contiguous(memory_format=torch.channels_last), t)
+    assert not fused.phase_sse_applies(x.contiguous(), t)  # NCHW
+    assert not fused.phase_sse_applies(x, t[:, :, :8])  # not 2H x 2W
+    five = torch.zeros(2, 5, 16, 16).contiguous(memory_format=torch.channels_last)
+    assert not fused.phase_sse_applies(x, five)  # 4C = 20 phases > 16 lanes
+    with pytest.raises(
+        ValueError, match=r"x \(2, 16, 8, 8\) torch.float32 / target \(2, 3, 8, 8\)"
+    ):
+        fused.phase_conv_sse(x, phase_weight(w), b.repeat(4), t[:, :, :8, :8])
+    with pytest.raises(ValueError, match=r"expected \[12, 16, 2, 2\] and \[12\]"):
+        fused.phase_conv_sse(x, phase_weight(w)[:, :8], b.repeat(4), t)
+
+
+@_needs_simd
+@pytest.mark.parametrize("dtype", [torch.float32, torch.bfloat16])
+def test_image_head_runs_the_fused_kernel_and_matches_the_unfused_path(dtype, monkeypatch):
+    """cnn_depth 16 (the cpu preset's): ImageHead.nll runs phase_conv_sse; its loss and every
+    decoder gradient match the phase conv + loss kernel path (PHASE_SSE off)."""
+    from s2hwm.config import WorldModelConfig
+    from s2hwm.world_model import heads
+
+    torch.manual_seed(6)
+    head = heads.ImageHead(48, 3, WorldModelConfig(cnn_depth=16))
+    with torch.no_grad():
+        head.net.deconvs[3].bias.normal_()
+    feat = torch.randn(6, 48)
+    target = heads.image_target(torch.randint(0, 256, (6, 3, 64, 64), dtype=torch.uint8))
+    calls = []
+    real = fused.phase_conv_sse
+    monkeypatch.setattr(fused, "phase_conv_sse", lambda *a: calls.append(1) or real(*a))
+
+    def run(on):
+        monkeypatch.setattr(heads, "PHASE_SSE", on)
+        head.zero_grad(set_to_none=True)
+        with torch.autocast("cpu", torch.bfloat16, enabled=dtype == torch.bfloat16):
+            loss = head.nll(feat, target)
+        loss.backward()
+        return loss.detach(), [p.grad.clone() for p in head.parameters()]
+
+    fast, slow = run(True), run(False)
+    assert calls == [1]
+    tol = 1e-5 if dtype == torch.float32 else 2e-2  # bf16: the oneDNN conv rounds to bf16
+    torch.testing.assert_close(fast[0], slow[0], rtol=tol, atol=0)
+    for a, e in zip(fast[1], slow[1]):
+        assert ((a - e).norm() / e.norm()).item() < tol
 
 
 @pytest.mark.parametrize("channels", [3, 4])

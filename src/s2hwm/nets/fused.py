@@ -192,6 +192,78 @@ def squared_error_phases(phases: Tensor, target: Tensor) -> Tensor:
     return _SquaredError.apply(phases, target, True)
 
 
+def phase_sse_applies(x: Tensor, target: Tensor) -> bool:
+    """Whether `phase_conv_sse` runs for the last decoder layer's input x [N, Cin, H, W] and
+    the image target: `can_fuse_phases(target)`, an AVX-512 build, x float32 or bf16
+    channels-last with Cin a multiple of 16, and at most 4 image channels (the 4C phases fill
+    one 16-lane vector)."""
+    ext = extension()
+    return (
+        can_fuse_phases(target)
+        and getattr(ext, "has_simd", False)
+        and hasattr(ext, "phase_sse")
+        and x.device.type == "cpu"
+        and x.dtype in (torch.float32, torch.bfloat16)
+        and x.dim() == 4
+        and x.shape[1] % 16 == 0
+        and x.is_contiguous(memory_format=torch.channels_last)
+        and 4 * target.shape[1] <= 16
+        and tuple(target.shape) == (x.shape[0], target.shape[1], 2 * x.shape[2], 2 * x.shape[3])
+    )
+
+
+class _PhaseConvSSE(torch.autograd.Function):
+    """scale * the sum of squared errors of the phase conv of x against the image; every
+    gradient is computed by the forward's pass (the backward only scales them)."""
+
+    @staticmethod
+    def forward(ctx, x: Tensor, wk: Tensor, b16: Tensor, target: Tensor, scale: float):
+        grad = any(ctx.needs_input_grad[:3])
+        out = extension().phase_sse(x, wk, b16, target, scale, grad)
+        ctx.grads = tuple(out[1:]) if grad else None
+        return out[0]
+
+    @staticmethod
+    @torch.autograd.function.once_differentiable
+    def backward(ctx, g: Tensor):
+        grads, ctx.grads = ctx.grads, None
+        if grads is None:
+            raise RuntimeError("phase_conv_sse: backward without gradients (grad mode was off)")
+        s = float(g)
+        if s != 1.0:  # the image loss enters the world-model loss with weight 1: no pass then
+            grads = tuple(t.mul_(s) for t in grads)
+        return (*grads, None, None)
+
+
+def phase_conv_sse(
+    x: Tensor, weight: Tensor, bias: Tensor, target: Tensor, scale: float = 1.0
+) -> Tensor:
+    """scale * squared_error_phases(F.conv2d(x, weight, bias, 1, 1), target) as one kernel
+    (csrc/phase_sse.h): the phase conv, the loss and all their gradients in one pass over each
+    image, without writing the conv's output or its gradient. Same maths, float rounding aside
+    (fp32 products and sums; a bf16 x is read as fp32).
+
+    x: [N, Cin, H, W] channels-last (float32 or bf16; Cin % 16 == 0); weight: the phase conv's
+    [4C, Cin, 2, 2] (`layers.phase_weight`), bias [4C]; target: float32 [N, C, 2H, 2W]
+    channels-last. Callers check `phase_sse_applies`. -> fp32 scalar
+    """
+    if not phase_sse_applies(x, target):
+        raise ValueError(
+            f"phase_conv_sse: x {tuple(x.shape)} {x.dtype} / target {tuple(target.shape)} "
+            f"{target.dtype} do not fit the kernel (see phase_sse_applies)"
+        )
+    c4, cin = weight.shape[:2]
+    if tuple(weight.shape) != (4 * target.shape[1], x.shape[1], 2, 2) or bias.shape != (c4,):
+        raise ValueError(
+            f"phase_conv_sse: weight {tuple(weight.shape)} / bias {tuple(bias.shape)} do not "
+            f"fit x {tuple(x.shape)} and a {target.shape[1]}-channel target: expected "
+            f"[{4 * target.shape[1]}, {x.shape[1]}, 2, 2] and [{4 * target.shape[1]}]"
+        )
+    wk = F.pad(weight.float().permute(2, 3, 1, 0).reshape(4, cin, c4), (0, 16 - c4))
+    b16 = F.pad(bias.float(), (0, 16 - c4))
+    return _PhaseConvSSE.apply(x, wk.contiguous(), b16, target, float(scale))
+
+
 _PIXEL_TABLES: dict[str, Tensor] = {}
 
 

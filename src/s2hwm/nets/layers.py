@@ -652,9 +652,35 @@ class ConvDecoder(nn.Module):
         update as a transposed conv (bench/README.md, Session 6). Read by
         `fused.squared_error_phases` (the image loss needs no pixel shuffle).
         """
+        return self._phase_conv(self._hidden(feat, onehot))
+
+    def _phase_conv(self, x: Tensor) -> Tensor:
+        """The last layer as the phase conv on its input x [N, depth, 32, 32]."""
         dc = self.deconvs[3]
         bias = dc.bias.repeat(4) if dc.bias is not None else None
-        return F.conv2d(self._hidden(feat, onehot), phase_weight(dc.weight), bias, 1, 1)
+        return F.conv2d(x, phase_weight(dc.weight), bias, 1, 1)
+
+    def phase_nll(
+        self,
+        feat: Tensor,
+        target: Tensor,
+        onehot: OneHotPrefix | None = None,
+        fuse: bool = True,
+    ) -> Tensor:
+        """The image loss: the sum over C, H, W of squared errors of the decoded image against
+        target, averaged over N, with the last layer as the phase conv (`phases`) and the loss
+        read in its layout (`fused.squared_error_phases`). With fuse (and where
+        `fused.phase_sse_applies`: an AVX-512 CPU, 16k channels in, <= 4 image channels) the
+        last layer, the loss and their gradients run as one kernel (`fused.phase_conv_sse`:
+        neither the phases nor their gradient is written to memory). Same maths, float
+        rounding aside. CPU only: callers check `fused.can_fuse_phases(target)`.
+        feat [N, F], target [N, C, 64, 64] -> []"""
+        x = self._hidden(feat, onehot)
+        dc, n = self.deconvs[3], feat.shape[0]
+        if fuse and dc.bias is not None and fused.phase_sse_applies(x, target):
+            w, b = phase_weight(dc.weight), dc.bias.repeat(4)
+            return fused.phase_conv_sse(x, w, b, target, 1.0 / n)
+        return fused.squared_error_phases(self._phase_conv(x), target) / n
 
     def _hidden(self, feat: Tensor, onehot: OneHotPrefix | None = None) -> Tensor:
         """[N, F] -> the last deconv's input [N, depth, 32, 32] (channels-last). With onehot

@@ -13,7 +13,6 @@ from s2hwm.nets.distributions import MSE, Bernoulli, TwoHot, symlog
 from s2hwm.nets.fused import (
     can_fuse_phases,
     pixels_time_major,
-    squared_error_phases,
     squared_error_sum,
 )
 from s2hwm.nets.layers import (
@@ -69,7 +68,7 @@ class ImageHead(nn.Module):
         the first layer on CPU. feat: [N, F]; target: [N, C, H, W] -> []
         """
         if can_fuse_phases(target):  # CPU: the last layer as a phase conv, no pixel shuffle
-            return squared_error_phases(self.net.phases(feat, onehot), target) / feat.shape[0]
+            return self.net.phase_nll(feat, target, onehot, PHASE_SSE)
         pred = self.net(feat, fp32=False)
         return squared_error_sum(pred, target) / pred.shape[0]
 
@@ -91,6 +90,12 @@ ENCODER_S2D = True
 # seed's draw).
 DECODER_ONEHOT = True
 HEADS_ONEHOT = True
+
+# The image decoder's last layer, the image loss and their gradients as one kernel on AVX-512
+# CPUs (`ConvDecoder.phase_nll`, `fused.phase_conv_sse`; same maths, float rounding aside):
+# fp32 phase conv + loss, forward and backward, ~95 -> ~48 ms per update (bench/README.md,
+# Session 10).
+PHASE_SSE = True
 
 
 def image_inputs(obs: Tensor) -> tuple[Tensor, Tensor | SpaceToDepth]:

@@ -789,6 +789,7 @@ inline void ln_forward_rows(const float* x, const float* w, const float* b, floa
 }
 
 #include "posterior_loop.h"
+#include "phase_sse.h"
 
 // pre[n, g 3d + j] = gx[n, g 3d + j] + rec[g, n, j] in fp32, the sum rounded to T first (as
 // ATen's add of two T tensors); rec in the block-major layout of the block product (bmm).
@@ -933,4 +934,7 @@ PYBIND11_MODULE(TORCH_EXTENSION_NAME, m) {
   m.def("gru_update", &gru_update, "BlockGRU update without autograd (LayerNorm gates, fp32)");
   m.def("twohot_mean_bf16", &twohot_mean_bf16, "softmax(logits) . bins of bf16 rows, fp32");
   m.def("onehot_weight_grad", &onehot_weight_grad, "z^T g for one-hot blocks z given by index");
+#ifdef S2HWM_AVX512
+  m.def("phase_sse", &s2hwm_phase::phase_sse, "decoder phase conv + squared error, with its gradients");
+#endif
 }

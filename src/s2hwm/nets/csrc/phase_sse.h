@@ -1,0 +1,304 @@
+// The image decoder's last layer and its loss as one kernel (AVX-512): the k2 s1 p1 phase conv
+// of nets.layers.ConvDecoder.phases (Cin channels -> the 4C output phases) and the sum of
+// squared errors against the image (sse_phases in ln_act.cpp), with every gradient of the
+// loss (input, weights, bias) computed in the same pass over each image, so that neither the
+// conv's output nor its gradient ([N, H+1, W+1, 4C]: 53 MB each at 1024 64 x 64 RGB images)
+// is ever written to memory, and nothing is read twice. oneDNN runs this small-channel conv
+// (16 -> 12 channels) at a fraction of its speed on wider layers: conv + loss forward and
+// backward took ~100 ms of an fp32 update (bench/README.md, Session 10).
+//
+// Per image: x (channels-last [H, W, Cin], float or bf16) is copied into a zero-bordered fp32
+// buffer xp [H+2, W+2, Cin]. For every phase position (i, j), i <= H, j <= W (P = H+1 rows,
+// Q = W+1 columns), the 4C <= 16 phases are one vector:
+//   y[i, j, o] = b[o] + sum_{ty, tx, c} w[ty, tx, c, o] xp[i + ty, j + tx, c],
+// output pixel (2i - a, 2j - b, c) sits at o = (2a + b) C + c (i - a < H, j - b < W; the other
+// positions are read by no pixel), d = y - t at those lanes (0 elsewhere),
+//   loss += d^2,  G[i, j] = 2 scale d,
+// and then, from G (in the per-thread buffer):
+//   dw[ty, tx, c, o] += sum_{i, j} xp[i + ty, j + tx, c] G[i, j, o],   db[o] += sum G[i, j, o],
+//   dx[r, s, c] = sum_{ty, tx, o} w[ty, tx, c, o] G[r + 1 - ty, s + 1 - tx, o].
+// Same maths as F.conv2d + sse_phases + their backward (float rounding aside: fp32 products
+// and sums in another order; under bf16 autocast the conv is computed in fp32 from the bf16
+// input). Images are processed in fixed chunks whose partial sums (loss, dw, db: fp64) are
+// added in chunk order: the same bits for any thread count.
+#pragma once
+
+#include <torch/extension.h>
+#include <ATen/Parallel.h>
+
+#include <algorithm>
+#include <vector>
+
+#ifdef S2HWM_AVX512
+namespace s2hwm_phase {
+
+using s2hwm_avx512::load;
+using s2hwm_avx512::store;
+
+constexpr int64_t kChunk = 8;   // images per chunk of partial sums
+constexpr int kFwdJ = 11;       // phase positions per forward block (33 = 3 x 11)
+constexpr int kDxJ = 8;         // input positions per input-gradient block
+
+struct Shape {
+  int64_t N, Cin, H, W, C;  // x [N, H, W, Cin]; target [N, 2H, 2W, C]
+  int64_t P() const { return H + 1; }
+  int64_t Q() const { return W + 1; }
+  int64_t Wp() const { return W + 2; }  // xp row length (positions)
+};
+
+// The phases' lanes: o = (2a + b) C + c < 4C. The target of phase position (i, j) is read as
+// two masked row loads of 2C floats, pixels (2j - 1, 2j) of rows 2i (a = 0) and 2i - 1 (a = 1),
+// and one permutation into lane order (no gather: gathers are slow on these CPUs).
+struct Lanes {
+  __mmask16 all, a1, b1;
+  __m512i perm;  // lane o <- (a ? 16 : 0) + (b ? 0 : C) + c of the two row loads
+  int64_t C;
+  Lanes(int64_t C_) : C(C_) {
+    all = a1 = b1 = 0;
+    alignas(64) int32_t idx[16] = {0};
+    for (int64_t a = 0; a < 2; ++a)
+      for (int64_t b = 0; b < 2; ++b)
+        for (int64_t c = 0; c < C; ++c) {
+          const int64_t o = (2 * a + b) * C + c;
+          all |= static_cast<__mmask16>(1u << o);
+          if (a) a1 |= static_cast<__mmask16>(1u << o);
+          if (b) b1 |= static_cast<__mmask16>(1u << o);
+          idx[o] = static_cast<int32_t>((a ? 16 : 0) + (b ? 0 : C) + c);
+        }
+    perm = _mm512_load_si512(idx);
+  }
+  // The lanes a pixel reads at phase position (i, j).
+  __mmask16 valid(int64_t i, int64_t j, int64_t H, int64_t W) const {
+    __mmask16 m = all;
+    if (i == 0) m &= static_cast<__mmask16>(~a1);      // row i - 1 of phase a = 1: none
+    if (i == H) m &= a1;                               // row i of phase a = 0: none
+    if (j == 0) m &= static_cast<__mmask16>(~b1);
+    if (j == W) m &= b1;
+    return m;
+  }
+  // The target vector of phase position (i, j) (0 at lanes no pixel reads); tn: the image
+  // [2H, 2W, C].
+  __m512 target(const float* tn, int64_t i, int64_t j, int64_t H, int64_t W) const {
+    // lanes [0, C): pixel 2j - 1 (j >= 1), [C, 2C): pixel 2j (j < W)
+    const __mmask16 lo = static_cast<__mmask16>((1u << C) - 1);
+    const __mmask16 cols = static_cast<__mmask16>((j >= 1 ? lo : 0) | (j < W ? lo << C : 0));
+    const float* p = tn + (2 * i * 2 * W + 2 * j - 1) * C;
+    const __m512 r0 = i < H ? _mm512_maskz_loadu_ps(cols, p) : _mm512_setzero_ps();
+    const __m512 r1 = i >= 1 ? _mm512_maskz_loadu_ps(cols, p - 2 * W * C) : _mm512_setzero_ps();
+    return _mm512_permutex2var_ps(r0, perm, r1);
+  }
+};
+
+// xp: x's image n as fp32 with a zero border. [H+2, W+2, Cin]
+template <typename T>
+inline void pad_image(const T* __restrict__ x, float* __restrict__ xp, const Shape& s) {
+  const int64_t Cin = s.Cin, Wp = s.Wp();
+  std::fill(xp, xp + Wp * Cin, 0.0f);                          // top row
+  std::fill(xp + (s.H + 1) * Wp * Cin, xp + (s.H + 2) * Wp * Cin, 0.0f);  // bottom row
+  for (int64_t r = 0; r < s.H; ++r) {
+    float* row = xp + (r + 1) * Wp * Cin;
+    std::fill(row, row + Cin, 0.0f);
+    std::fill(row + (s.W + 1) * Cin, row + Wp * Cin, 0.0f);
+    const T* src = x + r * s.W * Cin;
+    for (int64_t k = 0; k < s.W * Cin; k += 16) _mm512_storeu_ps(row + Cin + k, load(src + k));
+  }
+}
+
+// J phase positions (i, j0 .. j0 + J - 1): y, then d and (with grad) G; returns sum d^2.
+// Not inlined: inlined into the image loop, GCC kept acc[] on the stack (a store per FMA).
+#define S2HWM_BLOCK __attribute__((noinline))
+
+template <int J, bool GRAD>
+S2HWM_BLOCK float forward_block(const float* __restrict__ xp, const float* __restrict__ wk,
+                           __m512 bias, const float* __restrict__ tn, float* __restrict__ G,
+                           float gscale, int64_t i, int64_t j0, const Shape& s, const Lanes& L) {
+  const int64_t Cin = s.Cin, Wp = s.Wp();
+  __m512 acc[J];
+  for (int jj = 0; jj < J; ++jj) acc[jj] = bias;
+  for (int64_t ty = 0; ty < 2; ++ty)
+    for (int64_t tx = 0; tx < 2; ++tx) {
+      const float* xr = xp + ((i + ty) * Wp + j0 + tx) * Cin;
+      const float* w = wk + (ty * 2 + tx) * Cin * 16;
+      for (int64_t c = 0; c < Cin; ++c) {
+        const __m512 wc = _mm512_loadu_ps(w + c * 16);
+        for (int jj = 0; jj < J; ++jj)
+          acc[jj] = _mm512_fmadd_ps(_mm512_set1_ps(xr[jj * Cin + c]), wc, acc[jj]);
+      }
+    }
+  __m512 sq = _mm512_setzero_ps();
+  for (int jj = 0; jj < J; ++jj) {
+    const int64_t j = j0 + jj;
+    const __mmask16 m = L.valid(i, j, s.H, s.W);
+    const __m512 t = L.target(tn, i, j, s.H, s.W);
+    const __m512 d = _mm512_maskz_sub_ps(m, acc[jj], t);
+    sq = _mm512_fmadd_ps(d, d, sq);
+    if constexpr (GRAD) _mm512_storeu_ps(G + (i * s.Q() + j) * 16, _mm512_mul_ps(d, _mm512_set1_ps(gscale)));
+  }
+  return _mm512_reduce_add_ps(sq);
+}
+
+// dx at J input positions (r, s0 .. s0 + J - 1), channels c0 .. c0 + 15, from G.
+template <int J, typename T>
+S2HWM_BLOCK void dx_block(const float* __restrict__ G, const float* __restrict__ wt, T* __restrict__ dxn,
+                     int64_t r, int64_t s0, int64_t c0, int64_t C4, const Shape& s) {
+  const int64_t Cin = s.Cin, Q = s.Q();
+  __m512 acc[J];
+  for (int jj = 0; jj < J; ++jj) acc[jj] = _mm512_setzero_ps();
+  for (int64_t ty = 0; ty < 2; ++ty)
+    for (int64_t tx = 0; tx < 2; ++tx) {
+      const float* g = G + ((r + 1 - ty) * Q + s0 + 1 - tx) * 16;
+      const float* w = wt + (ty * 2 + tx) * 16 * Cin + c0;  // wt[tap, o, c]
+      for (int64_t o = 0; o < C4; ++o) {
+        const __m512 wo = _mm512_loadu_ps(w + o * Cin);
+        for (int jj = 0; jj < J; ++jj)
+          acc[jj] = _mm512_fmadd_ps(_mm512_set1_ps(g[jj * 16 + o]), wo, acc[jj]);
+      }
+    }
+  for (int jj = 0; jj < J; ++jj) store(dxn + (r * s.W + s0 + jj) * Cin + c0, acc[jj]);
+}
+
+// dw[tap, c0 .. c0 + 15, :] and (tap 0, c0 0) db of one image, from xp and G, added to the
+// chunk's fp64 sums.
+S2HWM_BLOCK void dw_image(const float* __restrict__ xp, const float* __restrict__ G, double* dw,
+                     double* db, const Shape& s) {
+  const int64_t Cin = s.Cin, Wp = s.Wp(), P = s.P(), Q = s.Q();
+  alignas(64) float tmp[16];
+  for (int64_t tap = 0; tap < 4; ++tap) {
+    const int64_t ty = tap / 2, tx = tap % 2;
+    for (int64_t c0 = 0; c0 < Cin; c0 += 16) {
+      __m512 acc[16];
+      for (int k = 0; k < 16; ++k) acc[k] = _mm512_setzero_ps();
+      __m512 gsum = _mm512_setzero_ps();
+      for (int64_t i = 0; i < P; ++i) {
+        const float* xr = xp + ((i + ty) * Wp + tx) * Cin + c0;
+        const float* gr = G + i * Q * 16;
+        for (int64_t j = 0; j < Q; ++j) {
+          const __m512 g = _mm512_loadu_ps(gr + j * 16);
+          const float* xj = xr + j * Cin;
+          for (int k = 0; k < 16; ++k) acc[k] = _mm512_fmadd_ps(_mm512_set1_ps(xj[k]), g, acc[k]);
+          if (tap == 0 && c0 == 0) gsum = _mm512_add_ps(gsum, g);
+        }
+      }
+      for (int k = 0; k < 16; ++k) {
+        _mm512_store_ps(tmp, acc[k]);
+        double* d = dw + (tap * Cin + c0 + k) * 16;
+        for (int o = 0; o < 16; ++o) d[o] += tmp[o];
+      }
+      if (tap == 0 && c0 == 0) {
+        _mm512_store_ps(tmp, gsum);
+        for (int o = 0; o < 16; ++o) db[o] += tmp[o];
+      }
+    }
+  }
+}
+
+template <typename T, bool GRAD>
+void run(const T* x, const float* wk, const float* b16, const float* t, T* dx, float gscale,
+         const Shape& s, double* loss, std::vector<double>& dw, std::vector<double>& db) {
+  const int64_t Cin = s.Cin, P = s.P(), Q = s.Q(), C4 = 4 * s.C;
+  const Lanes L(s.C);
+  // wt[tap, o, c] = wk[tap, c, o]: the input gradient's weights, c contiguous.
+  std::vector<float> wt(4 * 16 * Cin);
+  for (int64_t tap = 0; tap < 4; ++tap)
+    for (int64_t c = 0; c < Cin; ++c)
+      for (int64_t o = 0; o < 16; ++o) wt[(tap * 16 + o) * Cin + c] = wk[(tap * Cin + c) * 16 + o];
+  const __m512 bias = _mm512_loadu_ps(b16);
+  const int64_t chunks = (s.N + kChunk - 1) / kChunk;
+  std::vector<double> part_loss(chunks, 0.0);
+  std::vector<double> part_dw(GRAD ? chunks * 4 * Cin * 16 : 0, 0.0), part_db(GRAD ? chunks * 16 : 0, 0.0);
+  at::parallel_for(0, chunks, 1, [&](int64_t kb, int64_t ke) {
+    std::vector<float> xp((s.H + 2) * s.Wp() * Cin), G(GRAD ? P * Q * 16 : 0), tb(4 * s.H * s.W * s.C);
+    for (int64_t k = kb; k < ke; ++k) {
+      double lsum = 0.0;
+      for (int64_t n = k * kChunk; n < std::min(s.N, (k + 1) * kChunk); ++n) {
+        pad_image(x + n * s.H * s.W * Cin, xp.data(), s);
+        // the target image into the thread's buffer first: one sequential copy (the row
+        // loads below from memory stalled on misses, 12% of the forward's samples)
+        const int64_t tsize = 4 * s.H * s.W * s.C;
+        std::copy(t + n * tsize, t + (n + 1) * tsize, tb.data());
+        const float* tn = tb.data();
+        for (int64_t i = 0; i < P; ++i) {
+          float row = 0.0f;
+          int64_t j = 0;
+          for (; j + kFwdJ <= Q; j += kFwdJ)
+            row += forward_block<kFwdJ, GRAD>(xp.data(), wk, bias, tn, G.data(), gscale, i, j, s, L);
+          for (; j < Q; ++j)
+            row += forward_block<1, GRAD>(xp.data(), wk, bias, tn, G.data(), gscale, i, j, s, L);
+          lsum += row;
+        }
+        if constexpr (GRAD) {
+          dw_image(xp.data(), G.data(), part_dw.data() + k * 4 * Cin * 16, part_db.data() + k * 16, s);
+          T* dxn = dx + n * s.H * s.W * Cin;
+          for (int64_t r = 0; r < s.H; ++r)
+            for (int64_t c0 = 0; c0 < Cin; c0 += 16) {
+              int64_t sc = 0;
+              for (; sc + kDxJ <= s.W; sc += kDxJ) dx_block<kDxJ>(G.data(), wt.data(), dxn, r, sc, c0, C4, s);
+              for (; sc < s.W; ++sc) dx_block<1>(G.data(), wt.data(), dxn, r, sc, c0, C4, s);
+            }
+        }
+      }
+      part_loss[k] = lsum;
+    }
+  });
+  *loss = 0.0;
+  for (int64_t k = 0; k < chunks; ++k) *loss += part_loss[k];
+  if constexpr (GRAD) {
+    for (int64_t k = 0; k < chunks; ++k) {
+      for (int64_t e = 0; e < 4 * Cin * 16; ++e) dw[e] += part_dw[k * 4 * Cin * 16 + e];
+      for (int64_t e = 0; e < 16; ++e) db[e] += part_db[k * 16 + e];
+    }
+  }
+}
+
+// x [N, Cin, H, W] channels-last float / bf16 (Cin a multiple of 16); wk [4, Cin, 16] fp32
+// (tap ty 2 + tx, input channel, phase o: 0 for o >= 4C); b16 [16] fp32; target [N, C, 2H, 2W]
+// channels-last fp32 (4C <= 16). -> [loss (fp32 scalar: scale * sum d^2), and with grad: dx
+// (x's dtype and layout), dwk [4, Cin, 16], db [16] of that loss].
+std::vector<torch::Tensor> phase_sse(torch::Tensor x, torch::Tensor wk, torch::Tensor b16,
+                                     torch::Tensor t, double scale, bool grad) {
+  TORCH_CHECK(x.device().is_cpu() && t.device().is_cpu(), "phase_sse: CPU tensors");
+  TORCH_CHECK(x.scalar_type() == at::kFloat || x.scalar_type() == at::kBFloat16, "phase_sse: x float or bf16");
+  TORCH_CHECK(x.dim() == 4 && x.size(1) % 16 == 0 && x.is_contiguous(at::MemoryFormat::ChannelsLast),
+              "phase_sse: x [N, Cin, H, W] channels-last, Cin a multiple of 16");
+  TORCH_CHECK(t.scalar_type() == at::kFloat && t.dim() == 4 && t.is_contiguous(at::MemoryFormat::ChannelsLast),
+              "phase_sse: target float [N, C, 2H, 2W] channels-last");
+  const Shape s{x.size(0), x.size(1), x.size(2), x.size(3), t.size(1)};
+  TORCH_CHECK(t.size(0) == s.N && t.size(2) == 2 * s.H && t.size(3) == 2 * s.W && 4 * s.C <= 16,
+              "phase_sse: target [N, C, 2H, 2W] with 4C <= 16 for x [N, Cin, H, W]");
+  TORCH_CHECK(wk.scalar_type() == at::kFloat && wk.is_contiguous() && wk.dim() == 3 && wk.size(0) == 4 &&
+                  wk.size(1) == s.Cin && wk.size(2) == 16,
+              "phase_sse: wk float [4, Cin, 16]");
+  TORCH_CHECK(b16.scalar_type() == at::kFloat && b16.is_contiguous() && b16.numel() == 16, "phase_sse: b16 float [16]");
+  const float gscale = static_cast<float>(2.0 * scale);
+  double loss = 0.0;
+  std::vector<double> dw(grad ? 4 * s.Cin * 16 : 0, 0.0), db(grad ? 16 : 0, 0.0);
+  torch::Tensor dx;
+  if (grad) dx = torch::empty_like(x, at::MemoryFormat::ChannelsLast);
+  const float* wp = wk.data_ptr<float>();
+  const float* bp = b16.data_ptr<float>();
+  const float* tp = t.data_ptr<float>();
+  if (x.scalar_type() == at::kFloat) {
+    const float* xp = x.data_ptr<float>();
+    if (grad) run<float, true>(xp, wp, bp, tp, dx.data_ptr<float>(), gscale, s, &loss, dw, db);
+    else run<float, false>(xp, wp, bp, tp, nullptr, gscale, s, &loss, dw, db);
+  } else {
+    const c10::BFloat16* xp = x.data_ptr<c10::BFloat16>();
+    if (grad) run<c10::BFloat16, true>(xp, wp, bp, tp, dx.data_ptr<c10::BFloat16>(), gscale, s, &loss, dw, db);
+    else run<c10::BFloat16, false>(xp, wp, bp, tp, nullptr, gscale, s, &loss, dw, db);
+  }
+  auto fopts = t.options().memory_format(at::MemoryFormat::Contiguous);
+  std::vector<torch::Tensor> out{torch::full({}, loss * scale, fopts)};
+  if (grad) {
+    auto dwt = torch::empty({4, s.Cin, 16}, fopts), dbt = torch::empty({16}, fopts);
+    float* dwp = dwt.data_ptr<float>();
+    for (int64_t e = 0; e < 4 * s.Cin * 16; ++e) dwp[e] = static_cast<float>(dw[e]);
+    for (int64_t e = 0; e < 16; ++e) dbt.data_ptr<float>()[e] = static_cast<float>(db[e]);
+    out.push_back(dx);
+    out.push_back(dwt);
+    out.push_back(dbt);
+  }
+  return out;
+}
+
+}  // namespace s2hwm_phase
+#endif  // S2HWM_AVX512

@@ -506,6 +506,26 @@ def test_unimix_cdf_onehot_is_the_atens_sample(dtype, shape):
     assert got[1, 0] == K - 1 or near[1, 0]
 
 
+@pytest.mark.skipif(
+    fused.extension() is None or not fused.extension().has_simd, reason="no AVX-512 build"
+)
+@pytest.mark.parametrize("shape", [(300, 32, 32), (40, 16, 48), (9, 48, 16)])
+def test_unimix_cdf_onehot_simd_transpose_gives_the_same_bits(shape, scalar_loops):
+    """The 16 x 16 block transpose (S, K multiples of 16) only moves values: the samples and
+    buffers are those of the scalar loops, bit for bit."""
+    torch.manual_seed(8)
+    N, S, K = shape
+    logits, noise = torch.randn(N, S, K) * 2, torch.rand(N, S)
+
+    def run():
+        buf, index = torch.zeros(N, S * K), torch.empty(N, S, dtype=torch.long)
+        assert fused.unimix_cdf_onehot(logits, noise, 0.01, buf, index)
+        return buf, index
+
+    fast, slow = run(), scalar_loops(run)
+    assert torch.equal(fast[0], slow[0]) and torch.equal(fast[1], slow[1])
+
+
 def test_unimix_cdf_onehot_declines_what_it_cannot_write():
     logits, noise = torch.randn(4, 2, 3), torch.rand(4, 2)
     index = torch.empty(4, 2, dtype=torch.long)

@@ -614,6 +614,7 @@ void unimix_cdf_rows(const T* __restrict__ logits, const float* __restrict__ noi
     std::vector<float> q(S * K), qt(K * S);
     std::vector<double> acc(S);
     std::vector<int32_t> count(S);
+    std::vector<float> inv(S);
     const float mix = unimix / static_cast<float>(K), keep = 1.0f - unimix;
     for (int64_t n = begin; n < end; ++n) {
       for (int64_t s = 0; s < S; ++s) {
@@ -626,14 +627,46 @@ void unimix_cdf_rows(const T* __restrict__ logits, const float* __restrict__ noi
           e[k] = std::exp(static_cast<float>(l[k]) - m);
           sum += e[k];
         }
-        const float inv = 1.0f / sum;
-        for (int64_t k = 0; k < K; ++k) e[k] = mix + keep * (e[k] * inv);
+        inv[s] = sum;
       }
+      // the S divisions as one vector loop after the sums (one per latent, each waiting on
+      // its sum, were ~20% of this kernel): the same correctly rounded quotients
+      for (int64_t s = 0; s < S; ++s) inv[s] = 1.0f / inv[s];
+      for (int64_t s = 0; s < S; ++s) {
+        float* __restrict__ e = q.data() + s * K;
+        const float r = inv[s];
+        for (int64_t k = 0; k < K; ++k) e[k] = mix + keep * (e[k] * r);
+      }
+#ifdef S2HWM_AVX512
+      if (g_simd && S % 16 == 0 && K % 16 == 0) {  // 16 x 16 blocks (the scalar strided
+        for (int64_t s = 0; s < S; s += 16)        // stores were ~40% of this kernel)
+          for (int64_t k = 0; k < K; k += 16)
+            s2hwm_avx512::transpose16(q.data() + s * K + k, K, qt.data() + k * S + s, S);
+      } else
+#endif
       for (int64_t s = 0; s < S; ++s)
         for (int64_t k = 0; k < K; ++k) qt[k * S + s] = q[s * K + k];
       const float* __restrict__ u = noise + n * S;
       double* __restrict__ a = acc.data();
       int32_t* __restrict__ c = count.data();
+#ifdef S2HWM_AVX512
+      if (g_simd && S % 16 == 0 && K % 16 == 0) {  // the same sums, accumulators in registers
+        for (int64_t s = 0; s < S; s += 16) {     // (through memory, the chain of double adds
+          __m512d lo = _mm512_setzero_pd(), hi = _mm512_setzero_pd();  // waited on stores)
+          __m512i cnt = _mm512_setzero_si512();
+          const __m512 us = _mm512_loadu_ps(u + s);
+          for (int64_t k = 0; k < K; ++k) {
+            const __m512 q16 = _mm512_loadu_ps(qt.data() + k * S + s);
+            lo = _mm512_add_pd(lo, _mm512_cvtps_pd(_mm512_castps512_ps256(q16)));
+            hi = _mm512_add_pd(hi, _mm512_cvtps_pd(_mm256_castpd_ps(_mm512_extractf64x4_pd(_mm512_castps_pd(q16), 1))));
+            const __m512 f = _mm512_insertf32x8(_mm512_castps256_ps512(_mm512_cvtpd_ps(lo)), _mm512_cvtpd_ps(hi), 1);
+            cnt = _mm512_mask_add_epi32(cnt, _mm512_cmp_ps_mask(f, us, _CMP_LE_OQ), cnt, _mm512_set1_epi32(1));
+          }
+          _mm512_storeu_si512(c + s, cnt);
+        }
+      } else
+#endif
+      {
       for (int64_t s = 0; s < S; ++s) {
         a[s] = 0.0;
         c[s] = 0;
@@ -644,6 +677,7 @@ void unimix_cdf_rows(const T* __restrict__ logits, const float* __restrict__ noi
           a[s] += static_cast<double>(col[s]);
           c[s] += static_cast<float>(a[s]) <= u[s] ? 1 : 0;
         }
+      }
       }
       float* __restrict__ row = onehot + n * ostride;
       std::fill(row, row + S * K, 0.0f);

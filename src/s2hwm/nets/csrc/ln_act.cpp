@@ -898,11 +898,9 @@ torch::Tensor gru_update(torch::Tensor gx, torch::Tensor rec, torch::Tensor h, t
   const float* g = gates.data_ptr<float>();
   const float* hp = h.data_ptr<float>();
   float* o = out.data_ptr<float>();
-  at::parallel_for(0, N, 64, [&](int64_t begin, int64_t end) {
-    std::vector<float> scratch(3 * (end - begin) * D);
-    float* r = scratch.data();
-    s2hwm_posterior::gru_forward(g + begin * G3, hp + begin * D, r, r + (end - begin) * D,
-                                 r + 2 * (end - begin) * D, o + begin * D, end - begin, blocks, d);
+  at::parallel_for(0, N, 64, [&](int64_t begin, int64_t end) {  // (r, c, u not kept: no scratch)
+    s2hwm_posterior::gru_forward<false>(g + begin * G3, hp + begin * D, nullptr, nullptr, nullptr,
+                                        o + begin * D, end - begin, blocks, d);
   });
   return out;
 }

@@ -26,7 +26,8 @@ enum Saved {
 
 // The GRU's gates and update on the normalised gates g [B, G, 3, d] (BlockGRU.step):
 // r = sigmoid(g_0), c = tanh(r g_1), u = sigmoid(g_2 - 1), h = lerp(hin, c, u) (ATen's
-// two-branch lerp).
+// two-branch lerp). SAVE: also write r, c, u (for a backward; else those may be null).
+template <bool SAVE = true>
 inline void gru_forward(const float* __restrict__ gates, const float* __restrict__ hin,
                         float* __restrict__ reset, float* __restrict__ cand,
                         float* __restrict__ update, float* __restrict__ h, int64_t B,
@@ -39,9 +40,11 @@ inline void gru_forward(const float* __restrict__ gates, const float* __restrict
         const float c = std::tanh(r * gates[og + d + j]);
         const float u = sigmoid_finite(gates[og + 2 * d + j] - 1.0f);
         const float s = hin[o + j];
-        reset[o + j] = r;
-        cand[o + j] = c;
-        update[o + j] = u;
+        if constexpr (SAVE) {
+          reset[o + j] = r;
+          cand[o + j] = c;
+          update[o + j] = u;
+        }
         h[o + j] = u < 0.5f ? s + u * (c - s) : c - (c - s) * (1.0f - u);
       }
     }

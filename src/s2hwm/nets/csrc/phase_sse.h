@@ -207,16 +207,12 @@ void run(const T* x, const float* wk, const float* b16, const float* t, T* dx, f
   std::vector<double> part_loss(chunks, 0.0);
   std::vector<double> part_dw(GRAD ? chunks * 4 * Cin * 16 : 0, 0.0), part_db(GRAD ? chunks * 16 : 0, 0.0);
   at::parallel_for(0, chunks, 1, [&](int64_t kb, int64_t ke) {
-    std::vector<float> xp((s.H + 2) * s.Wp() * Cin), G(GRAD ? P * Q * 16 : 0), tb(4 * s.H * s.W * s.C);
+    std::vector<float> xp((s.H + 2) * s.Wp() * Cin), G(GRAD ? P * Q * 16 : 0);
     for (int64_t k = kb; k < ke; ++k) {
       double lsum = 0.0;
       for (int64_t n = k * kChunk; n < std::min(s.N, (k + 1) * kChunk); ++n) {
         pad_image(x + n * s.H * s.W * Cin, xp.data(), s);
-        // the target image into the thread's buffer first: one sequential copy (the row
-        // loads below from memory stalled on misses, 12% of the forward's samples)
-        const int64_t tsize = 4 * s.H * s.W * s.C;
-        std::copy(t + n * tsize, t + (n + 1) * tsize, tb.data());
-        const float* tn = tb.data();
+        const float* tn = t + n * 4 * s.H * s.W * s.C;
         for (int64_t i = 0; i < P; ++i) {
           float row = 0.0f;
           int64_t j = 0;

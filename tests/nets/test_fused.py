@@ -379,6 +379,38 @@ def test_phase_conv_sse_is_the_transposed_conv_and_its_loss(dtype, n, cin, h, c)
 
 
 @_needs_simd
+@pytest.mark.parametrize("dtype", [torch.float32, torch.bfloat16])
+@pytest.mark.parametrize("n, h, c", [(5, 32, 3), (3, 8, 4), (2, 5, 1)])
+def test_phase_conv_sse_with_the_norm_is_layer_norm_silu_and_the_conv(dtype, n, h, c):
+    """norm=(weight, bias, eps): the kernel reads silu(LayerNorm(y)) over y's 16 channels;
+    against the ATen ops in fp64: the loss and the gradients of y, the conv's weight and bias
+    and the norm's weight and bias."""
+    from s2hwm.nets.layers import phase_weight
+
+    y0, w0, b0, t = _phase_case(n, 16, h, c, dtype, seed=2)
+    y0 = (y0.float() * 2 + 0.3).to(dtype)
+    g0, be0, eps = torch.rand(16) + 0.5, torch.randn(16) * 0.2, 1e-3
+    ref = [v.detach().double().requires_grad_() for v in (y0, w0, b0, g0, be0)]
+    yr, wr, br, gr, ber = ref
+    x = F.silu(F.layer_norm(yr.permute(0, 2, 3, 1), (16,), gr, ber, eps)).permute(0, 3, 1, 2)
+    want = ((F.conv_transpose2d(x, wr, br, 2, 1) - t.double()) ** 2).sum() / n
+    want.backward()
+    got = [v.detach().clone().requires_grad_() for v in (y0, w0, b0, g0, be0)]
+    y, w, b, g, be = got
+    loss = fused.phase_conv_sse(y, phase_weight(w), b.repeat(4), t, 1.0 / n, (g, be, eps))
+    (0.5 * loss).backward()
+    assert y.grad.dtype == dtype and y.grad.is_contiguous(memory_format=torch.channels_last)
+
+    def rel(a, e):
+        return ((a.double() - e).abs().max() / e.abs().max()).item()
+
+    assert rel(loss.detach(), want.detach()) < 1e-6
+    for a, e in zip(got[1:], ref[1:]):
+        assert rel(a.grad, 0.5 * e.grad) < 1e-5
+    assert rel(y.grad, 0.5 * yr.grad) < (1e-5 if dtype == torch.float32 else 8e-3)
+
+
+@_needs_simd
 def test_phase_conv_sse_same_bits_for_any_thread_count_and_without_grad():
     x, w, b, t = _phase_case(37, 16, 32, 3, torch.float32, seed=1)
     threads = torch.get_num_threads()

@@ -192,14 +192,15 @@ def squared_error_phases(phases: Tensor, target: Tensor) -> Tensor:
     return _SquaredError.apply(phases, target, True)
 
 
-def phase_sse_applies(x: Tensor, target: Tensor) -> bool:
+def phase_sse_applies(x: Tensor, target: Tensor, norm: bool = False) -> bool:
     """Whether `phase_conv_sse` runs for the last decoder layer's input x [N, Cin, H, W] and
     the image target: `can_fuse_phases(target)`, an AVX-512 build, x float32 or bf16
-    channels-last with Cin a multiple of 16, and at most 4 image channels (the 4C phases fill
-    one 16-lane vector)."""
+    channels-last with Cin a multiple of 16 (exactly 16 with the norm in front), and at most
+    4 image channels (the 4C phases fill one 16-lane vector)."""
     ext = extension()
     return (
         can_fuse_phases(target)
+        and (not norm or x.shape[1] == 16)
         and getattr(ext, "has_simd", False)
         and hasattr(ext, "phase_sse")
         and x.device.type == "cpu"
@@ -213,14 +214,18 @@ def phase_sse_applies(x: Tensor, target: Tensor) -> bool:
 
 
 class _PhaseConvSSE(torch.autograd.Function):
-    """scale * the sum of squared errors of the phase conv of x against the image; every
-    gradient is computed by the forward's pass (the backward only scales them)."""
+    """scale * the sum of squared errors of the phase conv of x (or of silu(LN(x)) with a
+    norm) against the image; every gradient is computed by the forward's pass (the backward
+    only scales them)."""
 
     @staticmethod
-    def forward(ctx, x: Tensor, wk: Tensor, b16: Tensor, target: Tensor, scale: float):
-        grad = any(ctx.needs_input_grad[:3])
-        out = extension().phase_sse(x, wk, b16, target, scale, grad)
+    def forward(ctx, x, wk, b16, nw, nb, target: Tensor, scale: float, eps: float):
+        grad = any(ctx.needs_input_grad[:5])
+        empty = x.new_empty(0, dtype=torch.float32)
+        norm = (nw, nb) if nw is not None else (empty, empty)
+        out = extension().phase_sse(x, wk, b16, target, scale, grad, *norm, eps)
         ctx.grads = tuple(out[1:]) if grad else None
+        ctx.norm = nw is not None
         return out[0]
 
     @staticmethod
@@ -232,22 +237,32 @@ class _PhaseConvSSE(torch.autograd.Function):
         s = float(g)
         if s != 1.0:  # the image loss enters the world-model loss with weight 1: no pass then
             grads = tuple(t.mul_(s) for t in grads)
-        return (*grads, None, None)
+        if not ctx.norm:
+            grads = (*grads, None, None)
+        return (*grads, None, None, None)
 
 
 def phase_conv_sse(
-    x: Tensor, weight: Tensor, bias: Tensor, target: Tensor, scale: float = 1.0
+    x: Tensor,
+    weight: Tensor,
+    bias: Tensor,
+    target: Tensor,
+    scale: float = 1.0,
+    norm: tuple[Tensor, Tensor, float] | None = None,
 ) -> Tensor:
     """scale * squared_error_phases(F.conv2d(x, weight, bias, 1, 1), target) as one kernel
     (csrc/phase_sse.h): the phase conv, the loss and all their gradients in one pass over each
     image, without writing the conv's output or its gradient. Same maths, float rounding aside
-    (fp32 products and sums; a bf16 x is read as fp32).
+    (fp32 products and sums; a bf16 x is read as fp32). norm = (weight, bias, eps) of a
+    LayerNorm + SiLU before the conv (16 channels): the conv then reads
+    silu(layer_norm(x)) computed in the kernel (x is the norm's input; neither the norm's
+    output nor its gradient is written).
 
-    x: [N, Cin, H, W] channels-last (float32 or bf16; Cin % 16 == 0); weight: the phase conv's
-    [4C, Cin, 2, 2] (`layers.phase_weight`), bias [4C]; target: float32 [N, C, 2H, 2W]
-    channels-last. Callers check `phase_sse_applies`. -> fp32 scalar
+    x: [N, Cin, H, W] channels-last (float32 or bf16; Cin % 16 == 0, = 16 with norm); weight:
+    the phase conv's [4C, Cin, 2, 2] (`layers.phase_weight`), bias [4C]; target: float32
+    [N, C, 2H, 2W] channels-last. Callers check `phase_sse_applies`. -> fp32 scalar
     """
-    if not phase_sse_applies(x, target):
+    if not phase_sse_applies(x, target, norm is not None):
         raise ValueError(
             f"phase_conv_sse: x {tuple(x.shape)} {x.dtype} / target {tuple(target.shape)} "
             f"{target.dtype} do not fit the kernel (see phase_sse_applies)"
@@ -259,9 +274,19 @@ def phase_conv_sse(
             f"fit x {tuple(x.shape)} and a {target.shape[1]}-channel target: expected "
             f"[{4 * target.shape[1]}, {x.shape[1]}, 2, 2] and [{4 * target.shape[1]}]"
         )
+    nw = nb = None
+    eps = 0.0
+    if norm is not None:
+        nw, nb, eps = norm
+        if nw.shape != (cin,) or nb.shape != (cin,):
+            raise ValueError(
+                f"phase_conv_sse: norm weight {tuple(nw.shape)} / bias {tuple(nb.shape)} do not "
+                f"fit {cin} channels"
+            )
+        nw, nb = nw.float().contiguous(), nb.float().contiguous()
     wk = F.pad(weight.float().permute(2, 3, 1, 0).reshape(4, cin, c4), (0, 16 - c4))
     b16 = F.pad(bias.float(), (0, 16 - c4))
-    return _PhaseConvSSE.apply(x, wk.contiguous(), b16, target, float(scale))
+    return _PhaseConvSSE.apply(x, wk.contiguous(), b16, nw, nb, target, float(scale), float(eps))
 
 
 _PIXEL_TABLES: dict[str, Tensor] = {}

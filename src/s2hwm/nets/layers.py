@@ -672,20 +672,34 @@ class ConvDecoder(nn.Module):
         read in its layout (`fused.squared_error_phases`). With fuse (and where
         `fused.phase_sse_applies`: an AVX-512 CPU, 16k channels in, <= 4 image channels) the
         last layer, the loss and their gradients run as one kernel (`fused.phase_conv_sse`:
-        neither the phases nor their gradient is written to memory). Same maths, float
-        rounding aside. CPU only: callers check `fused.can_fuse_phases(target)`.
+        neither the phases nor their gradient is written to memory), at depth 16 with the
+        LayerNorm + SiLU before it (neither its output nor its gradient is written either).
+        Same maths, float rounding aside. CPU only: callers check `fused.can_fuse_phases(target)`.
         feat [N, F], target [N, C, 64, 64] -> []"""
-        x = self._hidden(feat, onehot)
         dc, n = self.deconvs[3], feat.shape[0]
-        if fuse and dc.bias is not None and fused.phase_sse_applies(x, target):
-            w, b = phase_weight(dc.weight), dc.bias.repeat(4)
+        if not fuse or dc.bias is None:
+            return fused.squared_error_phases(self.phases(feat, onehot), target) / n
+        w, b = phase_weight(dc.weight), dc.bias.repeat(4)
+        last = self.norms[2].norm
+        if last.kind == "layer" and self.act_name == "silu" and self.depth == 16:
+            y = self._hidden(feat, onehot, last_norm=False)  # the norm runs in the kernel
+            if fused.phase_sse_applies(y, target, norm=True):
+                norm = (last.weight, last.bias, last.eps)
+                return fused.phase_conv_sse(y, w, b, target, 1.0 / n, norm)
+            x = self.norms[2].norm_act(y, self.act_name)
+        else:
+            x = self._hidden(feat, onehot)
+        if fused.phase_sse_applies(x, target):
             return fused.phase_conv_sse(x, w, b, target, 1.0 / n)
         return fused.squared_error_phases(self._phase_conv(x), target) / n
 
-    def _hidden(self, feat: Tensor, onehot: OneHotPrefix | None = None) -> Tensor:
+    def _hidden(
+        self, feat: Tensor, onehot: OneHotPrefix | None = None, last_norm: bool = True
+    ) -> Tensor:
         """[N, F] -> the last deconv's input [N, depth, 32, 32] (channels-last). With onehot
         (feat's first columns one-hot blocks, z) the first layer reads them by their indices
-        (`onehot_prefix_linear`: 32 of 1024 columns are ones)."""
+        (`onehot_prefix_linear`: 32 of 1024 columns are ones). last_norm=False: the input of
+        the last LayerNorm + activation instead (for a kernel that applies them itself)."""
         n = feat.shape[0]
         x = self.linear.prefix(feat, onehot).view(n, 4, 4, 8 * self.depth)  # NHWC
         n0 = self.norm0
@@ -699,6 +713,8 @@ class ConvDecoder(nn.Module):
                 y = patch_grad.conv(x, dc.weight, transposed=True)
             else:
                 y = dc(x)
+            if i == 2 and not last_norm:
+                return y
             x = norm.norm_act(y, self.act_name)
         return x
 

@@ -104,6 +104,121 @@ inline void pad_image(const T* __restrict__ x, float* __restrict__ xp, const Sha
   }
 }
 
+// The decoder's last LayerNorm + SiLU (over Cin = 16 channels per pixel: one vector) fused in
+// front of the phase conv: x = silu(LN(y)) of image n into the zero-bordered xp, with each
+// pixel's mean and rstd (fp32, two-pass variance: the maths of ln_act.cpp's kernels).
+struct Norm {
+  const float* w = nullptr;  // [16] weight and bias, or null: no norm (x is the conv's input)
+  const float* b = nullptr;
+  float eps = 0.0f;
+};
+
+// Blocks of 16 pixels: their channel sums by one transpose tree (s2hwm_avx512::row_sums) and
+// the 16 rstd by one vector sqrt and division, instead of horizontal sums per pixel; a scalar
+// remainder per pixel when H W is not a multiple of 16.
+inline __m512 lane(__m512 v, int k) { return _mm512_permutexvar_ps(_mm512_set1_epi32(k), v); }
+
+template <typename T>
+inline void norm_image(const T* __restrict__ y, float* __restrict__ xp, float* __restrict__ mean,
+                       float* __restrict__ rstd, const Norm& nm, const Shape& s) {
+  const int64_t Wp = s.Wp(), HW = s.H * s.W;
+  std::fill(xp, xp + Wp * 16, 0.0f);
+  std::fill(xp + (s.H + 1) * Wp * 16, xp + (s.H + 2) * Wp * 16, 0.0f);
+  for (int64_t r = 0; r < s.H; ++r) {
+    float* row = xp + (r + 1) * Wp * 16;
+    std::fill(row, row + 16, 0.0f);
+    std::fill(row + (s.W + 1) * 16, row + Wp * 16, 0.0f);
+  }
+  const __m512 w = _mm512_loadu_ps(nm.w), b = _mm512_loadu_ps(nm.b);
+  const __m512 sixteenth = _mm512_set1_ps(1.0f / 16);
+  auto out = [&](int64_t p, __m512 d, __m512 rs) {  // x of pixel p from d = y - mean
+    const __m512 z = _mm512_fmadd_ps(_mm512_mul_ps(d, rs), w, b);
+    float* dst = xp + ((p / s.W + 1) * Wp + p % s.W + 1) * 16;
+    _mm512_storeu_ps(dst, _mm512_mul_ps(z, s2hwm_avx512::sigmoid(z)));
+  };
+  int64_t p0 = 0;
+  for (; p0 + 16 <= HW; p0 += 16) {
+    __m512 v[16], t[16];
+    for (int k = 0; k < 16; ++k) t[k] = v[k] = load(y + (p0 + k) * 16);
+    const __m512 m = _mm512_mul_ps(s2hwm_avx512::row_sums(t), sixteenth);
+    for (int k = 0; k < 16; ++k) {
+      v[k] = _mm512_sub_ps(v[k], lane(m, k));
+      t[k] = _mm512_mul_ps(v[k], v[k]);
+    }
+    const __m512 q = s2hwm_avx512::row_sums(t);
+    const __m512 rs = _mm512_div_ps(_mm512_set1_ps(1.0f),
+                                    _mm512_sqrt_ps(_mm512_add_ps(_mm512_mul_ps(q, sixteenth), _mm512_set1_ps(nm.eps))));
+    _mm512_storeu_ps(mean + p0, m);
+    _mm512_storeu_ps(rstd + p0, rs);
+    for (int k = 0; k < 16; ++k) out(p0 + k, v[k], lane(rs, k));
+  }
+  for (int64_t p = p0; p < HW; ++p) {
+    const __m512 v = load(y + p * 16);
+    const float m = _mm512_reduce_add_ps(v) * (1.0f / 16);
+    const __m512 d = _mm512_sub_ps(v, _mm512_set1_ps(m));
+    const float q = _mm512_reduce_add_ps(_mm512_mul_ps(d, d));
+    const float rs = 1.0f / std::sqrt(q * (1.0f / 16) + nm.eps);
+    out(p, d, _mm512_set1_ps(rs));
+    mean[p] = m;
+    rstd[p] = rs;
+  }
+}
+
+// The norm's backward for image n: dy from dx (fp32 [H W, 16]), gw, gb added to the chunk's
+// fp64 sums.
+template <typename T>
+inline void norm_backward_image(const T* __restrict__ y, const float* __restrict__ dx,
+                                const float* __restrict__ mean, const float* __restrict__ rstd,
+                                T* __restrict__ dy, double* gw, double* gb, const Norm& nm,
+                                const Shape& s) {
+  const __m512 w = _mm512_loadu_ps(nm.w), b = _mm512_loadu_ps(nm.b), one = _mm512_set1_ps(1.0f);
+  const __m512 sixteenth = _mm512_set1_ps(1.0f / 16);
+  const int64_t HW = s.H * s.W;
+  __m512 sw = _mm512_setzero_ps(), sb = _mm512_setzero_ps();
+  // g (w) and x-hat of pixel p: the gradient at the norm's output through SiLU, times w
+  auto grad = [&](int64_t p, __m512& gwv, __m512& xh) {
+    xh = _mm512_mul_ps(_mm512_sub_ps(load(y + p * 16), _mm512_set1_ps(mean[p])), _mm512_set1_ps(rstd[p]));
+    const __m512 z = _mm512_fmadd_ps(xh, w, b);
+    const __m512 sg = s2hwm_avx512::sigmoid(z);
+    // silu'(z) = s (1 + z (1 - s))
+    const __m512 ds = _mm512_mul_ps(sg, _mm512_fmadd_ps(z, _mm512_sub_ps(one, sg), one));
+    const __m512 g = _mm512_mul_ps(_mm512_loadu_ps(dx + p * 16), ds);
+    sw = _mm512_fmadd_ps(g, xh, sw);
+    sb = _mm512_add_ps(sb, g);
+    gwv = _mm512_mul_ps(g, w);
+  };
+  auto out = [&](int64_t p, __m512 gwv, __m512 xh, __m512 m1, __m512 m2) {
+    store(dy + p * 16, _mm512_mul_ps(_mm512_set1_ps(rstd[p]),
+                                     _mm512_sub_ps(_mm512_sub_ps(gwv, m1), _mm512_mul_ps(xh, m2))));
+  };
+  int64_t p0 = 0;
+  for (; p0 + 16 <= HW; p0 += 16) {
+    __m512 gv[16], xh[16], t1[16], t2[16];
+    for (int k = 0; k < 16; ++k) {
+      grad(p0 + k, gv[k], xh[k]);
+      t1[k] = gv[k];
+      t2[k] = _mm512_mul_ps(gv[k], xh[k]);
+    }
+    const __m512 m1 = _mm512_mul_ps(s2hwm_avx512::row_sums(t1), sixteenth);
+    const __m512 m2 = _mm512_mul_ps(s2hwm_avx512::row_sums(t2), sixteenth);
+    for (int k = 0; k < 16; ++k) out(p0 + k, gv[k], xh[k], lane(m1, k), lane(m2, k));
+  }
+  for (int64_t p = p0; p < HW; ++p) {
+    __m512 gv, xh;
+    grad(p, gv, xh);
+    const float m1 = _mm512_reduce_add_ps(gv) * (1.0f / 16);
+    const float m2 = _mm512_reduce_add_ps(_mm512_mul_ps(gv, xh)) * (1.0f / 16);
+    out(p, gv, xh, _mm512_set1_ps(m1), _mm512_set1_ps(m2));
+  }
+  alignas(64) float tw[16], tb[16];
+  _mm512_store_ps(tw, sw);
+  _mm512_store_ps(tb, sb);
+  for (int k = 0; k < 16; ++k) {
+    gw[k] += tw[k];
+    gb[k] += tb[k];
+  }
+}
+
 // J phase positions (i, j0 .. j0 + J - 1): y, then d and (with grad) G; returns sum d^2.
 // Not inlined: inlined into the image loop, GCC kept acc[] on the stack (a store per FMA).
 #define S2HWM_BLOCK __attribute__((noinline))
@@ -194,7 +309,9 @@ S2HWM_BLOCK void dw_image(const float* __restrict__ xp, const float* __restrict_
 
 template <typename T, bool GRAD>
 void run(const T* x, const float* wk, const float* b16, const float* t, T* dx, float gscale,
-         const Shape& s, double* loss, std::vector<double>& dw, std::vector<double>& db) {
+         const Shape& s, double* loss, std::vector<double>& dw, std::vector<double>& db,
+         const Norm& nm, std::vector<double>& dnw, std::vector<double>& dnb) {
+  const bool norm = nm.w != nullptr;
   const int64_t Cin = s.Cin, P = s.P(), Q = s.Q(), C4 = 4 * s.C;
   const Lanes L(s.C);
   // wt[tap, o, c] = wk[tap, c, o]: the input gradient's weights, c contiguous.
@@ -206,12 +323,16 @@ void run(const T* x, const float* wk, const float* b16, const float* t, T* dx, f
   const int64_t chunks = (s.N + kChunk - 1) / kChunk;
   std::vector<double> part_loss(chunks, 0.0);
   std::vector<double> part_dw(GRAD ? chunks * 4 * Cin * 16 : 0, 0.0), part_db(GRAD ? chunks * 16 : 0, 0.0);
+  std::vector<double> part_dn(GRAD && norm ? chunks * 32 : 0, 0.0);  // [chunk, (w, b), 16]
   at::parallel_for(0, chunks, 1, [&](int64_t kb, int64_t ke) {
     std::vector<float> xp((s.H + 2) * s.Wp() * Cin), G(GRAD ? P * Q * 16 : 0);
+    std::vector<float> stats(norm ? 2 * s.H * s.W : 0), dxb(GRAD && norm ? s.H * s.W * 16 : 0);
     for (int64_t k = kb; k < ke; ++k) {
       double lsum = 0.0;
       for (int64_t n = k * kChunk; n < std::min(s.N, (k + 1) * kChunk); ++n) {
-        pad_image(x + n * s.H * s.W * Cin, xp.data(), s);
+        const T* xn = x + n * s.H * s.W * Cin;
+        if (norm) norm_image(xn, xp.data(), stats.data(), stats.data() + s.H * s.W, nm, s);
+        else pad_image(xn, xp.data(), s);
         const float* tn = t + n * 4 * s.H * s.W * s.C;
         for (int64_t i = 0; i < P; ++i) {
           float row = 0.0f;
@@ -225,12 +346,21 @@ void run(const T* x, const float* wk, const float* b16, const float* t, T* dx, f
         if constexpr (GRAD) {
           dw_image(xp.data(), G.data(), part_dw.data() + k * 4 * Cin * 16, part_db.data() + k * 16, s);
           T* dxn = dx + n * s.H * s.W * Cin;
-          for (int64_t r = 0; r < s.H; ++r)
-            for (int64_t c0 = 0; c0 < Cin; c0 += 16) {
-              int64_t sc = 0;
-              for (; sc + kDxJ <= s.W; sc += kDxJ) dx_block<kDxJ>(G.data(), wt.data(), dxn, r, sc, c0, C4, s);
-              for (; sc < s.W; ++sc) dx_block<1>(G.data(), wt.data(), dxn, r, sc, c0, C4, s);
-            }
+          auto dx_rows = [&](auto* out) {
+            for (int64_t r = 0; r < s.H; ++r)
+              for (int64_t c0 = 0; c0 < Cin; c0 += 16) {
+                int64_t sc = 0;
+                for (; sc + kDxJ <= s.W; sc += kDxJ) dx_block<kDxJ>(G.data(), wt.data(), out, r, sc, c0, C4, s);
+                for (; sc < s.W; ++sc) dx_block<1>(G.data(), wt.data(), out, r, sc, c0, C4, s);
+              }
+          };
+          if (norm) {  // x's gradient stays in the thread's buffer; the norm's backward writes dy
+            dx_rows(dxb.data());
+            norm_backward_image(xn, dxb.data(), stats.data(), stats.data() + s.H * s.W, dxn,
+                                part_dn.data() + k * 32, part_dn.data() + k * 32 + 16, nm, s);
+          } else {
+            dx_rows(dxn);
+          }
         }
       }
       part_loss[k] = lsum;
@@ -242,6 +372,11 @@ void run(const T* x, const float* wk, const float* b16, const float* t, T* dx, f
     for (int64_t k = 0; k < chunks; ++k) {
       for (int64_t e = 0; e < 4 * Cin * 16; ++e) dw[e] += part_dw[k * 4 * Cin * 16 + e];
       for (int64_t e = 0; e < 16; ++e) db[e] += part_db[k * 16 + e];
+      if (norm)
+        for (int64_t e = 0; e < 16; ++e) {
+          dnw[e] += part_dn[k * 32 + e];
+          dnb[e] += part_dn[k * 32 + 16 + e];
+        }
     }
   }
 }
@@ -250,8 +385,11 @@ void run(const T* x, const float* wk, const float* b16, const float* t, T* dx, f
 // (tap ty 2 + tx, input channel, phase o: 0 for o >= 4C); b16 [16] fp32; target [N, C, 2H, 2W]
 // channels-last fp32 (4C <= 16). -> [loss (fp32 scalar: scale * sum d^2), and with grad: dx
 // (x's dtype and layout), dwk [4, Cin, 16], db [16] of that loss].
+// With a norm (nw, nb [16], Cin = 16): x is the LayerNorm + SiLU's input y and the conv reads
+// silu(LN(y)); dx is then y's gradient, followed by dnw, dnb [16].
 std::vector<torch::Tensor> phase_sse(torch::Tensor x, torch::Tensor wk, torch::Tensor b16,
-                                     torch::Tensor t, double scale, bool grad) {
+                                     torch::Tensor t, double scale, bool grad, torch::Tensor nw,
+                                     torch::Tensor nb, double eps) {
   TORCH_CHECK(x.device().is_cpu() && t.device().is_cpu(), "phase_sse: CPU tensors");
   TORCH_CHECK(x.scalar_type() == at::kFloat || x.scalar_type() == at::kBFloat16, "phase_sse: x float or bf16");
   TORCH_CHECK(x.dim() == 4 && x.size(1) % 16 == 0 && x.is_contiguous(at::MemoryFormat::ChannelsLast),
@@ -265,6 +403,16 @@ std::vector<torch::Tensor> phase_sse(torch::Tensor x, torch::Tensor wk, torch::T
                   wk.size(1) == s.Cin && wk.size(2) == 16,
               "phase_sse: wk float [4, Cin, 16]");
   TORCH_CHECK(b16.scalar_type() == at::kFloat && b16.is_contiguous() && b16.numel() == 16, "phase_sse: b16 float [16]");
+  Norm nm;
+  if (nw.numel() > 0) {
+    TORCH_CHECK(s.Cin == 16 && nw.scalar_type() == at::kFloat && nb.scalar_type() == at::kFloat &&
+                    nw.is_contiguous() && nb.is_contiguous() && nw.numel() == 16 && nb.numel() == 16,
+                "phase_sse: the norm needs Cin = 16 and float [16] weight and bias");
+    nm.w = nw.data_ptr<float>();
+    nm.b = nb.data_ptr<float>();
+    nm.eps = static_cast<float>(eps);
+  }
+  std::vector<double> dnw(16, 0.0), dnb(16, 0.0);
   const float gscale = static_cast<float>(2.0 * scale);
   double loss = 0.0;
   std::vector<double> dw(grad ? 4 * s.Cin * 16 : 0, 0.0), db(grad ? 16 : 0, 0.0);
@@ -275,12 +423,12 @@ std::vector<torch::Tensor> phase_sse(torch::Tensor x, torch::Tensor wk, torch::T
   const float* tp = t.data_ptr<float>();
   if (x.scalar_type() == at::kFloat) {
     const float* xp = x.data_ptr<float>();
-    if (grad) run<float, true>(xp, wp, bp, tp, dx.data_ptr<float>(), gscale, s, &loss, dw, db);
-    else run<float, false>(xp, wp, bp, tp, nullptr, gscale, s, &loss, dw, db);
+    if (grad) run<float, true>(xp, wp, bp, tp, dx.data_ptr<float>(), gscale, s, &loss, dw, db, nm, dnw, dnb);
+    else run<float, false>(xp, wp, bp, tp, nullptr, gscale, s, &loss, dw, db, nm, dnw, dnb);
   } else {
     const c10::BFloat16* xp = x.data_ptr<c10::BFloat16>();
-    if (grad) run<c10::BFloat16, true>(xp, wp, bp, tp, dx.data_ptr<c10::BFloat16>(), gscale, s, &loss, dw, db);
-    else run<c10::BFloat16, false>(xp, wp, bp, tp, nullptr, gscale, s, &loss, dw, db);
+    if (grad) run<c10::BFloat16, true>(xp, wp, bp, tp, dx.data_ptr<c10::BFloat16>(), gscale, s, &loss, dw, db, nm, dnw, dnb);
+    else run<c10::BFloat16, false>(xp, wp, bp, tp, nullptr, gscale, s, &loss, dw, db, nm, dnw, dnb);
   }
   auto fopts = t.options().memory_format(at::MemoryFormat::Contiguous);
   std::vector<torch::Tensor> out{torch::full({}, loss * scale, fopts)};
@@ -292,6 +440,15 @@ std::vector<torch::Tensor> phase_sse(torch::Tensor x, torch::Tensor wk, torch::T
     out.push_back(dx);
     out.push_back(dwt);
     out.push_back(dbt);
+    if (nm.w) {
+      auto dnwt = torch::empty({16}, fopts), dnbt = torch::empty({16}, fopts);
+      for (int64_t e = 0; e < 16; ++e) {
+        dnwt.data_ptr<float>()[e] = static_cast<float>(dnw[e]);
+        dnbt.data_ptr<float>()[e] = static_cast<float>(dnb[e]);
+      }
+      out.push_back(dnwt);
+      out.push_back(dnbt);
+    }
   }
   return out;
 }

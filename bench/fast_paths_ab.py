@@ -47,6 +47,9 @@ The paths (all on by default in the package):
 - phase_sse (session 10): the image decoder's last layer (the phase conv), the image loss and
   their gradients as one AVX-512 kernel (fused.phase_conv_sse) vs the oneDNN conv, the loss
   kernel and the conv's backward;
+- deconv16 (session 10): fp32: the k4 s2 p1 transposed conv to 16 channels (the decoder's
+  32 -> 16 layer, the encoder's 16 -> 32 conv's input gradient) by an AVX-512 kernel
+  (nets/deconv16.py) vs oneDNN;
 - fp32_norms (session 9): fp32 LayerNorm + SiLU of the flat actor-critic's loss and
   imagination (>= 1024 rows) as the fused kernel (layers.fused_fp32_norms) vs ATen's two ops.
 Not switchable here (no alternative code path kept): the posterior loop's row loops (its
@@ -70,7 +73,7 @@ import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from s2hwm.agents import flat, make_agent  # noqa: E402
-from s2hwm.nets import fused, layers, patch_grad  # noqa: E402
+from s2hwm.nets import deconv16, fused, layers, patch_grad  # noqa: E402
 from s2hwm.world_model import heads, observe_loop  # noqa: E402
 from s2hwm.world_model.world_model import WorldModel  # noqa: E402
 from train_throughput import bench_config, make_batch  # noqa: E402
@@ -91,6 +94,7 @@ ON = {
     "decoder_onehot": (heads, "DECODER_ONEHOT", True),
     "heads_onehot": (heads, "HEADS_ONEHOT", True),
     "phase_sse": (heads, "PHASE_SSE", True),
+    "deconv16": (deconv16, "ENABLED", True),
 }
 OFF = {
     "norm_act": 10**12,
@@ -108,6 +112,7 @@ OFF = {
     "decoder_onehot": False,
     "heads_onehot": False,
     "phase_sse": False,
+    "deconv16": False,
 }
 
 

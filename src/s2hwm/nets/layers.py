@@ -18,7 +18,7 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
-from s2hwm.nets import fused, patch_grad
+from s2hwm.nets import deconv16, fused, patch_grad
 from s2hwm.nets.fused import layer_norm_act, onehot_weight_grad
 
 
@@ -572,6 +572,8 @@ class ConvEncoder(nn.Module):
                 y = F.conv2d(x, space_to_depth_weight(conv.weight), conv.bias)
             elif i == 3 and conv.bias is None and patch_grad.applies(x):  # 8x8 -> 4x4 (bf16)
                 y = patch_grad.conv(x, conv.weight, transposed=False)
+            elif conv.bias is None and deconv16.applies(x, conv.weight, conv.in_channels):
+                y = deconv16.conv(x, conv.weight)  # fp32, 16 channels in: kernel input grad
             else:
                 y = conv(x)
             x = norm.norm_act(y, self.act_name)
@@ -711,6 +713,8 @@ class ConvDecoder(nn.Module):
         for i, (dc, norm) in enumerate(zip(self.deconvs[:3], self.norms)):
             if i == 0 and dc.bias is None and patch_grad.applies(x):  # 4x4 -> 8x8 (bf16)
                 y = patch_grad.conv(x, dc.weight, transposed=True)
+            elif dc.bias is None and deconv16.applies(x, dc.weight, dc.out_channels):
+                y = deconv16.conv_transpose(x, dc.weight)  # fp32, to 16 channels: the kernel
             else:
                 y = dc(x)
             if i == 2 and not last_norm:

@@ -824,6 +824,7 @@ inline void ln_forward_rows(const float* x, const float* w, const float* b, floa
 
 #include "posterior_loop.h"
 #include "phase_sse.h"
+#include "deconv.h"
 
 // pre[n, g 3d + j] = gx[n, g 3d + j] + rec[g, n, j] in fp32, the sum rounded to T first (as
 // ATen's add of two T tensors); rec in the block-major layout of the block product (bmm).
@@ -968,5 +969,6 @@ PYBIND11_MODULE(TORCH_EXTENSION_NAME, m) {
   m.def("onehot_weight_grad", &onehot_weight_grad, "z^T g for one-hot blocks z given by index");
 #ifdef S2HWM_AVX512
   m.def("phase_sse", &s2hwm_phase::phase_sse, "decoder phase conv + squared error, with its gradients");
+  m.def("deconv16", &s2hwm_deconv::deconv16, "k4 s2 p1 transposed conv to 16 channels, fp32");
 #endif
 }

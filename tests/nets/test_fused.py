@@ -353,17 +353,34 @@ def _phase_sse_grads(x, w, b, t, upstream=1.0):
     return loss.detach(), x.grad, w.grad, b.grad
 
 
+@pytest.fixture(params=[True, False], ids=["amx", "fma"])
+def amx(request):
+    """bf16 phase_sse through the AMX tiles (where built; Cin = 16) or the fp32 FMAs."""
+    ext = fused.extension()
+    ext.set_amx(request.param)
+    yield request.param and ext.has_amx
+    ext.set_amx(True)
+
+
+def _bf16_round(t, on):
+    """t rounded to bf16 (what the AMX path multiplies by), as fp64; straight-through grads."""
+    t = t.double()
+    return t + (t.bfloat16().double() - t).detach() if on else t
+
+
 @_needs_simd
 @pytest.mark.parametrize("dtype", [torch.float32, torch.bfloat16])
 @pytest.mark.parametrize(
     "n, cin, h, c", [(5, 16, 32, 3), (3, 32, 8, 4), (2, 16, 5, 1), (9, 16, 13, 2)]
 )
-def test_phase_conv_sse_is_the_transposed_conv_and_its_loss(dtype, n, cin, h, c):
+def test_phase_conv_sse_is_the_transposed_conv_and_its_loss(dtype, n, cin, h, c, amx):
     """The fused last layer + loss against the decoder's transposed conv and MSE in fp64:
-    the loss and the gradients of x, the weight and the bias (an upstream factor 0.7)."""
+    the loss and the gradients of x, the weight and the bias (an upstream factor 0.7). The
+    bf16 AMX path multiplies by bf16 weights: so does its reference."""
+    tiles = amx and dtype == torch.bfloat16 and cin == 16
     x, w, b, t = _phase_case(n, cin, h, c, dtype)
     xr, wr, br = (v.detach().double().requires_grad_() for v in (x, w, b))
-    img = F.conv_transpose2d(xr, wr, br, 2, 1)
+    img = F.conv_transpose2d(xr, _bf16_round(wr, tiles), br, 2, 1)
     want = ((img - t.double()) ** 2).sum() / n
     (0.7 * want).backward()
     loss, dx, dw, db = _phase_sse_grads(x, w, b, t, upstream=0.7)
@@ -381,19 +398,22 @@ def test_phase_conv_sse_is_the_transposed_conv_and_its_loss(dtype, n, cin, h, c)
 @_needs_simd
 @pytest.mark.parametrize("dtype", [torch.float32, torch.bfloat16])
 @pytest.mark.parametrize("n, h, c", [(5, 32, 3), (3, 8, 4), (2, 5, 1)])
-def test_phase_conv_sse_with_the_norm_is_layer_norm_silu_and_the_conv(dtype, n, h, c):
+def test_phase_conv_sse_with_the_norm_is_layer_norm_silu_and_the_conv(dtype, n, h, c, amx):
     """norm=(weight, bias, eps): the kernel reads silu(LayerNorm(y)) over y's 16 channels;
     against the ATen ops in fp64: the loss and the gradients of y, the conv's weight and bias
-    and the norm's weight and bias."""
+    and the norm's weight and bias. The bf16 AMX path rounds the norm's output and the
+    weights to bf16 (as the unfused bf16 path does): so does its reference."""
     from s2hwm.nets.layers import phase_weight
 
+    tiles = amx and dtype == torch.bfloat16
     y0, w0, b0, t = _phase_case(n, 16, h, c, dtype, seed=2)
     y0 = (y0.float() * 2 + 0.3).to(dtype)
     g0, be0, eps = torch.rand(16) + 0.5, torch.randn(16) * 0.2, 1e-3
     ref = [v.detach().double().requires_grad_() for v in (y0, w0, b0, g0, be0)]
     yr, wr, br, gr, ber = ref
     x = F.silu(F.layer_norm(yr.permute(0, 2, 3, 1), (16,), gr, ber, eps)).permute(0, 3, 1, 2)
-    want = ((F.conv_transpose2d(x, wr, br, 2, 1) - t.double()) ** 2).sum() / n
+    img = F.conv_transpose2d(_bf16_round(x, tiles), _bf16_round(wr, tiles), br, 2, 1)
+    want = ((img - t.double()) ** 2).sum() / n
     want.backward()
     got = [v.detach().clone().requires_grad_() for v in (y0, w0, b0, g0, be0)]
     y, w, b, g, be = got
@@ -405,14 +425,17 @@ def test_phase_conv_sse_with_the_norm_is_layer_norm_silu_and_the_conv(dtype, n, 
         return ((a.double() - e).abs().max() / e.abs().max()).item()
 
     assert rel(loss.detach(), want.detach()) < 1e-6
-    for a, e in zip(got[1:], ref[1:]):
+    for a, e in zip(got[1:3], ref[1:3]):  # the conv's weight and bias
         assert rel(a.grad, 0.5 * e.grad) < 1e-5
+    for a, e in zip(got[3:], ref[3:]):  # the norm's: through dx (from the bf16 G with tiles)
+        assert rel(a.grad, 0.5 * e.grad) < (2e-3 if tiles else 1e-5)
     assert rel(y.grad, 0.5 * yr.grad) < (1e-5 if dtype == torch.float32 else 8e-3)
 
 
 @_needs_simd
-def test_phase_conv_sse_same_bits_for_any_thread_count_and_without_grad():
-    x, w, b, t = _phase_case(37, 16, 32, 3, torch.float32, seed=1)
+@pytest.mark.parametrize("dtype", [torch.float32, torch.bfloat16])
+def test_phase_conv_sse_same_bits_for_any_thread_count_and_without_grad(dtype):
+    x, w, b, t = _phase_case(37, 16, 32, 3, dtype, seed=1)
     threads = torch.get_num_threads()
     try:
         torch.set_num_threads(1)

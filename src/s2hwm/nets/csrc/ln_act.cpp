@@ -970,5 +970,11 @@ PYBIND11_MODULE(TORCH_EXTENSION_NAME, m) {
 #ifdef S2HWM_AVX512
   m.def("phase_sse", &s2hwm_phase::phase_sse, "decoder phase conv + squared error, with its gradients");
   m.def("deconv16", &s2hwm_deconv::deconv16, "k4 s2 p1 transposed conv to 16 channels, fp32");
+  m.def("set_amx", [](bool on) { s2hwm_phase::g_amx = on; }, "phase_sse: AMX tiles for bf16 (where compiled)");
+#if defined(__AMX_TILE__) && defined(__AMX_BF16__)
+  m.attr("has_amx") = true;
+#else
+  m.attr("has_amx") = false;
+#endif
 #endif
 }

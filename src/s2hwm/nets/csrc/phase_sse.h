@@ -27,6 +27,8 @@
 #include <ATen/Parallel.h>
 
 #include <algorithm>
+#include <sys/syscall.h>
+#include <unistd.h>
 #include <vector>
 
 #ifdef S2HWM_AVX512
@@ -36,6 +38,7 @@ using s2hwm_avx512::load;
 using s2hwm_avx512::store;
 
 constexpr int64_t kChunk = 8;   // images per chunk of partial sums
+inline bool g_amx = true;      // bf16: AMX tiles where compiled (set_amx: tests, benchmarks)
 constexpr int kFwdJ = 11;       // phase positions per forward block (33 = 3 x 11)
 constexpr int kDxJ = 8;         // input positions per input-gradient block
 
@@ -385,6 +388,158 @@ void run(const T* x, const float* wk, const float* b16, const float* t, T* dx, f
 // (tap ty 2 + tx, input channel, phase o: 0 for o >= 4C); b16 [16] fp32; target [N, C, 2H, 2W]
 // channels-last fp32 (4C <= 16). -> [loss (fp32 scalar: scale * sum d^2), and with grad: dx
 // (x's dtype and layout), dwk [4, Cin, 16], db [16] of that loss].
+#if defined(__AMX_TILE__) && defined(__AMX_BF16__)
+// bf16 x with 16 channels (under autocast): the phase conv and the input gradient as AMX tile
+// products (TDPBF16PS: bf16 products, fp32 sums; oneDNN's bf16 convs compute the same), the
+// weight and bias gradients as the fp32 FMAs above. A tile row is 32 bf16 of the padded
+// input = two neighbouring positions' 16 channels, so row r of the tile at (i + ty, j0) holds
+// both column taps of position j0 + r; the 16 rows of one tile are 16 phase positions.
+// Forward per 16 positions: C = A(ty 0) B0 + A(ty 1) B1, C[16 positions, 16 phases].
+// Input gradient per 16 input positions: C = G16(row r + 1) Bt0 + G16(row r) Bt1 with the
+// same trick over the bf16 gradient rows (the gradient rounded to bf16, as the conv's backward
+// reads it under autocast).
+struct alignas(64) TileConfig {
+  uint8_t palette = 1, start_row = 0, reserved[14] = {0};
+  uint16_t colsb[16] = {0};
+  uint8_t rows[16] = {0};
+};
+
+inline bool amx_permitted() {  // Linux: the process asks once for the AMX tile state
+  static const bool ok = syscall(SYS_arch_prctl, 0x1023 /* ARCH_REQ_XCOMP_PERM */, 18) == 0;
+  return ok;
+}
+
+inline uint16_t bf16_bits(float v) { return c10::BFloat16(v).x; }  // round to nearest even
+
+template <bool GRAD>
+void run_amx(const c10::BFloat16* x, const float* wk, const float* b16, const float* t,
+             c10::BFloat16* dx, float gscale, const Shape& s, double* loss, std::vector<double>& dw,
+             std::vector<double>& db, const Norm& nm, std::vector<double>& dnw,
+             std::vector<double>& dnb) {
+  const bool norm = nm.w != nullptr;
+  const int64_t Cin = 16, P = s.P(), Q = s.Q(), Wp = s.Wp();
+  const Lanes L(s.C);
+  // B[ty]: K = (tx, c) 32, N = phase o 16, VNNI pairs: B[k / 2][2 o + k % 2]
+  // Bt[ty]: K = (position s: tx 1, s + 1: tx 0; o) 32, N = c 16
+  alignas(64) uint16_t B[2][16 * 32], Bt[2][16 * 32];
+  for (int ty = 0; ty < 2; ++ty)
+    for (int k = 0; k < 32; ++k)
+      for (int n = 0; n < 16; ++n) {
+        const int tx = k / 16, c = k % 16;
+        B[ty][(k / 2) * 32 + 2 * n + k % 2] = bf16_bits(wk[((ty * 2 + tx) * Cin + c) * 16 + n]);
+        const int txt = k < 16 ? 1 : 0, o = k % 16;
+        Bt[ty][(k / 2) * 32 + 2 * n + k % 2] = bf16_bits(wk[((ty * 2 + txt) * Cin + n) * 16 + o]);
+      }
+  const __m512 bias = _mm512_loadu_ps(b16);
+  const int64_t chunks = (s.N + kChunk - 1) / kChunk;
+  const int64_t ptiles = (Q + 15) / 16, xtiles = (s.W + 15) / 16;
+  std::vector<double> part_loss(chunks, 0.0);
+  std::vector<double> part_dw(GRAD ? chunks * 4 * Cin * 16 : 0, 0.0), part_db(GRAD ? chunks * 16 : 0, 0.0);
+  std::vector<double> part_dn(GRAD && norm ? chunks * 32 : 0, 0.0);
+  at::parallel_for(0, chunks, 1, [&](int64_t kb, int64_t ke) {
+    TileConfig cfg;
+    for (int i = 0; i < 7; ++i) {
+      cfg.colsb[i] = 64;
+      cfg.rows[i] = 16;
+    }
+    _tile_loadconfig(&cfg);
+    _tile_loadd(3, B[0], 64);
+    _tile_loadd(4, B[1], 64);
+    if (GRAD) {
+      _tile_loadd(5, Bt[0], 64);
+      _tile_loadd(6, Bt[1], 64);
+    }
+    // tiles read up to 16 positions past a row's start: slack at the buffers' ends
+    std::vector<float> xp((s.H + 2) * Wp * Cin), G(GRAD ? P * Q * 16 : 0);
+    std::vector<uint16_t> xq(((s.H + 2) * Wp + 32) * Cin, 0), G16(GRAD ? (P * Q + 32) * 16 : 0, 0);
+    std::vector<float> stats(norm ? 2 * s.H * s.W : 0), dxb(GRAD ? s.H * s.W * 16 : 0);
+    alignas(64) float C[16 * 16];
+    for (int64_t k = kb; k < ke; ++k) {
+      double lsum = 0.0;
+      for (int64_t n = k * kChunk; n < std::min(s.N, (k + 1) * kChunk); ++n) {
+        const c10::BFloat16* xn = x + n * s.H * s.W * Cin;
+        if (norm) norm_image(xn, xp.data(), stats.data(), stats.data() + s.H * s.W, nm, s);
+        else pad_image(xn, xp.data(), s);
+        // the bf16 copy the tiles read; xp keeps the same rounded values, so that the weight
+        // gradient reads the input the products read (as the bf16 conv's backward does)
+        for (int64_t e = 0; e < (s.H + 2) * Wp * Cin; e += 16) {
+          const __m256bh h = _mm512_cvtneps_pbh(_mm512_loadu_ps(xp.data() + e));
+          _mm256_storeu_si256(reinterpret_cast<__m256i*>(xq.data() + e), (__m256i)h);
+          if (GRAD) _mm512_storeu_ps(xp.data() + e, _mm512_cvtpbh_ps(h));
+        }
+        const float* tn = t + n * 4 * s.H * s.W * s.C;
+        for (int64_t i = 0; i < P; ++i) {
+          __m512 sq = _mm512_setzero_ps();
+          for (int64_t pt = 0; pt < ptiles; ++pt) {
+            const int64_t j0 = pt * 16;
+            _tile_zero(0);
+            _tile_loadd(1, xq.data() + (i * Wp + j0) * Cin, 32);
+            _tile_loadd(2, xq.data() + ((i + 1) * Wp + j0) * Cin, 32);
+            _tile_dpbf16ps(0, 1, 3);
+            _tile_dpbf16ps(0, 2, 4);
+            _tile_stored(0, C, 64);
+            for (int64_t jj = 0; jj < std::min<int64_t>(16, Q - j0); ++jj) {
+              const int64_t j = j0 + jj;
+              const __mmask16 m = L.valid(i, j, s.H, s.W);
+              const __m512 y = _mm512_add_ps(_mm512_load_ps(C + jj * 16), bias);
+              const __m512 d = _mm512_maskz_sub_ps(m, y, L.target(tn, i, j, s.H, s.W));
+              sq = _mm512_fmadd_ps(d, d, sq);
+              if constexpr (GRAD) {
+                const __m512 g = _mm512_mul_ps(d, _mm512_set1_ps(gscale));
+                const int64_t at = (i * Q + j) * 16;
+                _mm512_storeu_ps(G.data() + at, g);
+                _mm256_storeu_si256(reinterpret_cast<__m256i*>(G16.data() + at),
+                                    (__m256i)_mm512_cvtneps_pbh(g));
+              }
+            }
+          }
+          lsum += _mm512_reduce_add_ps(sq);
+        }
+        if constexpr (GRAD) {
+          dw_image(xp.data(), G.data(), part_dw.data() + k * 4 * Cin * 16, part_db.data() + k * 16, s);
+          for (int64_t r = 0; r < s.H; ++r)
+            for (int64_t xt = 0; xt < xtiles; ++xt) {
+              const int64_t s0 = xt * 16;
+              _tile_zero(0);
+              _tile_loadd(1, G16.data() + ((r + 1) * Q + s0) * 16, 32);  // ty 0: row r + 1
+              _tile_loadd(2, G16.data() + (r * Q + s0) * 16, 32);        // ty 1: row r
+              _tile_dpbf16ps(0, 1, 5);
+              _tile_dpbf16ps(0, 2, 6);
+              _tile_stored(0, C, 64);
+              const int64_t cnt = std::min<int64_t>(16, s.W - s0);
+              if (norm) {
+                std::copy(C, C + cnt * 16, dxb.data() + (r * s.W + s0) * 16);
+              } else {
+                c10::BFloat16* dxn = dx + (n * s.H * s.W + r * s.W + s0) * Cin;
+                for (int64_t e = 0; e < cnt; ++e) store(dxn + e * 16, _mm512_load_ps(C + e * 16));
+              }
+            }
+          if (norm)
+            norm_backward_image(xn, dxb.data(), stats.data(), stats.data() + s.H * s.W,
+                                dx + n * s.H * s.W * Cin, part_dn.data() + k * 32,
+                                part_dn.data() + k * 32 + 16, nm, s);
+        }
+      }
+      part_loss[k] = lsum;
+    }
+    _tile_release();
+  });
+  *loss = 0.0;
+  for (int64_t k = 0; k < chunks; ++k) *loss += part_loss[k];
+  if constexpr (GRAD) {
+    for (int64_t k = 0; k < chunks; ++k) {
+      for (int64_t e = 0; e < 4 * Cin * 16; ++e) dw[e] += part_dw[k * 4 * Cin * 16 + e];
+      for (int64_t e = 0; e < 16; ++e) db[e] += part_db[k * 16 + e];
+      if (norm)
+        for (int64_t e = 0; e < 16; ++e) {
+          dnw[e] += part_dn[k * 32 + e];
+          dnb[e] += part_dn[k * 32 + 16 + e];
+        }
+    }
+  }
+}
+#endif  // AMX
+
 // With a norm (nw, nb [16], Cin = 16): x is the LayerNorm + SiLU's input y and the conv reads
 // silu(LN(y)); dx is then y's gradient, followed by dnw, dnb [16].
 std::vector<torch::Tensor> phase_sse(torch::Tensor x, torch::Tensor wk, torch::Tensor b16,
@@ -427,6 +582,12 @@ std::vector<torch::Tensor> phase_sse(torch::Tensor x, torch::Tensor wk, torch::T
     else run<float, false>(xp, wp, bp, tp, nullptr, gscale, s, &loss, dw, db, nm, dnw, dnb);
   } else {
     const c10::BFloat16* xp = x.data_ptr<c10::BFloat16>();
+#if defined(__AMX_TILE__) && defined(__AMX_BF16__)
+    if (s.Cin == 16 && g_amx && amx_permitted()) {
+      if (grad) run_amx<true>(xp, wp, bp, tp, dx.data_ptr<c10::BFloat16>(), gscale, s, &loss, dw, db, nm, dnw, dnb);
+      else run_amx<false>(xp, wp, bp, tp, nullptr, gscale, s, &loss, dw, db, nm, dnw, dnb);
+    } else
+#endif
     if (grad) run<c10::BFloat16, true>(xp, wp, bp, tp, dx.data_ptr<c10::BFloat16>(), gscale, s, &loss, dw, db, nm, dnw, dnb);
     else run<c10::BFloat16, false>(xp, wp, bp, tp, nullptr, gscale, s, &loss, dw, db, nm, dnw, dnb);
   }

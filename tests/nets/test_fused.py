@@ -695,6 +695,30 @@ def test_sparse_linear_uses_the_bf16_kernel_only_under_bf16_autocast(monkeypatch
     torch.testing.assert_close(fast.float(), dense.float(), rtol=0.05, atol=0.05)
 
 
+@pytest.mark.skipif(
+    fused.extension() is None or not fused.extension().has_simd, reason="no AVX-512 build"
+)
+@pytest.mark.parametrize("lin_dtype", [torch.float32, torch.bfloat16, None])
+def test_onehot_gather_sum_of_256_outputs_in_registers_is_the_scalar_loop(lin_dtype, scalar_loops):
+    """The 256-output kernel (16 accumulator vectors in registers): the same bits as the
+    scalar loop (same additions in the same order, one rounding), and out-of-range indices
+    refused."""
+    torch.manual_seed(9)
+    ext = fused.extension()
+    N, S, Z = 700, 32, 1024
+    index = torch.randint(0, 32, (N, S)) + torch.arange(S) * 32
+    table = torch.randn(Z, 256).bfloat16()
+    bias = torch.randn(256)
+    lin = torch.randn(N, 256).to(lin_dtype) if lin_dtype else torch.empty(0)
+    fast = ext.onehot_linear_bf16(index, table, bias, lin)
+    slow = scalar_loops(lambda: ext.onehot_linear_bf16(index, table, bias, lin))
+    assert torch.equal(fast, slow)
+    bad = index.clone()
+    bad[5, 3] = Z
+    with pytest.raises(RuntimeError, match="outside"):
+        ext.onehot_linear_bf16(bad, table, bias, lin)
+
+
 @pytest.mark.parametrize("N", [300, 1500])  # 1500 rows: the z gradient summed over 2 chunks
 @pytest.mark.parametrize("rest_dtype", [torch.float32, torch.bfloat16])
 def test_onehot_rest_linear_bf16_is_the_autocast_layer(rest_dtype, N):

@@ -726,13 +726,45 @@ inline float lin_value(const L* lin, int64_t i) {
   return static_cast<float>(lin[i]);
 }
 
+#ifdef S2HWM_AVX512
+// 256 outputs as 16 accumulator vectors held in registers (the generic loop below kept them on
+// the stack: a load and a store per vector per table row); the same fp32 additions in the same
+// order (bias, lin, then the rows in index order), one rounding to bf16 per output.
+template <typename L>
+inline bool onehot_sum_row256(const int64_t* __restrict__ idx, const c10::BFloat16* __restrict__ table,
+                              const float* __restrict__ bias, const L* __restrict__ lin,
+                              c10::BFloat16* __restrict__ out, int64_t S, int64_t Z) {
+  __m512 a[16];
+  for (int v = 0; v < 16; ++v) a[v] = bias ? _mm512_loadu_ps(bias + 16 * v) : _mm512_setzero_ps();
+  if (lin)
+    for (int v = 0; v < 16; ++v) a[v] = _mm512_add_ps(a[v], s2hwm_avx512::load(lin + 16 * v));
+  bool bad = false;
+  for (int64_t s = 0; s < S; ++s) {
+    const int64_t j = idx[s];
+    if (j < 0 || j >= Z) {
+      bad = true;
+      continue;
+    }
+    const c10::BFloat16* row = table + j * 256;
+    for (int v = 0; v < 16; ++v) a[v] = _mm512_add_ps(a[v], s2hwm_avx512::load(row + 16 * v));
+  }
+  for (int v = 0; v < 16; ++v) s2hwm_avx512::store(out + 16 * v, a[v]);
+  return bad;
+}
+#endif
+
 // One output row: the fp32 sum of S bf16 table rows + bias + lin, rounded to bf16. OO > 0: the
-// row length as a constant (the accumulator stays in registers; 256 = 16 AVX-512 vectors).
+// row length as a constant (256: the AVX-512 registers version above).
 template <typename L, int64_t OO>
 inline bool onehot_sum_row(const int64_t* __restrict__ idx, const c10::BFloat16* __restrict__ table,
                            const float* __restrict__ bias, const L* __restrict__ lin,
                            c10::BFloat16* __restrict__ out, int64_t S, int64_t Z, int64_t O_,
                            float* __restrict__ acc_heap) {
+#ifdef S2HWM_AVX512
+  if constexpr (OO == 256) {
+    if (g_simd) return onehot_sum_row256(idx, table, bias, lin, out, S, Z);
+  }
+#endif
   const int64_t O = OO > 0 ? OO : O_;
   float stack_acc[OO > 0 ? OO : 1];
   float* __restrict__ a = OO > 0 ? stack_acc : acc_heap;

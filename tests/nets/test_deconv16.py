@@ -21,34 +21,31 @@ def _rel(a, e):
     return ((a.double() - e).abs().max() / e.abs().max()).item()
 
 
-@pytest.mark.parametrize("n, cin, h", [(3, 32, 16), (2, 32, 5), (4, 64, 8), (2, 16, 1)])
-def test_conv_transpose_and_its_gradients_are_atens(n, cin, h):
-    x = _cl(n, cin, h, h).requires_grad_()
-    w = (torch.randn(cin, 16, 4, 4) * 0.1).requires_grad_()
-    assert deconv16.applies(x, w, 16)
-    y = deconv16.conv_transpose(x, w)
-    assert y.shape == (n, 16, 2 * h, 2 * h) and y.is_contiguous(memory_format=torch.channels_last)
+def _against_aten(op, ref, x, w):
+    """op(x, w) and its gradients of x and w against ref in fp64 (a random upstream)."""
+    x, w = x.requires_grad_(), w.requires_grad_()
+    y = op(x, w)
+    assert y.is_contiguous(memory_format=torch.channels_last)
     g = torch.randn_like(y)
     y.backward(g)
     xr, wr = x.detach().double().requires_grad_(), w.detach().double().requires_grad_()
-    yr = F.conv_transpose2d(xr, wr, None, 2, 1)
+    yr = ref(xr, wr, None, 2, 1)
     yr.backward(g.double())
-    assert _rel(y.detach(), yr.detach()) < 1e-6
+    assert y.shape == yr.shape and _rel(y.detach(), yr.detach()) < 1e-6
     assert _rel(x.grad, xr.grad) < 1e-5 and _rel(w.grad, wr.grad) < 1e-5
+
+
+@pytest.mark.parametrize("n, cin, h", [(3, 32, 16), (2, 32, 5), (4, 64, 8), (2, 16, 1)])
+def test_conv_transpose_and_its_gradients_are_atens(n, cin, h):
+    x, w = _cl(n, cin, h, h), torch.randn(cin, 16, 4, 4) * 0.1
+    assert deconv16.applies(x, w, 16)
+    _against_aten(deconv16.conv_transpose, F.conv_transpose2d, x, w)
 
 
 @pytest.mark.parametrize("n, cout, h", [(3, 32, 32), (2, 24, 10)])
 def test_conv_input_gradient_by_the_kernel_is_atens(n, cout, h):
-    x = _cl(n, 16, h, h, seed=1).requires_grad_()
-    w = (torch.randn(cout, 16, 4, 4) * 0.1).requires_grad_()
-    y = deconv16.conv(x, w)
-    g = torch.randn_like(y)
-    y.backward(g)
-    xr, wr = x.detach().double().requires_grad_(), w.detach().double().requires_grad_()
-    yr = F.conv2d(xr, wr, None, 2, 1)
-    yr.backward(g.double())
-    assert _rel(y.detach(), yr.detach()) < 1e-6
-    assert _rel(x.grad, xr.grad) < 1e-5 and _rel(w.grad, wr.grad) < 1e-5
+    x, w = _cl(n, 16, h, h, seed=1), torch.randn(cout, 16, 4, 4) * 0.1
+    _against_aten(deconv16.conv, F.conv2d, x, w)
 
 
 def test_applies_only_to_fp32_without_autocast_and_16_channels():

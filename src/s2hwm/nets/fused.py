@@ -253,8 +253,9 @@ def phase_conv_sse(
     """scale * squared_error_phases(F.conv2d(x, weight, bias, 1, 1), target) as one kernel
     (csrc/phase_sse.h): the phase conv, the loss and all their gradients in one pass over each
     image, without writing the conv's output or its gradient. Same maths, float rounding aside
-    (fp32 products and sums; a bf16 x is read as fp32). norm = (weight, bias, eps) of a
-    LayerNorm + SiLU before the conv (16 channels): the conv then reads
+    (fp32 products and sums; a bf16 x with 16 channels: AMX tile products of bf16 values and
+    bf16-rounded weights, as the bf16 conv; other bf16 x: read as fp32). norm = (weight,
+    bias, eps) of a LayerNorm + SiLU before the conv (16 channels): the conv then reads
     silu(layer_norm(x)) computed in the kernel (x is the norm's input; neither the norm's
     output nor its gradient is written).
 

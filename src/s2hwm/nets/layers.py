@@ -672,9 +672,10 @@ class ConvDecoder(nn.Module):
         """The image loss: the sum over C, H, W of squared errors of the decoded image against
         target, averaged over N, with the last layer as the phase conv (`phases`) and the loss
         read in its layout (`fused.squared_error_phases`). With fuse (and where
-        `fused.phase_sse_applies`: an AVX-512 CPU, 16k channels in, <= 4 image channels) the
-        last layer, the loss and their gradients run as one kernel (`fused.phase_conv_sse`:
-        neither the phases nor their gradient is written to memory), at depth 16 with the
+        `fused.phase_sse_applies`: an AVX-512 CPU, a multiple of 16 channels in, <= 4 image
+        channels) the last layer, the loss and their gradients run as one kernel
+        (`fused.phase_conv_sse`: neither the phases nor their gradient is written to
+        memory), at depth 16 with the
         LayerNorm + SiLU before it (neither its output nor its gradient is written either).
         Same maths, float rounding aside. CPU only: callers check `fused.can_fuse_phases(target)`.
         feat [N, F], target [N, C, 64, 64] -> []"""

@@ -63,7 +63,8 @@ class ImageHead(nn.Module):
         One fused pass forward and one backward over the 12.6 M pixels of an update, reading
         the bf16 prediction directly under autocast (no fp32 copy, no zero-filled gradient
         buffer). On CPU the decoder's last layer runs as a phase conv
-        (`ConvDecoder.phases`, `fused.squared_error_phases`), else as the transposed conv
+        (`ConvDecoder.phase_nll`: with its loss and gradients as one kernel where
+        `PHASE_SSE`), else as the transposed conv
         (`fused.squared_error_sum`). onehot: feat's one-hot prefix (z), read by its indices in
         the first layer on CPU. feat: [N, F]; target: [N, C, H, W] -> []
         """
@@ -92,9 +93,9 @@ DECODER_ONEHOT = True
 HEADS_ONEHOT = True
 
 # The image decoder's last layer, the image loss and their gradients as one kernel on AVX-512
-# CPUs (`ConvDecoder.phase_nll`, `fused.phase_conv_sse`; same maths, float rounding aside):
-# fp32 phase conv + loss, forward and backward, ~95 -> ~48 ms per update (bench/README.md,
-# Session 10).
+# CPUs (`ConvDecoder.phase_nll`, `fused.phase_conv_sse`; same maths, float rounding aside),
+# with the LayerNorm + SiLU before it at depth 16: fp32 world-model loss + backward paired
+# 0.932; bf16 (AMX tiles) ~7 ms less per update (bench/README.md, Session 10).
 PHASE_SSE = True
 
 

@@ -18,9 +18,11 @@
 //   dw[ty, tx, c, o] += sum_{i, j} xp[i + ty, j + tx, c] G[i, j, o],   db[o] += sum G[i, j, o],
 //   dx[r, s, c] = sum_{ty, tx, o} w[ty, tx, c, o] G[r + 1 - ty, s + 1 - tx, o].
 // Same maths as F.conv2d + sse_phases + their backward (float rounding aside: fp32 products
-// and sums in another order; under bf16 autocast the conv is computed in fp32 from the bf16
-// input). Images are processed in fixed chunks whose partial sums (loss, dw, db: fp64) are
-// added in chunk order: the same bits for any thread count.
+// and sums in another order). A bf16 x with 16 channels runs the conv and dx as AMX tile
+// products on bf16 values (run_amx below); other bf16 inputs as fp32 from the bf16 values.
+// Optionally the LayerNorm + SiLU before the conv runs here too (Norm). Images are processed
+// in fixed chunks whose partial sums (loss, dw, db: fp64) are added in chunk order: the same
+// bits for any thread count.
 #pragma once
 
 #include <torch/extension.h>
@@ -310,6 +312,34 @@ S2HWM_BLOCK void dw_image(const float* __restrict__ xp, const float* __restrict_
   }
 }
 
+// Each chunk's fp64 partial sums (loss; with grad dw [4, Cin, 16], db [16]; with the norm its
+// weight and bias [2, 16]), added in chunk order at the end: the same bits for any thread count.
+struct Partials {
+  int64_t Cin;
+  std::vector<double> loss, dw, db, dn;
+  Partials(int64_t chunks, int64_t Cin_, bool grad, bool norm)
+      : Cin(Cin_), loss(chunks, 0.0), dw(grad ? chunks * 4 * Cin_ * 16 : 0, 0.0),
+        db(grad ? chunks * 16 : 0, 0.0), dn(grad && norm ? chunks * 32 : 0, 0.0) {}
+  double* dw_at(int64_t k) { return dw.data() + k * 4 * Cin * 16; }
+  double* db_at(int64_t k) { return db.data() + k * 16; }
+  double* dnw_at(int64_t k) { return dn.data() + k * 32; }
+  double* dnb_at(int64_t k) { return dn.data() + k * 32 + 16; }
+  void reduce(double* total, std::vector<double>& dw_out, std::vector<double>& db_out,
+              std::vector<double>& dnw_out, std::vector<double>& dnb_out) const {
+    *total = 0.0;
+    for (double v : loss) *total += v;
+    const int64_t chunks = static_cast<int64_t>(loss.size());
+    for (int64_t k = 0; k < chunks && !dw.empty(); ++k) {
+      for (int64_t e = 0; e < 4 * Cin * 16; ++e) dw_out[e] += dw[k * 4 * Cin * 16 + e];
+      for (int64_t e = 0; e < 16; ++e) db_out[e] += db[k * 16 + e];
+      for (int64_t e = 0; e < 16 && !dn.empty(); ++e) {
+        dnw_out[e] += dn[k * 32 + e];
+        dnb_out[e] += dn[k * 32 + 16 + e];
+      }
+    }
+  }
+};
+
 template <typename T, bool GRAD>
 void run(const T* x, const float* wk, const float* b16, const float* t, T* dx, float gscale,
          const Shape& s, double* loss, std::vector<double>& dw, std::vector<double>& db,
@@ -324,9 +354,7 @@ void run(const T* x, const float* wk, const float* b16, const float* t, T* dx, f
       for (int64_t o = 0; o < 16; ++o) wt[(tap * 16 + o) * Cin + c] = wk[(tap * Cin + c) * 16 + o];
   const __m512 bias = _mm512_loadu_ps(b16);
   const int64_t chunks = (s.N + kChunk - 1) / kChunk;
-  std::vector<double> part_loss(chunks, 0.0);
-  std::vector<double> part_dw(GRAD ? chunks * 4 * Cin * 16 : 0, 0.0), part_db(GRAD ? chunks * 16 : 0, 0.0);
-  std::vector<double> part_dn(GRAD && norm ? chunks * 32 : 0, 0.0);  // [chunk, (w, b), 16]
+  Partials part(chunks, Cin, GRAD, norm);
   at::parallel_for(0, chunks, 1, [&](int64_t kb, int64_t ke) {
     std::vector<float> xp((s.H + 2) * s.Wp() * Cin), G(GRAD ? P * Q * 16 : 0);
     std::vector<float> stats(norm ? 2 * s.H * s.W : 0), dxb(GRAD && norm ? s.H * s.W * 16 : 0);
@@ -347,7 +375,7 @@ void run(const T* x, const float* wk, const float* b16, const float* t, T* dx, f
           lsum += row;
         }
         if constexpr (GRAD) {
-          dw_image(xp.data(), G.data(), part_dw.data() + k * 4 * Cin * 16, part_db.data() + k * 16, s);
+          dw_image(xp.data(), G.data(), part.dw_at(k), part.db_at(k), s);
           T* dxn = dx + n * s.H * s.W * Cin;
           auto dx_rows = [&](auto* out) {
             for (int64_t r = 0; r < s.H; ++r)
@@ -360,28 +388,16 @@ void run(const T* x, const float* wk, const float* b16, const float* t, T* dx, f
           if (norm) {  // x's gradient stays in the thread's buffer; the norm's backward writes dy
             dx_rows(dxb.data());
             norm_backward_image(xn, dxb.data(), stats.data(), stats.data() + s.H * s.W, dxn,
-                                part_dn.data() + k * 32, part_dn.data() + k * 32 + 16, nm, s);
+                                part.dnw_at(k), part.dnb_at(k), nm, s);
           } else {
             dx_rows(dxn);
           }
         }
       }
-      part_loss[k] = lsum;
+      part.loss[k] = lsum;
     }
   });
-  *loss = 0.0;
-  for (int64_t k = 0; k < chunks; ++k) *loss += part_loss[k];
-  if constexpr (GRAD) {
-    for (int64_t k = 0; k < chunks; ++k) {
-      for (int64_t e = 0; e < 4 * Cin * 16; ++e) dw[e] += part_dw[k * 4 * Cin * 16 + e];
-      for (int64_t e = 0; e < 16; ++e) db[e] += part_db[k * 16 + e];
-      if (norm)
-        for (int64_t e = 0; e < 16; ++e) {
-          dnw[e] += part_dn[k * 32 + e];
-          dnb[e] += part_dn[k * 32 + 16 + e];
-        }
-    }
-  }
+  part.reduce(loss, dw, db, dnw, dnb);
 }
 
 // x [N, Cin, H, W] channels-last float / bf16 (Cin a multiple of 16); wk [4, Cin, 16] fp32
@@ -433,9 +449,7 @@ void run_amx(const c10::BFloat16* x, const float* wk, const float* b16, const fl
   const __m512 bias = _mm512_loadu_ps(b16);
   const int64_t chunks = (s.N + kChunk - 1) / kChunk;
   const int64_t ptiles = (Q + 15) / 16, xtiles = (s.W + 15) / 16;
-  std::vector<double> part_loss(chunks, 0.0);
-  std::vector<double> part_dw(GRAD ? chunks * 4 * Cin * 16 : 0, 0.0), part_db(GRAD ? chunks * 16 : 0, 0.0);
-  std::vector<double> part_dn(GRAD && norm ? chunks * 32 : 0, 0.0);
+  Partials part(chunks, Cin, GRAD, norm);
   at::parallel_for(0, chunks, 1, [&](int64_t kb, int64_t ke) {
     TileConfig cfg;
     for (int i = 0; i < 7; ++i) {
@@ -496,7 +510,7 @@ void run_amx(const c10::BFloat16* x, const float* wk, const float* b16, const fl
           lsum += _mm512_reduce_add_ps(sq);
         }
         if constexpr (GRAD) {
-          dw_image(xp.data(), G.data(), part_dw.data() + k * 4 * Cin * 16, part_db.data() + k * 16, s);
+          dw_image(xp.data(), G.data(), part.dw_at(k), part.db_at(k), s);
           for (int64_t r = 0; r < s.H; ++r)
             for (int64_t xt = 0; xt < xtiles; ++xt) {
               const int64_t s0 = xt * 16;
@@ -516,27 +530,14 @@ void run_amx(const c10::BFloat16* x, const float* wk, const float* b16, const fl
             }
           if (norm)
             norm_backward_image(xn, dxb.data(), stats.data(), stats.data() + s.H * s.W,
-                                dx + n * s.H * s.W * Cin, part_dn.data() + k * 32,
-                                part_dn.data() + k * 32 + 16, nm, s);
+                                dx + n * s.H * s.W * Cin, part.dnw_at(k), part.dnb_at(k), nm, s);
         }
       }
-      part_loss[k] = lsum;
+      part.loss[k] = lsum;
     }
     _tile_release();
   });
-  *loss = 0.0;
-  for (int64_t k = 0; k < chunks; ++k) *loss += part_loss[k];
-  if constexpr (GRAD) {
-    for (int64_t k = 0; k < chunks; ++k) {
-      for (int64_t e = 0; e < 4 * Cin * 16; ++e) dw[e] += part_dw[k * 4 * Cin * 16 + e];
-      for (int64_t e = 0; e < 16; ++e) db[e] += part_db[k * 16 + e];
-      if (norm)
-        for (int64_t e = 0; e < 16; ++e) {
-          dnw[e] += part_dn[k * 32 + e];
-          dnb[e] += part_dn[k * 32 + 16 + e];
-        }
-    }
-  }
+  part.reduce(loss, dw, db, dnw, dnb);
 }
 #endif  // AMX
 

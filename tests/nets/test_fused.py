@@ -566,8 +566,10 @@ def test_unimix_cdf_onehot_is_the_atens_sample(dtype, shape):
 )
 @pytest.mark.parametrize("shape", [(300, 32, 32), (40, 16, 48), (9, 48, 16)])
 def test_unimix_cdf_onehot_simd_transpose_gives_the_same_bits(shape, scalar_loops):
-    """The 16 x 16 block transpose (S, K multiples of 16) only moves values: the samples and
-    buffers are those of the scalar loops, bit for bit."""
+    """S, K multiples of 16 (unimix_cdf_rows_simd: block transposes, register CDF): the samples
+    and buffers are the generic function's, bit for bit, in these shapes. The exp and sum
+    loops are the same source in both; should a compiler vectorise them differently, this
+    test is where it shows (the KeyDoor test's debug shapes run the generic function)."""
     torch.manual_seed(8)
     N, S, K = shape
     logits, noise = torch.randn(N, S, K) * 2, torch.rand(N, S)

@@ -614,6 +614,65 @@ void unimix_cdf_rows(const T* __restrict__ logits, const float* __restrict__ noi
     std::vector<float> q(S * K), qt(K * S);
     std::vector<double> acc(S);
     std::vector<int32_t> count(S);
+    const float mix = unimix / static_cast<float>(K), keep = 1.0f - unimix;
+    for (int64_t n = begin; n < end; ++n) {
+      for (int64_t s = 0; s < S; ++s) {
+        const T* __restrict__ l = logits + (n * S + s) * K;
+        float* __restrict__ e = q.data() + s * K;
+        float m = -INFINITY;
+        for (int64_t k = 0; k < K; ++k) m = std::max(m, static_cast<float>(l[k]));
+        float sum = 0.0f;
+        for (int64_t k = 0; k < K; ++k) {
+          e[k] = std::exp(static_cast<float>(l[k]) - m);
+          sum += e[k];
+        }
+        const float inv = 1.0f / sum;
+        for (int64_t k = 0; k < K; ++k) e[k] = mix + keep * (e[k] * inv);
+      }
+      for (int64_t s = 0; s < S; ++s)
+        for (int64_t k = 0; k < K; ++k) qt[k * S + s] = q[s * K + k];
+      const float* __restrict__ u = noise + n * S;
+      double* __restrict__ a = acc.data();
+      int32_t* __restrict__ c = count.data();
+      for (int64_t s = 0; s < S; ++s) {
+        a[s] = 0.0;
+        c[s] = 0;
+      }
+      for (int64_t k = 0; k < K; ++k) {
+        const float* __restrict__ col = qt.data() + k * S;
+        for (int64_t s = 0; s < S; ++s) {
+          a[s] += static_cast<double>(col[s]);
+          c[s] += static_cast<float>(a[s]) <= u[s] ? 1 : 0;
+        }
+      }
+      float* __restrict__ row = onehot + n * ostride;
+      std::fill(row, row + S * K, 0.0f);
+      for (int64_t s = 0; s < S; ++s) {
+        const int64_t k = std::min<int64_t>(c[s], K - 1);
+        row[s * K + k] = 1.0f;
+        index[n * S + s] = s * K + k;
+      }
+    }
+  });
+}
+
+#ifdef S2HWM_AVX512
+// unimix_cdf_rows for S and K multiples of 16 (the cpu and paper presets): the transpose as
+// 16 x 16 blocks, the CDF's double accumulators in registers, the S reciprocals as one vector
+// loop after the sums. The same maths; the bits of the probabilities can differ from the
+// generic function's, because GCC's -ffast-math vectorisation of the shared exp and sum loops
+// depends on the function around them (an edit to the generic function's body changed the
+// KeyDoor test's trajectory this way: bench/README.md, Session 10). Hence a separate function,
+// and the generic one left as it was.
+template <typename T>
+void unimix_cdf_rows_simd(const T* __restrict__ logits, const float* __restrict__ noise, float unimix,
+                     float* __restrict__ onehot, int64_t ostride, int64_t* __restrict__ index,
+                     int64_t N, int64_t S, int64_t K) {
+  at::parallel_for(0, N, 16, [&](int64_t begin, int64_t end) {
+    // q [S, K] -> transposed [K, S]: the cumulative sums then run along k for all S latents at
+    // once (vectorised over s) instead of one dependent chain of double additions per latent
+    std::vector<float> q(S * K), qt(K * S);
+    std::vector<int32_t> count(S);
     std::vector<float> inv(S);
     const float mix = unimix / static_cast<float>(K), keep = 1.0f - unimix;
     for (int64_t n = begin; n < end; ++n) {
@@ -637,47 +696,23 @@ void unimix_cdf_rows(const T* __restrict__ logits, const float* __restrict__ noi
         const float r = inv[s];
         for (int64_t k = 0; k < K; ++k) e[k] = mix + keep * (e[k] * r);
       }
-#ifdef S2HWM_AVX512
-      if (g_simd && S % 16 == 0 && K % 16 == 0) {  // 16 x 16 blocks (the scalar strided
-        for (int64_t s = 0; s < S; s += 16)        // stores were ~40% of this kernel)
-          for (int64_t k = 0; k < K; k += 16)
-            s2hwm_avx512::transpose16(q.data() + s * K + k, K, qt.data() + k * S + s, S);
-      } else
-#endif
-      for (int64_t s = 0; s < S; ++s)
-        for (int64_t k = 0; k < K; ++k) qt[k * S + s] = q[s * K + k];
+      for (int64_t s = 0; s < S; s += 16)  // 16 x 16 blocks (the scalar strided stores were
+        for (int64_t k = 0; k < K; k += 16)  // ~40% of the kernel)
+          s2hwm_avx512::transpose16(q.data() + s * K + k, K, qt.data() + k * S + s, S);
       const float* __restrict__ u = noise + n * S;
-      double* __restrict__ a = acc.data();
       int32_t* __restrict__ c = count.data();
-#ifdef S2HWM_AVX512
-      if (g_simd && S % 16 == 0 && K % 16 == 0) {  // the same sums, accumulators in registers
-        for (int64_t s = 0; s < S; s += 16) {     // (through memory, the chain of double adds
-          __m512d lo = _mm512_setzero_pd(), hi = _mm512_setzero_pd();  // waited on stores)
-          __m512i cnt = _mm512_setzero_si512();
-          const __m512 us = _mm512_loadu_ps(u + s);
-          for (int64_t k = 0; k < K; ++k) {
-            const __m512 q16 = _mm512_loadu_ps(qt.data() + k * S + s);
-            lo = _mm512_add_pd(lo, _mm512_cvtps_pd(_mm512_castps512_ps256(q16)));
-            hi = _mm512_add_pd(hi, _mm512_cvtps_pd(_mm256_castpd_ps(_mm512_extractf64x4_pd(_mm512_castps_pd(q16), 1))));
-            const __m512 f = _mm512_insertf32x8(_mm512_castps256_ps512(_mm512_cvtpd_ps(lo)), _mm512_cvtpd_ps(hi), 1);
-            cnt = _mm512_mask_add_epi32(cnt, _mm512_cmp_ps_mask(f, us, _CMP_LE_OQ), cnt, _mm512_set1_epi32(1));
-          }
-          _mm512_storeu_si512(c + s, cnt);
+      for (int64_t s = 0; s < S; s += 16) {  // the CDF's accumulators in registers
+        __m512d lo = _mm512_setzero_pd(), hi = _mm512_setzero_pd();
+        __m512i cnt = _mm512_setzero_si512();
+        const __m512 us = _mm512_loadu_ps(u + s);
+        for (int64_t k = 0; k < K; ++k) {
+          const __m512 q16 = _mm512_loadu_ps(qt.data() + k * S + s);
+          lo = _mm512_add_pd(lo, _mm512_cvtps_pd(_mm512_castps512_ps256(q16)));
+          hi = _mm512_add_pd(hi, _mm512_cvtps_pd(_mm256_castpd_ps(_mm512_extractf64x4_pd(_mm512_castps_pd(q16), 1))));
+          const __m512 f = _mm512_insertf32x8(_mm512_castps256_ps512(_mm512_cvtpd_ps(lo)), _mm512_cvtpd_ps(hi), 1);
+          cnt = _mm512_mask_add_epi32(cnt, _mm512_cmp_ps_mask(f, us, _CMP_LE_OQ), cnt, _mm512_set1_epi32(1));
         }
-      } else
-#endif
-      {
-      for (int64_t s = 0; s < S; ++s) {
-        a[s] = 0.0;
-        c[s] = 0;
-      }
-      for (int64_t k = 0; k < K; ++k) {
-        const float* __restrict__ col = qt.data() + k * S;
-        for (int64_t s = 0; s < S; ++s) {
-          a[s] += static_cast<double>(col[s]);
-          c[s] += static_cast<float>(a[s]) <= u[s] ? 1 : 0;
-        }
-      }
+        _mm512_storeu_si512(c + s, cnt);
       }
       float* __restrict__ row = onehot + n * ostride;
       std::fill(row, row + S * K, 0.0f);
@@ -689,6 +724,8 @@ void unimix_cdf_rows(const T* __restrict__ logits, const float* __restrict__ noi
     }
   });
 }
+
+#endif
 
 void unimix_cdf_onehot(torch::Tensor logits, torch::Tensor noise, double unimix,
                        torch::Tensor onehot, torch::Tensor index) {
@@ -705,6 +742,19 @@ void unimix_cdf_onehot(torch::Tensor logits, torch::Tensor noise, double unimix,
   TORCH_CHECK(index.scalar_type() == at::kLong && index.is_contiguous() && index.dim() == 2 &&
                   index.size(0) == N && index.size(1) == S,
               "index: contiguous int64 [N, S]");
+#ifdef S2HWM_AVX512
+  if (g_simd && S % 16 == 0 && K % 16 == 0) {
+    if (logits.scalar_type() == at::kFloat)
+      unimix_cdf_rows_simd<float>(logits.data_ptr<float>(), noise.data_ptr<float>(),
+                                  static_cast<float>(unimix), onehot.data_ptr<float>(),
+                                  onehot.stride(0), index.data_ptr<int64_t>(), N, S, K);
+    else
+      unimix_cdf_rows_simd<c10::BFloat16>(logits.data_ptr<c10::BFloat16>(), noise.data_ptr<float>(),
+                                          static_cast<float>(unimix), onehot.data_ptr<float>(),
+                                          onehot.stride(0), index.data_ptr<int64_t>(), N, S, K);
+    return;
+  }
+#endif
   if (logits.scalar_type() == at::kFloat) {
     unimix_cdf_rows<float>(logits.data_ptr<float>(), noise.data_ptr<float>(),
                            static_cast<float>(unimix), onehot.data_ptr<float>(), onehot.stride(0),

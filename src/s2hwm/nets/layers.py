@@ -675,16 +675,16 @@ class ConvDecoder(nn.Module):
         `fused.phase_sse_applies`: an AVX-512 CPU, a multiple of 16 channels in, <= 4 image
         channels) the last layer, the loss and their gradients run as one kernel
         (`fused.phase_conv_sse`: neither the phases nor their gradient is written to
-        memory), at depth 16 with the
-        LayerNorm + SiLU before it (neither its output nor its gradient is written either).
-        Same maths, float rounding aside. CPU only: callers check `fused.can_fuse_phases(target)`.
-        feat [N, F], target [N, C, 64, 64] -> []"""
+        memory), with 16 channels in also the LayerNorm + SiLU before it (neither its output
+        nor its gradient is written either). Same maths, float rounding aside. CPU only:
+        callers check `fused.can_fuse_phases(target)`. feat [N, F], target [N, C, 64, 64] -> []
+        """
         dc, n = self.deconvs[3], feat.shape[0]
         if not fuse or dc.bias is None:
             return fused.squared_error_phases(self.phases(feat, onehot), target) / n
         w, b = phase_weight(dc.weight), dc.bias.repeat(4)
         last = self.norms[2].norm
-        if last.kind == "layer" and self.act_name == "silu" and self.depth == 16:
+        if last.kind == "layer" and self.act_name == "silu":
             y = self._hidden(feat, onehot, last_norm=False)  # the norm runs in the kernel
             if fused.phase_sse_applies(y, target, norm=True):
                 norm = (last.weight, last.bias, last.eps)

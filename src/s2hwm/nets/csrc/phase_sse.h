@@ -92,6 +92,10 @@ struct Lanes {
     const __m512 r1 = i >= 1 ? _mm512_maskz_loadu_ps(cols, p - 2 * W * C) : _mm512_setzero_ps();
     return _mm512_permutex2var_ps(r0, perm, r1);
   }
+  // d = y - target at the lanes a pixel reads at phase position (i, j), 0 elsewhere.
+  __m512 error(__m512 y, const float* tn, int64_t i, int64_t j, int64_t H, int64_t W) const {
+    return _mm512_maskz_sub_ps(valid(i, j, H, W), y, target(tn, i, j, H, W));
+  }
 };
 
 // xp: x's image n as fp32 with a zero border. [H+2, W+2, Cin]
@@ -248,9 +252,7 @@ S2HWM_BLOCK float forward_block(const float* __restrict__ xp, const float* __res
   __m512 sq = _mm512_setzero_ps();
   for (int jj = 0; jj < J; ++jj) {
     const int64_t j = j0 + jj;
-    const __mmask16 m = L.valid(i, j, s.H, s.W);
-    const __m512 t = L.target(tn, i, j, s.H, s.W);
-    const __m512 d = _mm512_maskz_sub_ps(m, acc[jj], t);
+    const __m512 d = L.error(acc[jj], tn, i, j, s.H, s.W);
     sq = _mm512_fmadd_ps(d, d, sq);
     if constexpr (GRAD) _mm512_storeu_ps(G + (i * s.Q() + j) * 16, _mm512_mul_ps(d, _mm512_set1_ps(gscale)));
   }
@@ -494,9 +496,8 @@ void run_amx(const c10::BFloat16* x, const float* wk, const float* b16, const fl
             _tile_stored(0, C, 64);
             for (int64_t jj = 0; jj < std::min<int64_t>(16, Q - j0); ++jj) {
               const int64_t j = j0 + jj;
-              const __mmask16 m = L.valid(i, j, s.H, s.W);
               const __m512 y = _mm512_add_ps(_mm512_load_ps(C + jj * 16), bias);
-              const __m512 d = _mm512_maskz_sub_ps(m, y, L.target(tn, i, j, s.H, s.W));
+              const __m512 d = L.error(y, tn, i, j, s.H, s.W);
               sq = _mm512_fmadd_ps(d, d, sq);
               if constexpr (GRAD) {
                 const __m512 g = _mm512_mul_ps(d, _mm512_set1_ps(gscale));

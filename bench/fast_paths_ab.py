@@ -50,6 +50,8 @@ The paths (all on by default in the package):
 - deconv16 (session 10): fp32: the k4 s2 p1 transposed conv to 16 channels (the decoder's
   32 -> 16 layer, the encoder's 16 -> 32 conv's input gradient) by an AVX-512 kernel
   (nets/deconv16.py) vs oneDNN;
+- deconv_amx (session 11): bf16: the conv stacks' transposed convs (the decoder's forward,
+  the encoder's input gradients) as AMX tile GEMMs (nets/deconv_amx.py) vs oneDNN;
 - fp32_norms (session 9): fp32 LayerNorm + SiLU of the flat actor-critic's loss and
   imagination (>= 1024 rows) as the fused kernel (layers.fused_fp32_norms) vs ATen's two ops.
 Not switchable here (no alternative code path kept): the posterior loop's row loops (its
@@ -73,7 +75,7 @@ import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from s2hwm.agents import flat, make_agent  # noqa: E402
-from s2hwm.nets import deconv16, fused, layers, patch_grad  # noqa: E402
+from s2hwm.nets import deconv16, deconv_amx, fused, layers, patch_grad  # noqa: E402
 from s2hwm.world_model import heads, observe_loop  # noqa: E402
 from s2hwm.world_model.world_model import WorldModel  # noqa: E402
 from train_throughput import bench_config, make_batch  # noqa: E402
@@ -95,6 +97,7 @@ ON = {
     "heads_onehot": (heads, "HEADS_ONEHOT", True),
     "phase_sse": (heads, "PHASE_SSE", True),
     "deconv16": (deconv16, "ENABLED", True),
+    "deconv_amx": (deconv_amx, "ENABLED", True),
 }
 OFF = {
     "norm_act": 10**12,
@@ -113,6 +116,7 @@ OFF = {
     "heads_onehot": False,
     "phase_sse": False,
     "deconv16": False,
+    "deconv_amx": False,
 }
 
 

@@ -4,7 +4,7 @@ import pytest
 import torch
 import torch.nn.functional as F
 
-from s2hwm.nets import patch_grad
+from s2hwm.nets import deconv_amx, patch_grad
 from s2hwm.nets.layers import ConvDecoder, ConvEncoder
 
 
@@ -32,8 +32,15 @@ def test_patches_kernel_is_the_strided_view(dtype, shape, monkeypatch):
     assert torch.equal(got, want)
 
 
+@pytest.mark.parametrize("amx", [False, True])
 @pytest.mark.parametrize("transposed", [False, True])
-def test_same_output_and_gradients_as_onednn_under_bf16(transposed):
+def test_same_output_and_gradients_as_onednn_under_bf16(transposed, amx, monkeypatch):
+    """amx False: the forward and input gradient are oneDNN's own; amx True (where the AMX
+    kernel runs): its transposed side (the decoder's forward, the encoder's input gradient) is
+    nets/deconv_amx's kernel, the same bf16 roundings of sums in another order."""
+    if amx and not deconv_amx.kernel_supports(16, 16):
+        pytest.skip("AMX kernel not built or AMX not granted")
+    monkeypatch.setattr(deconv_amx, "ENABLED", amx)
     torch.manual_seed(1)
     i, o, h = (128, 64, 4) if transposed else (64, 128, 8)
     x0 = torch.randn(6, i, h, h).contiguous(memory_format=torch.channels_last)
@@ -51,8 +58,17 @@ def test_same_output_and_gradients_as_onednn_under_bf16(transposed):
         out.append((y.detach().float(), x.grad, w.grad))
     (y_p, gx_p, gw_p), (y_r, gx_r, gw_r) = out
     assert y_p.shape == y_r.shape
-    torch.testing.assert_close(y_p, y_r, rtol=0, atol=0)  # the same oneDNN forward
-    torch.testing.assert_close(gx_p, gx_r, rtol=0, atol=0)  # the same oneDNN input gradient
+    if amx:  # bf16 outputs one rounding step apart at most, in a few elements
+        kernel_side, other = (y_p, y_r) if transposed else (gx_p, gx_r)
+        assert ((kernel_side - other).abs() <= other.abs() * 2.0**-7 + 1e-6).all()
+        assert ((kernel_side != other).float().mean() < 0.01).item()
+        if transposed:  # oneDNN's input gradient, of an upstream 2 y a few roundings apart
+            assert ((gx_p - gx_r).norm() / gx_r.norm()).item() < 1e-3
+        else:
+            torch.testing.assert_close(y_p, y_r, rtol=0, atol=0)  # oneDNN's forward
+    else:
+        torch.testing.assert_close(y_p, y_r, rtol=0, atol=0)  # the same oneDNN forward
+        torch.testing.assert_close(gx_p, gx_r, rtol=0, atol=0)  # the same oneDNN input gradient
     assert gw_p.dtype == torch.float32
     assert ((gw_p - gw_r).norm() / gw_r.norm()).item() < 1e-4  # fp32 sums, one bf16 rounding
 

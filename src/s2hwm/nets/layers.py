@@ -18,7 +18,7 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
-from s2hwm.nets import deconv16, fused, patch_grad
+from s2hwm.nets import deconv16, deconv_amx, fused, patch_grad
 from s2hwm.nets.fused import layer_norm_act, onehot_weight_grad
 
 
@@ -574,6 +574,12 @@ class ConvEncoder(nn.Module):
                 y = patch_grad.conv(x, conv.weight, transposed=False)
             elif conv.bias is None and deconv16.applies(x, conv.weight, conv.in_channels):
                 y = deconv16.conv(x, conv.weight)  # fp32, 16 channels in: kernel input grad
+            elif (
+                i > 0
+                and conv.bias is None
+                and deconv_amx.applies(x, conv.out_channels, conv.in_channels)
+            ):
+                y = deconv_amx.conv(x, conv.weight)  # bf16: AMX kernel input grad
             else:
                 y = conv(x)
             x = norm.norm_act(y, self.act_name)
@@ -716,6 +722,8 @@ class ConvDecoder(nn.Module):
                 y = patch_grad.conv(x, dc.weight, transposed=True)
             elif dc.bias is None and deconv16.applies(x, dc.weight, dc.out_channels):
                 y = deconv16.conv_transpose(x, dc.weight)  # fp32, to 16 channels: the kernel
+            elif dc.bias is None and deconv_amx.applies(x, dc.in_channels, dc.out_channels):
+                y = deconv_amx.conv_transpose(x, dc.weight)  # bf16: AMX kernel
             else:
                 y = dc(x)
             if i == 2 and not last_norm:

@@ -7,7 +7,8 @@ weight gradients 27-93 ms (encoder) and 62-65 ms (decoder) vs its input gradient
 and 10-12 ms plus the weight gradient as patches^T x gradient rows 8-16 ms and 14-16 ms. The
 larger maps (16 x 16 and up) are faster in oneDNN, and fp32 gains nothing, so only these two
 layers use it, only under CPU bf16 autocast. Same maths: the same sums, fp32 accumulation in
-the GEMM (oneDNN accumulates in fp32 as well), one rounding to bf16.
+the GEMM (oneDNN accumulates in fp32 as well), one rounding to bf16. The transposed conv (the
+decoder's forward, the encoder's input gradient) runs as `deconv_amx`'s kernel where it applies.
 """
 
 from __future__ import annotations
@@ -16,7 +17,7 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor
 
-from s2hwm.nets import fused
+from s2hwm.nets import deconv_amx, fused
 
 
 def patches(x: Tensor) -> Tensor:
@@ -55,6 +56,8 @@ class _PatchGradConv(torch.autograd.Function):
         ctx.save_for_backward(x, weight)
         ctx.transposed = transposed
         if transposed:
+            if deconv_amx.applies(x, weight.shape[0], weight.shape[1]):
+                return fused.extension().deconv_amx(x, weight)  # AMX tiles (nets/deconv_amx)
             return F.conv_transpose2d(x, weight, None, 2, 1)
         return F.conv2d(x, weight, None, 2, 1)
 
@@ -64,7 +67,13 @@ class _PatchGradConv(torch.autograd.Function):
         x, weight = ctx.saved_tensors
         g = g.to(x.dtype).contiguous(memory_format=torch.channels_last)
         gx = None
-        if ctx.needs_input_grad[0]:
+        if (
+            ctx.needs_input_grad[0]
+            and not ctx.transposed
+            and deconv_amx.applies(g, weight.shape[0], weight.shape[1])
+        ):  # the conv's input gradient is a transposed conv: AMX tiles (nets/deconv_amx)
+            gx = fused.extension().deconv_amx(g, weight)
+        elif ctx.needs_input_grad[0]:
             gx = torch.ops.aten.convolution_backward(
                 g,
                 x,

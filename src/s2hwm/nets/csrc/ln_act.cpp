@@ -907,6 +907,7 @@ inline void ln_forward_rows(const float* x, const float* w, const float* b, floa
 #include "posterior_loop.h"
 #include "phase_sse.h"
 #include "deconv.h"
+#include "deconv_amx.h"
 
 // pre[n, g 3d + j] = gx[n, g 3d + j] + rec[g, n, j] in fp32, the sum rounded to T first (as
 // ATen's add of two T tensors); rec in the block-major layout of the block product (bmm).
@@ -1053,6 +1054,10 @@ PYBIND11_MODULE(TORCH_EXTENSION_NAME, m) {
   m.def("phase_sse", &s2hwm_phase::phase_sse, "decoder phase conv + squared error, with its gradients");
   m.def("deconv16", &s2hwm_deconv::deconv16, "k4 s2 p1 transposed conv to 16 channels, fp32");
   m.def("set_amx", [](bool on) { s2hwm_phase::g_amx = on; }, "phase_sse: AMX tiles for bf16 (where compiled)");
+#ifdef S2HWM_DECONV_AMX
+  m.def("deconv_amx", &s2hwm_deconv_amx::deconv_amx, "k4 s2 p1 transposed conv, bf16 AMX tiles");
+  m.def("deconv_amx_supports", &s2hwm_deconv_amx::supports, "whether deconv_amx runs these sizes");
+#endif
 #if defined(__AMX_TILE__) && defined(__AMX_BF16__)
   m.attr("has_amx") = true;
 #else

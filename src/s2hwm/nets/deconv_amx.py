@@ -1,0 +1,110 @@
+"""The k4 s2 p1 transposed conv in bf16 by AMX tile products (CPU, bf16 autocast).
+
+oneDNN runs the conv stacks' transposed convs (the image decoder's 128 -> 64 -> 32 -> 16
+channel layers, and as the same op the input gradients of the encoder's 16 -> 32 -> 64 -> 128
+convs) with its strided kernel, at about half the speed of its forward conv of the same FLOPs.
+`csrc/deconv_amx.h` computes the four output phases as tile GEMMs straight from the padded
+channels-last input: 1024 images, 2 threads, 3.1 / 2.7 / 3.3 ms against oneDNN's 5.9 / 5.9 /
+8.7 ms (bench/README.md, Session 11). Same maths: bf16 products summed in fp32, one rounding
+to bf16 (oneDNN's bf16 conv does the same, its sums in another order). The forward convs and
+the weight gradients stay with oneDNN.
+"""
+
+from __future__ import annotations
+
+import torch
+import torch.nn.functional as F
+from torch import Tensor
+
+from s2hwm.nets import fused
+
+# Switchable for benchmarks and tests (bench/fast_paths_ab.py: deconv_amx).
+ENABLED = True
+
+
+def applies(x: Tensor, in_channels: int, out_channels: int) -> bool:
+    """CPU bf16 autocast (or bf16 x) with an AMX build, and sizes the kernel runs: the
+    transposed side's in_channels a multiple of 16, out_channels 16 or a multiple of 32."""
+    if not ENABLED or x.device.type != "cpu" or torch.compiler.is_compiling():
+        return False
+    if torch.is_autocast_enabled("cpu"):
+        if torch.get_autocast_dtype("cpu") != torch.bfloat16:
+            return False
+    elif x.dtype != torch.bfloat16:
+        return False
+    return kernel_supports(in_channels, out_channels)
+
+
+def kernel_supports(in_channels: int, out_channels: int) -> bool:
+    """Whether the extension has the kernel (an AMX build, AMX granted) for these channels."""
+    ext = fused.extension()
+    if ext is None or not hasattr(ext, "deconv_amx"):
+        return False
+    return bool(ext.deconv_amx_supports(in_channels, out_channels))
+
+
+def _weight_grad(g: Tensor, x: Tensor, weight: Tensor, is_transposed: bool) -> Tensor:
+    return torch.ops.aten.convolution_backward(
+        g, x, weight, None, [2, 2], [1, 1], [1, 1], is_transposed, [0, 0], 1, [False, True, False]
+    )[1]
+
+
+class _Deconv(torch.autograd.Function):
+    """conv_transpose2d(x, weight, None, 2, 1) in bf16: forward by the kernel, backward
+    (a forward conv and the weight gradient) by oneDNN."""
+
+    @staticmethod
+    def forward(ctx, x: Tensor, weight: Tensor) -> Tensor:
+        ctx.save_for_backward(x, weight)
+        return fused.extension().deconv_amx(x, weight)
+
+    @staticmethod
+    @torch.autograd.function.once_differentiable
+    def backward(ctx, g: Tensor):
+        x, weight = ctx.saved_tensors
+        g = g.to(x.dtype).contiguous(memory_format=torch.channels_last)
+        gx = F.conv2d(g, weight, None, 2, 1) if ctx.needs_input_grad[0] else None
+        gw = _weight_grad(g, x, weight, True) if ctx.needs_input_grad[1] else None
+        return gx, gw
+
+
+class _Conv(torch.autograd.Function):
+    """conv2d(x, weight, None, 2, 1) in bf16: forward and weight gradient by oneDNN, the
+    input gradient (a transposed conv) by the kernel."""
+
+    @staticmethod
+    def forward(ctx, x: Tensor, weight: Tensor) -> Tensor:
+        ctx.save_for_backward(x, weight)
+        return F.conv2d(x, weight, None, 2, 1)
+
+    @staticmethod
+    @torch.autograd.function.once_differentiable
+    def backward(ctx, g: Tensor):
+        x, weight = ctx.saved_tensors
+        g = g.to(x.dtype).contiguous(memory_format=torch.channels_last)
+        gx = fused.extension().deconv_amx(g, weight) if ctx.needs_input_grad[0] else None
+        gw = _weight_grad(g, x, weight, False) if ctx.needs_input_grad[1] else None
+        return gx, gw
+
+
+def _bf16(x: Tensor, weight: Tensor) -> tuple[Tensor, Tensor]:
+    return x.to(torch.bfloat16).contiguous(memory_format=torch.channels_last), weight.to(
+        torch.bfloat16
+    )
+
+
+def conv_transpose(x: Tensor, weight: Tensor) -> Tensor:
+    """conv_transpose2d(x, weight, None, 2, 1) for weight [C, O, 4, 4] in bf16 (callers check
+    `applies(x, C, O)`). [N, C, H, W] -> [N, O, 2H, 2W] bf16 channels-last"""
+    x, w = _bf16(x, weight)
+    with torch.autocast("cpu", enabled=False):
+        return _Deconv.apply(x, w)
+
+
+def conv(x: Tensor, weight: Tensor) -> Tensor:
+    """conv2d(x, weight, None, 2, 1) for weight [O, C, 4, 4] in bf16, its input gradient by
+    the kernel (callers check `applies(x, O, C)`: the transposed op maps O channels to C).
+    [N, C, H, W] -> [N, O, H/2, W/2] bf16 channels-last"""
+    x, w = _bf16(x, weight)
+    with torch.autocast("cpu", enabled=False):
+        return _Conv.apply(x, w)

@@ -7,10 +7,10 @@
 // Computed as four output phases (a, b): output pixel (2i + a, 2j + b), (i, j) in [0, H) x
 // [0, W), sums the 2 x 2 window of the 1-padded input at rows i + a + dy, columns j + b + dx
 // (dy, dx in {0, 1}) through kernel tap (3 - a - 2 dy, 3 - b - 2 dx). Per phase that is the
-// GEMM [H W positions, K = 4 Cin (dy, dx, c)] x [K, Cout]: 16 positions are one A tile row
-// block (their K values contiguous in the padded channels-last image where 16 positions lie
-// in one row, else gathered into a small panel), Cout / 16 accumulator tiles, the weights as
-// VNNI-paired B tiles. TDPBF16PS multiplies bf16 pairs and sums in fp32; one rounding to bf16
+// GEMM [H W positions, K = 4 Cin (dy, dx, c)] x [K, Cout], its A tiles read straight from the
+// padded channels-last images (see run), Cout / 16 accumulator tiles, the weights as
+// VNNI-paired B tiles; both column phases' outputs are written side by side as whole 64-byte
+// lines with streaming stores. TDPBF16PS multiplies bf16 pairs and sums in fp32; one rounding to bf16
 // at the store (oneDNN's bf16 conv computes the same, its sums in another order).
 #pragma once
 
@@ -28,10 +28,10 @@
 #define S2HWM_DECONV_AMX 1
 namespace s2hwm_deconv_amx {
 
-// Tile registers: accumulators 0-3, A and B in 4-7; a group is NR row blocks x NC column
+// Tile registers: accumulators 0-3, A and B in 4-7; a group is NR blocks x NC column
 // tiles (NR NC = 4 accumulators). Tiles are not renamed: a load waits for the products that
 // read the register's last value, so consecutive loads go to alternating registers. One
-// column tile (4 x 1): A in 4 / 6 by row block, B in 5 / 7 by chunk. Two (2 x 2): A in 4 / 6,
+// column tile (4 x 1): A in 4 / 6 by block, B in 5 / 7 by chunk. Two (2 x 2): A in 4 / 6,
 // B in 5 / 7, products in the order (0, 0), (1, 0), (0, 1), (1, 1), so that the next chunk's
 // first loads wait only for the second and third product. The tile macros stringify their
 // register arguments: literal numbers only, hence the ladders.
@@ -85,16 +85,16 @@ inline void store(float* p, int64_t stride) {
   else _tile_stored(3, p, stride);
 }
 
-// Row block r's A tiles: 16 rows of the padded image, Cin apart (16 neighbouring positions;
-// 2 Cin contiguous values per window row).
+// Block r's A tiles: 16 rows of the padded images at one stride (2 Cin contiguous values per
+// window row).
 struct ASource {
   const uint16_t* base[4];  // block r's window row dy = 0
-  int64_t stride;           // tile row stride in bytes (2 Cin)
+  int64_t stride;           // tile row stride in bytes
   int64_t dy_step;          // elements from window row dy = 0 to dy = 1
   int64_t per_dy;           // K chunks per window row
 };
 
-// One K chunk of a group with one column tile: B (register BR) x the NR row blocks' A tiles.
+// One K chunk of a group with one column tile: B (register BR) x the NR blocks' A tiles.
 template <int NR, int BR, int R = 0>
 inline void column_chunk(const ASource& a, int64_t off) {
   if constexpr (R < NR) {
@@ -115,13 +115,13 @@ inline void zero_all() {
 
 template <int NR, int NC, int I = 0>
 inline void store_all(float* c_out, int64_t Cout) {
-  if constexpr (I < NR * NC) {  // accumulator I = (row block I / NC, column tile I % NC)
+  if constexpr (I < NR * NC) {  // accumulator I = (block I / NC, column tile I % NC)
     store<I>(c_out + (I / NC) * 16 * Cout + 16 * (I % NC), Cout * 4);
     store_all<NR, NC, I + 1>(c_out, Cout);
   }
 }
 
-// NR row blocks (16 positions each) x NC column tiles (16 output channels each):
+// NR blocks (16 tile rows each) x NC column tiles (16 output channels each):
 // C = sum over the K chunks c of A(r, c) B(c, t). bt: the first column tile's B tiles
 // [chunk][16][32] (the next column tile's follow after `chunks` tiles); c_out: the group's
 // [NR 16, Cout] fp32 at its first column.
@@ -171,36 +171,31 @@ inline T* align64(T* p) {  // the first 64-byte boundary at or after p
 
 // x: N images [H, W, Cin] bf16 (channels-last); bt: the weights as B tiles
 // [phase][column tile][chunk][16 pairs][16 outputs x 2]; y: N images [2H, 2W, Cout] bf16.
-// A row block is 16 positions whose windows are Cin apart in the padded image: 16 of one row
-// where W is a multiple of 16, else 16 consecutive positions of the padded rows read as one
-// sequence (i Wp + j, Wp = W + 2), whose two padding columns per row are computed and dropped
-// (for W = 8: 5 blocks instead of 4, and no gathering copies). Images in groups of G (>= 4 row
-// blocks per phase), each padded into its own buffer; per phase the row blocks in groups of
-// 4 (one column tile) or 2 (column tile pairs), one pass over K each; the output assembled
-// in a local buffer per group and copied out whole.
+// A block is 16 tile rows at one stride: where W is a multiple of 16, 16 positions of one image
+// row (windows Cin apart); else (the 4 x 4 and 8 x 8 maps) one position in 16 images (windows
+// one padded image apart), which needs no gathering copies and computes no padding positions
+// (16 positions of the padded rows read as one sequence, the first version, computed 1.25-2x the
+// products: 5.9 -> 3.6 ms at 4 x 4, 6.1 -> 4.4 ms at 8 x 8, 1 thread). Images in groups of G,
+// each padded into its own buffer; per phase the blocks in groups of 4 (one column tile) or 2
+// (column tile pairs), one pass over K each.
 void run(const uint16_t* x, const uint16_t* bt, uint16_t* y, int64_t N, int64_t Cin,
          int64_t Cout, int64_t H, int64_t W) {
   const int64_t Wp = W + 2, K = 4 * Cin, chunks = K / 32, NT = Cout / 16, per_dy = 2 * Cin / 32;
+  const int64_t P = H * W;
+  // rows: a block is 16 positions of one image row (W a multiple of 16); else a block is one
+  // position in 16 images (G = 16 padded images, `img` apart: the tile's row stride)
   const bool rows = W % 16 == 0;
-  const int64_t blocks = rows ? H * W / 16 : (H * Wp + 15) / 16;  // row blocks per image
-  const int64_t G = std::max<int64_t>(1, 4 / blocks);
-  const int64_t slack = (16 + 2 * Wp + 2) * Cin;  // the last block's windows read past the image
-  const int64_t img = (H + 2) * Wp * Cin + slack, oimg = 4 * H * W * Cout;  // elements
-  // row r of block kb: its window's top-left in the padded image (phase (0, 0), dy = 0) and
-  // its pixel (2i, 2j) in the output image, as element offsets (-1: a padding column)
+  const int64_t blocks = rows ? P / 16 : P;  // blocks per image (rows) or per group (images)
+  const int64_t G = rows ? std::max<int64_t>(1, 4 / blocks) : 16;
+  const int64_t img = ((H + 2) * Wp * Cin + 31) / 32 * 32, oimg = 4 * P * Cout;  // elements
+  // block kb, row r (rows; images: position kb, any r): the window's top-left in the padded
+  // image (phase (0, 0), dy = 0) and the pixel (2i, 2j) in the output image, element offsets
   std::vector<int64_t> in_off(blocks * 16), out_off(blocks * 16);
   for (int64_t kb = 0; kb < blocks; ++kb)
     for (int64_t r = 0; r < 16; ++r) {
-      int64_t i, j;
-      if (rows) {
-        i = (16 * kb) / W;
-        j = (16 * kb) % W + r;
-      } else {
-        i = (16 * kb + r) / Wp;
-        j = (16 * kb + r) % Wp;
-      }
+      const int64_t p = rows ? 16 * kb + r : kb, i = p / W, j = p % W;
       in_off[kb * 16 + r] = (i * Wp + j) * Cin;
-      out_off[kb * 16 + r] = (i < H && j < W) ? (2 * i * 2 * W + 2 * j) * Cout : -1;
+      out_off[kb * 16 + r] = (2 * i * 2 * W + 2 * j) * Cout;
     }
   at::parallel_for(0, (N + G - 1) / G, 1, [&](int64_t gb, int64_t ge) {
     s2hwm_phase::TileConfig cfg;
@@ -209,7 +204,7 @@ void run(const uint16_t* x, const uint16_t* bt, uint16_t* y, int64_t N, int64_t 
       cfg.rows[i] = 16;
     }
     _tile_loadconfig(&cfg);
-    const int64_t nblk = G * blocks;  // row blocks per group and phase
+    const int64_t nblk = rows ? G * blocks : blocks;  // blocks per group and phase
     // zero borders, interiors per image; 64-byte aligned, as are all tile rows for Cin >= 32
     // (a row split over two cache lines costs ~40% in the products)
     std::vector<uint16_t> xp_mem(G * img + 32, 0);
@@ -217,7 +212,7 @@ void run(const uint16_t* x, const uint16_t* bt, uint16_t* y, int64_t N, int64_t 
     std::vector<float> c_mem(2 * nblk * 16 * Cout + 16);  // products of phases (a, 0), (a, 1)
     float* Cb[2] = {align64(c_mem.data()), align64(c_mem.data()) + nblk * 16 * Cout};
     for (int64_t g = gb; g < ge; ++g) {
-      const int64_t n0 = g * G, ng = std::min(G, N - n0), nb = ng * blocks;
+      const int64_t n0 = g * G, ng = std::min(G, N - n0), nb = rows ? ng * blocks : blocks;
       for (int64_t q = 0; q < ng; ++q)
         for (int64_t r = 0; r < H; ++r)
           std::memcpy(xp + q * img + ((r + 1) * Wp + 1) * Cin,
@@ -226,15 +221,16 @@ void run(const uint16_t* x, const uint16_t* bt, uint16_t* y, int64_t N, int64_t 
         for (int b = 0; b < 2; ++b) {
           const uint16_t* bp = bt + (2 * a + b) * NT * chunks * 512;
           const int64_t win = (a * Wp + b) * Cin;
-          const int64_t step = NT == 1 ? 4 : 2;  // row blocks per group
+          const int64_t step = NT == 1 ? 4 : 2;  // blocks per group
           for (int64_t k0 = 0; k0 < nb; k0 += step) {
             const int nr = static_cast<int>(std::min<int64_t>(step, nb - k0));
             ASource src;
-            for (int r = 0; r < nr; ++r) {  // block k: image k / blocks, block k % blocks
+            for (int r = 0; r < nr; ++r) {  // rows: block k = image k / blocks, k % blocks
               const int64_t k = k0 + r;
-              src.base[r] = xp + (k / blocks) * img + in_off[16 * (k % blocks)] + win;
+              src.base[r] = rows ? xp + (k / blocks) * img + in_off[16 * (k % blocks)] + win
+                                 : xp + in_off[16 * k] + win;
             }
-            src.stride = Cin * 2;
+            src.stride = (rows ? Cin : img) * 2;
             src.dy_step = Wp * Cin;
             src.per_dy = per_dy;
             float* co = Cb[b] + k0 * 16 * Cout;
@@ -257,13 +253,11 @@ void run(const uint16_t* x, const uint16_t* bt, uint16_t* y, int64_t N, int64_t 
         // fp32 -> bf16: output pixels (2i + a, 2j) and (2i + a, 2j + 1) side by side, 2 Cout
         // values = whole 64-byte lines, stored past the caches (the output is 8-33 MB)
         for (int64_t k = 0; k < nb; ++k) {
-          uint16_t* on = y + (n0 + k / blocks) * oimg + a * 2 * W * Cout;
-          const int64_t* oo = out_off.data() + 16 * (k % blocks);
+          const int64_t* oo = out_off.data() + 16 * (rows ? k % blocks : k);
           const float* c0 = Cb[0] + k * 16 * Cout;
           const float* c1 = Cb[1] + k * 16 * Cout;
-          for (int64_t r = 0; r < 16; ++r) {
-            if (oo[r] < 0) continue;
-            uint16_t* yo = on + oo[r];
+          for (int64_t r = 0; r < (rows ? 16 : ng); ++r) {  // images: row r = image n0 + r
+            uint16_t* yo = y + (n0 + (rows ? k / blocks : r)) * oimg + a * 2 * W * Cout + oo[r];
             if (NT == 1) {
               stream_line(yo, _mm512_load_ps(c0 + r * 16), _mm512_load_ps(c1 + r * 16));
             } else {

@@ -52,6 +52,8 @@ The paths (all on by default in the package):
   (nets/deconv16.py) vs oneDNN;
 - deconv_amx (session 11): bf16: the conv stacks' transposed convs (the decoder's forward,
   the encoder's input gradients) as AMX tile GEMMs (nets/deconv_amx.py) vs oneDNN;
+- action_sampler (session 11): the flat agents' imagination action sample as one kernel pass
+  (agents/flat.sample_action) vs unimix_probs + cdf_sample's ATen ops;
 - fp32_norms (session 9): fp32 LayerNorm + SiLU of the flat actor-critic's loss and
   imagination (>= 1024 rows) as the fused kernel (layers.fused_fp32_norms) vs ATen's two ops.
 Not switchable here (no alternative code path kept): the posterior loop's row loops (its
@@ -76,6 +78,7 @@ import torch
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from s2hwm.agents import flat, make_agent  # noqa: E402
 from s2hwm.nets import deconv16, deconv_amx, fused, layers, patch_grad  # noqa: E402
+from s2hwm.nets.distributions import cdf_sample, unimix_probs  # noqa: E402
 from s2hwm.world_model import heads, observe_loop  # noqa: E402
 from s2hwm.world_model.world_model import WorldModel  # noqa: E402
 from train_throughput import bench_config, make_batch  # noqa: E402
@@ -98,6 +101,7 @@ ON = {
     "phase_sse": (heads, "PHASE_SSE", True),
     "deconv16": (deconv16, "ENABLED", True),
     "deconv_amx": (deconv_amx, "ENABLED", True),
+    "action_sampler": (flat, "sample_action", flat.sample_action),
 }
 OFF = {
     "norm_act": 10**12,
@@ -117,6 +121,9 @@ OFF = {
     "phase_sse": False,
     "deconv16": False,
     "deconv_amx": False,
+    "action_sampler": lambda logits, unimix: cdf_sample(
+        unimix_probs(logits, unimix), torch.rand(logits.shape[0], device=logits.device)
+    ),
 }
 
 

@@ -170,3 +170,20 @@ def test_imagination_without_feature_copies_is_the_same_update(method, precision
     (m1, p1), (m2, p2) = results
     assert m1 == m2
     assert all(torch.equal(a, c) for a, c in zip(p1, p2))
+
+
+@pytest.mark.parametrize("dtype", [torch.float32, torch.bfloat16])
+def test_sample_action_is_cdf_sample_of_the_same_uniforms(dtype):
+    """The fused action sample (one kernel pass on CPU) draws the same uniforms as cdf_sample
+    and picks the same class but where a uniform falls within rounding of a CDF step."""
+    from s2hwm.agents.flat import sample_action
+    from s2hwm.nets.distributions import cdf_sample, unimix_probs
+
+    logits = (torch.randn(4096, 9, generator=torch.Generator().manual_seed(0)) * 3).to(dtype)
+    torch.manual_seed(7)
+    got = sample_action(logits, 0.01)
+    torch.manual_seed(7)
+    want = cdf_sample(unimix_probs(logits, 0.01), torch.rand(4096))
+    assert got.dtype == torch.float32 and got.shape == (4096, 9)
+    assert torch.equal(got.sum(-1), torch.ones(4096))  # one-hot rows
+    assert (got != want).any(-1).float().mean().item() < 1e-3

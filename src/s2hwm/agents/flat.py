@@ -18,6 +18,7 @@ from torch import Tensor, nn
 
 from s2hwm.agents.returns import ReturnNormalizer, discount_weights, lambda_returns
 from s2hwm.config import ActorCriticConfig, WorldModelConfig
+from s2hwm.nets import fused
 from s2hwm.nets.distributions import (
     BoundedNormal,
     OneHotCategorical,
@@ -28,6 +29,21 @@ from s2hwm.nets.distributions import (
 from s2hwm.nets.layers import MLP, autocast_input, fused_fp32_norms
 from s2hwm.world_model.heads import ScalarHead
 from s2hwm.world_model.world_model import WorldModel
+
+
+def sample_action(logits: Tensor, unimix: float) -> Tensor:
+    """One-hot cdf_sample of the unimix categorical, one uniform per row (torch.rand, as
+    `cdf_sample` draws it): logits [N, A] -> float32 one-hot [N, A], no gradient. On CPU one
+    kernel pass (`fused.unimix_cdf_onehot` with one latent of A classes) instead of ~9 ATen ops
+    per imagination step; the same maths, the CDF summed in another order (a sample can differ
+    only where a uniform falls within rounding of a CDF step)."""
+    n, k = logits.shape
+    u = torch.rand(n, device=logits.device)
+    onehot = torch.empty(n, k, device=logits.device)
+    index = torch.empty(n, 1, dtype=torch.int64, device=logits.device)
+    if fused.unimix_cdf_onehot(logits.view(n, 1, k), u.view(n, 1), unimix, onehot, index):
+        return onehot
+    return cdf_sample(unimix_probs(logits, unimix), u)
 
 
 class Actor(nn.Module):
@@ -111,8 +127,7 @@ class FlatActorCritic(nn.Module):
                 else:
                     out = self.actor.net(feat.clone())
                 outs.append(out)
-                probs = unimix_probs(out.detach(), self.actor.unimix)
-                return cdf_sample(probs, torch.rand(probs.shape[:-1], device=probs.device))
+                return sample_action(out.detach(), self.actor.unimix)
 
             traj = wm.imagine(start, policy, self.cfg.horizon, policy_grad=True, policy_copies=True)
             traj["policy_out"] = torch.stack(outs)

@@ -55,6 +55,19 @@ def test_kernel_is_the_transposed_conv_up_to_one_bf16_rounding(n, cin, cout, h, 
     assert ((one.double() - ref).abs() <= bound).all()
 
 
+def test_cached_stores_give_the_same_bits():
+    """set_deconv_amx_stream(False) (a benchmark switch: cached instead of streaming stores)."""
+    ext = fused.extension()
+    x, wt = _cl(3, 32, 16, 16), torch.randn(32, 16, 4, 4).bfloat16()
+    streamed = ext.deconv_amx(x, wt)
+    try:
+        ext.set_deconv_amx_stream(False)
+        cached = ext.deconv_amx(x, wt)
+    finally:
+        ext.set_deconv_amx_stream(True)
+    assert torch.equal(streamed, cached)
+
+
 def test_kernel_same_bits_for_any_thread_count():
     x, wt = _cl(9, 64, 8, 8), torch.randn(64, 32, 4, 4).bfloat16()
     threads = torch.get_num_threads()

@@ -158,10 +158,14 @@ void group(const ASource& a, const uint16_t* bt, int64_t chunks, int64_t Cout, f
   store_all<NR, NC>(c_out, Cout);
 }
 
+inline bool g_stream = true;  // non-temporal output stores (set_deconv_amx_stream: benchmarks)
+
 // 32 fp32 values rounded to bf16 into one 64-byte line (p 64-byte aligned), non-temporal.
 inline void stream_line(uint16_t* p, __m512 lo, __m512 hi) {
   const __m256i l = (__m256i)_mm512_cvtneps_pbh(lo), h = (__m256i)_mm512_cvtneps_pbh(hi);
-  _mm512_stream_si512(reinterpret_cast<__m512i*>(p), _mm512_inserti64x4(_mm512_castsi256_si512(l), h, 1));
+  const __m512i v = _mm512_inserti64x4(_mm512_castsi256_si512(l), h, 1);
+  if (g_stream) _mm512_stream_si512(reinterpret_cast<__m512i*>(p), v);
+  else _mm512_store_si512(reinterpret_cast<__m512i*>(p), v);
 }
 
 template <typename T>

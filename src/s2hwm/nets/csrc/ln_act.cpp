@@ -1056,6 +1056,8 @@ PYBIND11_MODULE(TORCH_EXTENSION_NAME, m) {
   m.def("set_amx", [](bool on) { s2hwm_phase::g_amx = on; }, "phase_sse: AMX tiles for bf16 (where compiled)");
 #ifdef S2HWM_DECONV_AMX
   m.def("deconv_amx", &s2hwm_deconv_amx::deconv_amx, "k4 s2 p1 transposed conv, bf16 AMX tiles");
+  m.def("set_deconv_amx_stream", [](bool on) { s2hwm_deconv_amx::g_stream = on; },
+        "deconv_amx: non-temporal output stores (benchmarks)");
   m.def("deconv_amx_supports", &s2hwm_deconv_amx::supports, "whether deconv_amx runs these sizes");
 #endif
 #if defined(__AMX_TILE__) && defined(__AMX_BF16__)

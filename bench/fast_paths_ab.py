@@ -54,6 +54,8 @@ The paths (all on by default in the package):
   the encoder's input gradients) as AMX tile GEMMs (nets/deconv_amx.py) vs oneDNN;
 - action_sampler (session 11): the flat agents' imagination action sample as one kernel pass
   (agents/flat.sample_action) vs unimix_probs + cdf_sample's ATen ops;
+- batched_actor (session 11): bf16: the flat actor acts without autograd at each imagination
+  step and runs once with autograd over all H N states for the loss, vs per step with autograd;
 - fp32_norms (session 9): fp32 LayerNorm + SiLU of the flat actor-critic's loss and
   imagination (>= 1024 rows) as the fused kernel (layers.fused_fp32_norms) vs ATen's two ops.
 Not switchable here (no alternative code path kept): the posterior loop's row loops (its
@@ -102,6 +104,7 @@ ON = {
     "deconv16": (deconv16, "ENABLED", True),
     "deconv_amx": (deconv_amx, "ENABLED", True),
     "action_sampler": (flat, "sample_action", flat.sample_action),
+    "batched_actor": (flat, "BATCHED_ACTOR", True),
 }
 OFF = {
     "norm_act": 10**12,
@@ -124,6 +127,7 @@ OFF = {
     "action_sampler": lambda logits, unimix: cdf_sample(
         unimix_probs(logits, unimix), torch.rand(logits.shape[0], device=logits.device)
     ),
+    "batched_actor": False,
 }
 
 

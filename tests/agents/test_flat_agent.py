@@ -187,3 +187,43 @@ def test_sample_action_is_cdf_sample_of_the_same_uniforms(dtype):
     assert got.dtype == torch.float32 and got.shape == (4096, 9)
     assert torch.equal(got.sum(-1), torch.ones(4096))  # one-hot rows
     assert (got != want).any(-1).float().mean().item() < 1e-3
+
+
+def test_batched_actor_under_bf16_gives_the_per_step_outputs_and_gradients(monkeypatch):
+    """bf16: the actor acting without autograd per step and running once over all H N states
+    for the loss gives the per-step path's policy outputs and actor gradients (bf16 roundings
+    of the same sums apart), from the same rollout (the same seeds, actions and states)."""
+    from s2hwm.agents import flat
+
+    cfg = make_config("gas_dreamerv3", "debug", {"train": {"precision": "bf16"}})
+    agent = make_agent(cfg, gym.spaces.Box(0, 255, (3, 64, 64), "uint8"), gym.spaces.Discrete(5))
+    g = torch.Generator().manual_seed(0)
+    B, T = 4, 8
+    batch = {
+        "obs": torch.randint(0, 256, (B, T, 3, 64, 64), dtype=torch.uint8, generator=g),
+        "action": torch.randint(0, 5, (B, T), generator=g),
+        "reward": torch.rand(B, T, generator=g),
+        "is_first": torch.zeros(B, T, dtype=torch.bool),
+        "is_terminal": torch.zeros(B, T, dtype=torch.bool),
+    }
+    with agent._autocast():
+        post, _, _, _ = agent.wm.loss(agent._to_device(batch))
+    start = {k: v.detach().reshape(B * T, *v.shape[2:]) for k, v in post.items()}
+    cont = torch.ones(B * T)
+    out = {}
+    for batched in (False, True):
+        monkeypatch.setattr(flat, "BATCHED_ACTOR", batched)
+        torch.manual_seed(3)
+        with agent._autocast():
+            actor_loss, _, _, traj = agent.ac.loss(agent.wm, start, cont)
+        agent.zero_grad(set_to_none=True)
+        actor_loss.backward()
+        grads = [p.grad.clone() for p in agent.ac.actor.parameters() if p.grad is not None]
+        out[batched] = (traj["policy_out"].detach().float(), traj["action"].clone(), grads)
+    (po_a, act_a, g_a), (po_b, act_b, g_b) = out[False], out[True]
+    assert po_a.shape == po_b.shape == (cfg.actor_critic.horizon, B * T, 5)
+    assert torch.equal(act_a, act_b)  # the same rollout
+    assert ((po_a - po_b).abs().max() / po_a.abs().max()).item() < 2e-2
+    assert len(g_a) == len(g_b) > 0
+    for a, b in zip(g_a, g_b):
+        assert ((a - b).norm() / a.norm().clamp_min(1e-12)).item() < 5e-2

@@ -26,9 +26,13 @@ from s2hwm.nets.distributions import (
     onehot_mode,
     unimix_probs,
 )
-from s2hwm.nets.layers import MLP, autocast_input, fused_fp32_norms
+from s2hwm.nets.layers import MLP, autocast_input, bf16_autocast, fused_fp32_norms
 from s2hwm.world_model.heads import ScalarHead
 from s2hwm.world_model.world_model import WorldModel
+
+# bf16 autocast (REINFORCE, one-hot z): act with the actor without autograd at each imagination
+# step, then run it once with autograd over all H N states for the loss (bench: batched_actor).
+BATCHED_ACTOR = True
 
 
 def sample_action(logits: Tensor, unimix: float) -> Tensor:
@@ -110,14 +114,26 @@ class FlatActorCritic(nn.Module):
         """Imagined trajectory [H+1, N, ...] from start states [N] under the current actor.
 
         REINFORCE: the actor's raw outputs of the rollout are kept with gradients in
-        `policy_out` [H, N, A], so the actor loss needs no second forward pass.
+        `policy_out` [H, N, A], so the actor loss needs no second forward pass. Under bf16
+        autocast (with one-hot z) the actor instead acts without autograd at each step and
+        runs once with autograd over all H N states for `policy_out`: one batched backward
+        instead of H small ones (the whole bf16 update 0.964, paired; in fp32 the second
+        forward costs more than it saves, 1.041 for the actor-critic part; bench/README.md,
+        Session 11). The same maths; the acting and the loss's logits are bf16 roundings
+        of the same sums in another order.
         """
         if self.reinforce:
             outs = []
             Z = wm.rssm.zsize
 
+            batched = BATCHED_ACTOR and bf16_autocast(start["deter"])
+
             # feat is a view of imagine's buffer (policy_copies=True): copy what the graph keeps
             def policy(feat: Tensor, t: int, extra: dict[str, Tensor]) -> Tensor:
+                if batched and "stoch_index" in extra and extra.get("rest") is not None:
+                    with torch.no_grad():  # to act; the loss's outputs come batched below
+                        out = self.actor.net.forward_onehot(extra["stoch_index"], extra["rest"])
+                    return sample_action(out, self.actor.unimix)
                 if "stoch_index" in extra:  # z through its one-hot indices, same gradients
                     rest = extra.get("rest")  # the deter part in bf16 (a fresh tensor), or
                     if rest is None:
@@ -130,7 +146,13 @@ class FlatActorCritic(nn.Module):
                 return sample_action(out.detach(), self.actor.unimix)
 
             traj = wm.imagine(start, policy, self.cfg.horizon, policy_grad=True, policy_copies=True)
-            traj["policy_out"] = torch.stack(outs)
+            if outs:
+                traj["policy_out"] = torch.stack(outs)
+            else:  # batched: one forward with autograd over all H N imagined states
+                H = self.cfg.horizon
+                index, feat = traj["stoch_index"][:H], traj["feat"][:H]
+                rest = autocast_input(feat[..., Z:])
+                traj["policy_out"] = self.actor.net.forward_sparse(index, feat[..., :Z], rest)
             return traj
 
         def policy(feat: Tensor, t: int, extra: dict[str, Tensor]) -> Tensor:

@@ -12,10 +12,9 @@ only in fp32 without autocast (bf16 keeps oneDNN's AMX kernels, which are faster
 from __future__ import annotations
 
 import torch
-import torch.nn.functional as F
 from torch import Tensor
 
-from s2hwm.nets import fused
+from s2hwm.nets import fused, k4s2_nodes
 
 # The two uses, switchable for benchmarks (bench/fast_paths_ab.py: deconv16).
 ENABLED = True
@@ -44,55 +43,13 @@ def _transposed(g: Tensor, weight: Tensor) -> Tensor:
     return fused.extension().deconv16(g.contiguous(memory_format=torch.channels_last), weight)
 
 
-def _weight_grad(g: Tensor, x: Tensor, weight: Tensor, transposed: bool) -> Tensor:
-    return torch.ops.aten.convolution_backward(
-        g, x, weight, None, [2, 2], [1, 1], [1, 1], transposed, [0, 0], 1, [False, True, False]
-    )[1]
-
-
-class _Deconv(torch.autograd.Function):
-    """conv_transpose2d(x, weight, None, 2, 1), forward by the kernel."""
-
-    @staticmethod
-    def forward(ctx, x: Tensor, weight: Tensor) -> Tensor:
-        ctx.save_for_backward(x, weight)
-        return _transposed(x, weight)
-
-    @staticmethod
-    @torch.autograd.function.once_differentiable
-    def backward(ctx, g: Tensor):
-        x, weight = ctx.saved_tensors
-        g = g.contiguous(memory_format=torch.channels_last)
-        gx = F.conv2d(g, weight, None, 2, 1) if ctx.needs_input_grad[0] else None
-        gw = _weight_grad(g, x, weight, True) if ctx.needs_input_grad[1] else None
-        return gx, gw
-
-
-class _Conv(torch.autograd.Function):
-    """conv2d(x, weight, None, 2, 1) for 16 input channels, input gradient by the kernel."""
-
-    @staticmethod
-    def forward(ctx, x: Tensor, weight: Tensor) -> Tensor:
-        ctx.save_for_backward(x, weight)
-        return F.conv2d(x, weight, None, 2, 1)
-
-    @staticmethod
-    @torch.autograd.function.once_differentiable
-    def backward(ctx, g: Tensor):
-        x, weight = ctx.saved_tensors
-        g = g.contiguous(memory_format=torch.channels_last)
-        gx = _transposed(g, weight) if ctx.needs_input_grad[0] else None
-        gw = _weight_grad(g, x, weight, False) if ctx.needs_input_grad[1] else None
-        return gx, gw
-
-
 def conv_transpose(x: Tensor, weight: Tensor) -> Tensor:
     """conv_transpose2d(x, weight, None, 2, 1) for weight [C, 16, 4, 4] (callers check
     `applies(x, weight, 16)`). [N, C, H, W] -> [N, 16, 2H, 2W] channels-last"""
-    return _Deconv.apply(x, weight)
+    return k4s2_nodes.conv_transpose(x, weight, _transposed)
 
 
 def conv(x: Tensor, weight: Tensor) -> Tensor:
     """conv2d(x, weight, None, 2, 1) for weight [O, 16, 4, 4], its input gradient by the
     kernel (callers check `applies(x, weight, 16)`). [N, 16, H, W] -> [N, O, H/2, W/2]"""
-    return _Conv.apply(x, weight)
+    return k4s2_nodes.conv(x, weight, _transposed)

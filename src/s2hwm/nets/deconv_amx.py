@@ -13,10 +13,9 @@ the weight gradients stay with oneDNN.
 from __future__ import annotations
 
 import torch
-import torch.nn.functional as F
 from torch import Tensor
 
-from s2hwm.nets import fused
+from s2hwm.nets import fused, k4s2_nodes
 
 # Switchable for benchmarks and tests (bench/fast_paths_ab.py: deconv_amx).
 ENABLED = True
@@ -43,48 +42,8 @@ def kernel_supports(in_channels: int, out_channels: int) -> bool:
     return bool(ext.deconv_amx_supports(in_channels, out_channels))
 
 
-def _weight_grad(g: Tensor, x: Tensor, weight: Tensor, is_transposed: bool) -> Tensor:
-    return torch.ops.aten.convolution_backward(
-        g, x, weight, None, [2, 2], [1, 1], [1, 1], is_transposed, [0, 0], 1, [False, True, False]
-    )[1]
-
-
-class _Deconv(torch.autograd.Function):
-    """conv_transpose2d(x, weight, None, 2, 1) in bf16: forward by the kernel, backward
-    (a forward conv and the weight gradient) by oneDNN."""
-
-    @staticmethod
-    def forward(ctx, x: Tensor, weight: Tensor) -> Tensor:
-        ctx.save_for_backward(x, weight)
-        return fused.extension().deconv_amx(x, weight)
-
-    @staticmethod
-    @torch.autograd.function.once_differentiable
-    def backward(ctx, g: Tensor):
-        x, weight = ctx.saved_tensors
-        g = g.to(x.dtype).contiguous(memory_format=torch.channels_last)
-        gx = F.conv2d(g, weight, None, 2, 1) if ctx.needs_input_grad[0] else None
-        gw = _weight_grad(g, x, weight, True) if ctx.needs_input_grad[1] else None
-        return gx, gw
-
-
-class _Conv(torch.autograd.Function):
-    """conv2d(x, weight, None, 2, 1) in bf16: forward and weight gradient by oneDNN, the
-    input gradient (a transposed conv) by the kernel."""
-
-    @staticmethod
-    def forward(ctx, x: Tensor, weight: Tensor) -> Tensor:
-        ctx.save_for_backward(x, weight)
-        return F.conv2d(x, weight, None, 2, 1)
-
-    @staticmethod
-    @torch.autograd.function.once_differentiable
-    def backward(ctx, g: Tensor):
-        x, weight = ctx.saved_tensors
-        g = g.to(x.dtype).contiguous(memory_format=torch.channels_last)
-        gx = fused.extension().deconv_amx(g, weight) if ctx.needs_input_grad[0] else None
-        gw = _weight_grad(g, x, weight, False) if ctx.needs_input_grad[1] else None
-        return gx, gw
+def _kernel(t: Tensor, weight: Tensor) -> Tensor:
+    return fused.extension().deconv_amx(t, weight)
 
 
 def _bf16(x: Tensor, weight: Tensor) -> tuple[Tensor, Tensor]:
@@ -98,7 +57,7 @@ def conv_transpose(x: Tensor, weight: Tensor) -> Tensor:
     `applies(x, C, O)`). [N, C, H, W] -> [N, O, 2H, 2W] bf16 channels-last"""
     x, w = _bf16(x, weight)
     with torch.autocast("cpu", enabled=False):
-        return _Deconv.apply(x, w)
+        return k4s2_nodes.conv_transpose(x, w, _kernel)
 
 
 def conv(x: Tensor, weight: Tensor) -> Tensor:
@@ -107,4 +66,4 @@ def conv(x: Tensor, weight: Tensor) -> Tensor:
     [N, C, H, W] -> [N, O, H/2, W/2] bf16 channels-last"""
     x, w = _bf16(x, weight)
     with torch.autocast("cpu", enabled=False):
-        return _Conv.apply(x, w)
+        return k4s2_nodes.conv(x, w, _kernel)

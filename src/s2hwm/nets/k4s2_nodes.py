@@ -1,0 +1,76 @@
+"""Autograd nodes for a k4 s2 p1 conv / transposed conv whose transposed side runs a kernel.
+
+The transposed conv (conv_transpose2d(x, w, None, 2, 1)) and the input gradient of the conv
+(conv2d(x, w, None, 2, 1)) are the same op; `deconv16` (fp32, 16 channels) and `deconv_amx`
+(bf16 AMX tiles) each have a kernel for it. These nodes run that kernel where the op occurs
+and leave the other side (a forward conv) and the weight gradients to oneDNN. `kernel(t, w)`
+takes a channels-last t and the weight as the transposed conv reads it ([C, O, 4, 4]: a
+ConvTranspose2d's weight, or a Conv2d's [O, C, 4, 4] for its input gradient).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+
+import torch
+import torch.nn.functional as F
+from torch import Tensor
+
+Kernel = Callable[[Tensor, Tensor], Tensor]
+
+
+def _weight_grad(g: Tensor, x: Tensor, weight: Tensor, transposed: bool) -> Tensor:
+    return torch.ops.aten.convolution_backward(
+        g, x, weight, None, [2, 2], [1, 1], [1, 1], transposed, [0, 0], 1, [False, True, False]
+    )[1]
+
+
+def _upstream(g: Tensor, x: Tensor) -> Tensor:
+    return g.to(x.dtype).contiguous(memory_format=torch.channels_last)
+
+
+class _Deconv(torch.autograd.Function):
+    """conv_transpose2d(x, weight, None, 2, 1): forward by the kernel."""
+
+    @staticmethod
+    def forward(ctx, x: Tensor, weight: Tensor, kernel: Kernel) -> Tensor:
+        ctx.save_for_backward(x, weight)
+        return kernel(x, weight)
+
+    @staticmethod
+    @torch.autograd.function.once_differentiable
+    def backward(ctx, g: Tensor):
+        x, weight = ctx.saved_tensors
+        g = _upstream(g, x)
+        gx = F.conv2d(g, weight, None, 2, 1) if ctx.needs_input_grad[0] else None
+        gw = _weight_grad(g, x, weight, True) if ctx.needs_input_grad[1] else None
+        return gx, gw, None
+
+
+class _Conv(torch.autograd.Function):
+    """conv2d(x, weight, None, 2, 1): the input gradient by the kernel."""
+
+    @staticmethod
+    def forward(ctx, x: Tensor, weight: Tensor, kernel: Kernel) -> Tensor:
+        ctx.save_for_backward(x, weight)
+        ctx.kernel = kernel
+        return F.conv2d(x, weight, None, 2, 1)
+
+    @staticmethod
+    @torch.autograd.function.once_differentiable
+    def backward(ctx, g: Tensor):
+        x, weight = ctx.saved_tensors
+        g = _upstream(g, x)
+        gx = ctx.kernel(g, weight) if ctx.needs_input_grad[0] else None
+        gw = _weight_grad(g, x, weight, False) if ctx.needs_input_grad[1] else None
+        return gx, gw, None
+
+
+def conv_transpose(x: Tensor, weight: Tensor, kernel: Kernel) -> Tensor:
+    """conv_transpose2d(x, weight, None, 2, 1) with the forward by kernel."""
+    return _Deconv.apply(x, weight, kernel)
+
+
+def conv(x: Tensor, weight: Tensor, kernel: Kernel) -> Tensor:
+    """conv2d(x, weight, None, 2, 1) with the input gradient by kernel."""
+    return _Conv.apply(x, weight, kernel)

@@ -34,6 +34,7 @@ def _bf16_step(e: torch.Tensor) -> torch.Tensor:
         (2, 32, 64, 5, 7),  # odd sizes: the last block runs past the image
         (1, 16, 32, 1, 1),
         (2, 32, 16, 16, 48),  # W a multiple of 16 > 16
+        (37, 64, 32, 8, 8),  # groups of 16 images and a tail of 5
     ],
 )
 def test_kernel_is_the_transposed_conv_up_to_one_bf16_rounding(n, cin, cout, h, w):
@@ -69,7 +70,7 @@ def test_cached_stores_give_the_same_bits():
 
 
 def test_kernel_same_bits_for_any_thread_count():
-    x, wt = _cl(9, 64, 8, 8), torch.randn(64, 32, 4, 4).bfloat16()
+    x, wt = _cl(37, 64, 8, 8), torch.randn(64, 32, 4, 4).bfloat16()
     threads = torch.get_num_threads()
     try:
         torch.set_num_threads(1)

@@ -10,8 +10,9 @@
 // GEMM [H W positions, K = 4 Cin (dy, dx, c)] x [K, Cout], its A tiles read straight from the
 // padded channels-last images (see run), Cout / 16 accumulator tiles, the weights as
 // VNNI-paired B tiles; both column phases' outputs are written side by side as whole 64-byte
-// lines with streaming stores. TDPBF16PS multiplies bf16 pairs and sums in fp32; one rounding to bf16
-// at the store (oneDNN's bf16 conv computes the same, its sums in another order).
+// lines with streaming stores (y from torch::empty is 64-byte aligned). TDPBF16PS multiplies
+// bf16 pairs and sums in fp32; one rounding to bf16 at the store (oneDNN's bf16 conv computes
+// the same, its sums in another order).
 #pragma once
 
 #include "phase_sse.h"  // TileConfig, amx_permitted

@@ -3,7 +3,8 @@
 The transposed conv (conv_transpose2d(x, w, None, 2, 1)) and the input gradient of the conv
 (conv2d(x, w, None, 2, 1)) are the same op; `deconv16` (fp32, 16 channels) and `deconv_amx`
 (bf16 AMX tiles) each have a kernel for it. These nodes run that kernel where the op occurs
-and leave the other side (a forward conv) and the weight gradients to oneDNN. `kernel(t, w)`
+and leave the other side (a forward conv) to oneDNN; the weight gradients run as `wgrad_amx`
+where it applies (bf16), else oneDNN. `kernel(t, w)`
 takes a channels-last t and the weight as the transposed conv reads it ([C, O, 4, 4]: a
 ConvTranspose2d's weight, or a Conv2d's [O, C, 4, 4] for its input gradient).
 """
@@ -16,10 +17,15 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor
 
+from s2hwm.nets import wgrad_amx
+
 Kernel = Callable[[Tensor, Tensor], Tensor]
 
 
 def _weight_grad(g: Tensor, x: Tensor, weight: Tensor, transposed: bool) -> Tensor:
+    small, large = (x, g) if transposed else (g, x)  # the stride side is the small map
+    if wgrad_amx.applies(small, large):
+        return wgrad_amx.weight_grad(small, large)
     return torch.ops.aten.convolution_backward(
         g, x, weight, None, [2, 2], [1, 1], [1, 1], transposed, [0, 0], 1, [False, True, False]
     )[1]

@@ -8,7 +8,8 @@ and 10-12 ms plus the weight gradient as patches^T x gradient rows 8-16 ms and 1
 larger maps (16 x 16 and up) are faster in oneDNN, and fp32 gains nothing, so only these two
 layers use it, only under CPU bf16 autocast. Same maths: the same sums, fp32 accumulation in
 the GEMM (oneDNN accumulates in fp32 as well), one rounding to bf16. The transposed conv (the
-decoder's forward, the encoder's input gradient) runs as `deconv_amx`'s kernel where it applies.
+decoder's forward, the encoder's input gradient) runs as `deconv_amx`'s kernel where it applies,
+and the weight gradient as `wgrad_amx`'s where that applies (the patch GEMM is its fallback).
 """
 
 from __future__ import annotations
@@ -17,7 +18,7 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor
 
-from s2hwm.nets import deconv_amx, fused
+from s2hwm.nets import deconv_amx, fused, wgrad_amx
 
 
 def patches(x: Tensor) -> Tensor:
@@ -87,6 +88,9 @@ class _PatchGradConv(torch.autograd.Function):
                 1,
                 [True, False, False],
             )[0]
+        small, large = (x, g) if ctx.transposed else (g, x)  # the stride side is the small map
+        if wgrad_amx.applies(small, large):  # AMX tiles (nets/wgrad_amx)
+            return gx, wgrad_amx.weight_grad(small, large), None
         if ctx.transposed:  # weight [I, O, 4, 4]: the windows are over the output gradient
             gw = _rows(x).t().mm(patches(g))  # [I, 16 O]
             gw = gw.view(x.shape[1], 4, 4, g.shape[1]).permute(0, 3, 1, 2)

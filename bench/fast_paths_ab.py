@@ -54,6 +54,8 @@ The paths (all on by default in the package):
   the encoder's input gradients) as AMX tile GEMMs (nets/deconv_amx.py) vs oneDNN;
 - wgrad_amx (session 12): bf16: the conv stacks' k4 s2 p1 weight gradients as AMX tile GEMMs
   over 32 images per position (nets/wgrad_amx.py) vs oneDNN and the patch GEMM;
+- conv_amx (session 12): bf16: the conv stacks' k4 s2 p1 convs (the encoder's forward, the
+  decoder's input gradients) as AMX tile GEMMs (nets/conv_amx.py) vs oneDNN;
 - action_sampler (session 11): the flat agents' imagination action sample as one kernel pass
   (agents/flat.sample_action) vs unimix_probs + cdf_sample's ATen ops;
 - batched_actor (session 11): bf16: the flat actor acts without autograd at each imagination
@@ -81,7 +83,15 @@ import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from s2hwm.agents import flat, make_agent  # noqa: E402
-from s2hwm.nets import deconv16, deconv_amx, fused, layers, patch_grad, wgrad_amx  # noqa: E402
+from s2hwm.nets import (  # noqa: E402
+    conv_amx,
+    deconv16,
+    deconv_amx,
+    fused,
+    layers,
+    patch_grad,
+    wgrad_amx,
+)
 from s2hwm.nets.distributions import cdf_sample, unimix_probs  # noqa: E402
 from s2hwm.world_model import heads, observe_loop  # noqa: E402
 from s2hwm.world_model.world_model import WorldModel  # noqa: E402
@@ -106,6 +116,7 @@ ON = {
     "deconv16": (deconv16, "ENABLED", True),
     "deconv_amx": (deconv_amx, "ENABLED", True),
     "wgrad_amx": (wgrad_amx, "ENABLED", True),
+    "conv_amx": (conv_amx, "ENABLED", True),
     "action_sampler": (flat, "sample_action", flat.sample_action),
     "batched_actor": (flat, "BATCHED_ACTOR", True),
 }
@@ -128,6 +139,7 @@ OFF = {
     "deconv16": False,
     "deconv_amx": False,
     "wgrad_amx": False,
+    "conv_amx": False,
     "action_sampler": lambda logits, unimix: cdf_sample(
         unimix_probs(logits, unimix), torch.rand(logits.shape[0], device=logits.device)
     ),

@@ -7,7 +7,7 @@ convs) with its strided kernel, at about half the speed of its forward conv of t
 channels-last input: 1024 images, 2 threads, 3.1 / 2.7 / 3.3 ms against oneDNN's 5.9 / 5.9 /
 8.7 ms (bench/README.md, Session 11). Same maths: bf16 products summed in fp32, one rounding
 to bf16 (oneDNN's bf16 conv does the same, its sums in another order). The forward convs and
-the weight gradients stay with oneDNN.
+the weight gradients run as `conv_amx` and `wgrad_amx` where those apply.
 """
 
 from __future__ import annotations
@@ -15,7 +15,7 @@ from __future__ import annotations
 import torch
 from torch import Tensor
 
-from s2hwm.nets import fused, k4s2_nodes
+from s2hwm.nets import conv_amx, fused, k4s2_nodes
 
 # Switchable for benchmarks and tests (bench/fast_paths_ab.py: deconv_amx).
 ENABLED = True
@@ -56,8 +56,9 @@ def conv_transpose(x: Tensor, weight: Tensor) -> Tensor:
     """conv_transpose2d(x, weight, None, 2, 1) for weight [C, O, 4, 4] in bf16 (callers check
     `applies(x, C, O)`). [N, C, H, W] -> [N, O, 2H, 2W] bf16 channels-last"""
     x, w = _bf16(x, weight)
+    conv = conv_amx.conv if conv_amx.kernel_supports(w.shape[1], w.shape[0]) else None
     with torch.autocast("cpu", enabled=False):
-        return k4s2_nodes.conv_transpose(x, w, _kernel)
+        return k4s2_nodes.conv_transpose(x, w, _kernel, conv)
 
 
 def conv(x: Tensor, weight: Tensor) -> Tensor:
@@ -65,5 +66,6 @@ def conv(x: Tensor, weight: Tensor) -> Tensor:
     the kernel (callers check `applies(x, O, C)`: the transposed op maps O channels to C).
     [N, C, H, W] -> [N, O, H/2, W/2] bf16 channels-last"""
     x, w = _bf16(x, weight)
+    conv = conv_amx.conv if conv_amx.kernel_supports(w.shape[1], w.shape[0]) else None
     with torch.autocast("cpu", enabled=False):
-        return k4s2_nodes.conv(x, w, _kernel)
+        return k4s2_nodes.conv(x, w, _kernel, conv)

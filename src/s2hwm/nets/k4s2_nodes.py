@@ -6,7 +6,8 @@ The transposed conv (conv_transpose2d(x, w, None, 2, 1)) and the input gradient 
 and leave the other side (a forward conv) to oneDNN; the weight gradients run as `wgrad_amx`
 where it applies (bf16), else oneDNN. `kernel(t, w)`
 takes a channels-last t and the weight as the transposed conv reads it ([C, O, 4, 4]: a
-ConvTranspose2d's weight, or a Conv2d's [O, C, 4, 4] for its input gradient).
+ConvTranspose2d's weight, or a Conv2d's [O, C, 4, 4] for its input gradient). An optional
+`conv_kernel(t, w)` (`conv_amx`) runs the conv side: conv2d(t, w, None, 2, 1), w [O, C, 4, 4].
 """
 
 from __future__ import annotations
@@ -39,8 +40,9 @@ class _Deconv(torch.autograd.Function):
     """conv_transpose2d(x, weight, None, 2, 1): forward by the kernel."""
 
     @staticmethod
-    def forward(ctx, x: Tensor, weight: Tensor, kernel: Kernel) -> Tensor:
+    def forward(ctx, x: Tensor, weight: Tensor, kernel: Kernel, conv_kernel: Kernel | None):
         ctx.save_for_backward(x, weight)
+        ctx.conv_kernel = conv_kernel
         return kernel(x, weight)
 
     @staticmethod
@@ -48,19 +50,22 @@ class _Deconv(torch.autograd.Function):
     def backward(ctx, g: Tensor):
         x, weight = ctx.saved_tensors
         g = _upstream(g, x)
-        gx = F.conv2d(g, weight, None, 2, 1) if ctx.needs_input_grad[0] else None
+        gx = None
+        if ctx.needs_input_grad[0]:
+            conv = ctx.conv_kernel or (lambda t, w: F.conv2d(t, w, None, 2, 1))
+            gx = conv(g, weight)
         gw = _weight_grad(g, x, weight, True) if ctx.needs_input_grad[1] else None
-        return gx, gw, None
+        return gx, gw, None, None
 
 
 class _Conv(torch.autograd.Function):
     """conv2d(x, weight, None, 2, 1): the input gradient by the kernel."""
 
     @staticmethod
-    def forward(ctx, x: Tensor, weight: Tensor, kernel: Kernel) -> Tensor:
+    def forward(ctx, x: Tensor, weight: Tensor, kernel: Kernel, conv_kernel: Kernel | None):
         ctx.save_for_backward(x, weight)
         ctx.kernel = kernel
-        return F.conv2d(x, weight, None, 2, 1)
+        return conv_kernel(x, weight) if conv_kernel else F.conv2d(x, weight, None, 2, 1)
 
     @staticmethod
     @torch.autograd.function.once_differentiable
@@ -69,14 +74,18 @@ class _Conv(torch.autograd.Function):
         g = _upstream(g, x)
         gx = ctx.kernel(g, weight) if ctx.needs_input_grad[0] else None
         gw = _weight_grad(g, x, weight, False) if ctx.needs_input_grad[1] else None
-        return gx, gw, None
+        return gx, gw, None, None
 
 
-def conv_transpose(x: Tensor, weight: Tensor, kernel: Kernel) -> Tensor:
-    """conv_transpose2d(x, weight, None, 2, 1) with the forward by kernel."""
-    return _Deconv.apply(x, weight, kernel)
+def conv_transpose(
+    x: Tensor, weight: Tensor, kernel: Kernel, conv_kernel: Kernel | None = None
+) -> Tensor:
+    """conv_transpose2d(x, weight, None, 2, 1) with the forward by kernel and the input
+    gradient (a conv) by conv_kernel if given, else oneDNN."""
+    return _Deconv.apply(x, weight, kernel, conv_kernel)
 
 
-def conv(x: Tensor, weight: Tensor, kernel: Kernel) -> Tensor:
-    """conv2d(x, weight, None, 2, 1) with the input gradient by kernel."""
-    return _Conv.apply(x, weight, kernel)
+def conv(x: Tensor, weight: Tensor, kernel: Kernel, conv_kernel: Kernel | None = None) -> Tensor:
+    """conv2d(x, weight, None, 2, 1) with the input gradient by kernel and the forward by
+    conv_kernel if given, else oneDNN."""
+    return _Conv.apply(x, weight, kernel, conv_kernel)

@@ -18,7 +18,7 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor
 
-from s2hwm.nets import deconv_amx, fused, wgrad_amx
+from s2hwm.nets import conv_amx, deconv_amx, fused, wgrad_amx
 
 
 def patches(x: Tensor) -> Tensor:
@@ -60,6 +60,8 @@ class _PatchGradConv(torch.autograd.Function):
             if deconv_amx.applies(x, weight.shape[0], weight.shape[1]):
                 return fused.extension().deconv_amx(x, weight)  # AMX tiles (nets/deconv_amx)
             return F.conv_transpose2d(x, weight, None, 2, 1)
+        if conv_amx.kernel_supports(weight.shape[1], weight.shape[0]):
+            return conv_amx.conv(x, weight)  # AMX tiles (nets/conv_amx)
         return F.conv2d(x, weight, None, 2, 1)
 
     @staticmethod
@@ -74,6 +76,12 @@ class _PatchGradConv(torch.autograd.Function):
             and deconv_amx.applies(g, weight.shape[0], weight.shape[1])
         ):  # the conv's input gradient is a transposed conv: AMX tiles (nets/deconv_amx)
             gx = fused.extension().deconv_amx(g, weight)
+        elif (
+            ctx.needs_input_grad[0]
+            and ctx.transposed
+            and conv_amx.kernel_supports(weight.shape[1], weight.shape[0])
+        ):  # the transposed conv's input gradient is a conv: AMX tiles (nets/conv_amx)
+            gx = conv_amx.conv(g, weight)
         elif ctx.needs_input_grad[0]:
             gx = torch.ops.aten.convolution_backward(
                 g,

@@ -93,6 +93,7 @@ struct ASource {
   int64_t stride;           // tile row stride in bytes
   int64_t dy_step;          // elements from window row dy = 0 to dy = 1
   int64_t per_dy;           // K chunks per window row
+  int64_t ndy = 2;          // window rows (4 for conv_amx's forward conv)
 };
 
 // One K chunk of a group with one column tile: B (register BR) x the NR blocks' A tiles.
@@ -132,7 +133,7 @@ void group(const ASource& a, const uint16_t* bt, int64_t chunks, int64_t Cout, f
   zero_all<NR * NC>();
   const uint16_t* b = bt;  // chunk c = dy per_dy + e: window row dy, values 32 e ..
   int64_t c = 0;
-  for (int64_t dy = 0; dy < 2; ++dy)
+  for (int64_t dy = 0; dy < a.ndy; ++dy)
     for (int64_t e = 0; e < a.per_dy; ++e, ++c, b += 512) {
       const int64_t off = dy * a.dy_step + 32 * e;
       if constexpr (NC == 1) {

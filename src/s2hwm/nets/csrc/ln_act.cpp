@@ -909,6 +909,7 @@ inline void ln_forward_rows(const float* x, const float* w, const float* b, floa
 #include "deconv.h"
 #include "deconv_amx.h"
 #include "wgrad_amx.h"
+#include "conv_amx.h"
 
 // pre[n, g 3d + j] = gx[n, g 3d + j] + rec[g, n, j] in fp32, the sum rounded to T first (as
 // ATen's add of two T tensors); rec in the block-major layout of the block product (bmm).
@@ -1060,6 +1061,10 @@ PYBIND11_MODULE(TORCH_EXTENSION_NAME, m) {
   m.def("set_deconv_amx_stream", [](bool on) { s2hwm_deconv_amx::g_stream = on; },
         "deconv_amx: non-temporal output stores (benchmarks)");
   m.def("deconv_amx_supports", &s2hwm_deconv_amx::supports, "whether deconv_amx runs these sizes");
+#endif
+#ifdef S2HWM_CONV_AMX
+  m.def("conv_amx", &s2hwm_conv_amx::conv_amx, "k4 s2 p1 conv, bf16 AMX tiles");
+  m.def("conv_amx_supports", &s2hwm_conv_amx::supports, "whether conv_amx runs these sizes");
 #endif
 #ifdef S2HWM_WGRAD_AMX
   m.def("wgrad_amx", &s2hwm_wgrad_amx::wgrad_amx, "k4 s2 p1 conv weight gradient, bf16 AMX tiles");

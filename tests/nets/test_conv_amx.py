@@ -5,7 +5,6 @@ import torch
 import torch.nn.functional as F
 
 from s2hwm.nets import conv_amx, fused, patch_grad
-from s2hwm.nets.layers import ConvDecoder, ConvEncoder
 
 pytestmark = pytest.mark.skipif(
     not conv_amx.kernel_supports(16, 32), reason="AMX kernel not built or AMX not granted"
@@ -45,17 +44,10 @@ def test_kernel_is_the_conv_up_to_one_bf16_rounding(n, cin, cout, h, w):
     assert ((one.double() - ref).abs() <= bound).all()
 
 
-def test_kernel_same_bits_for_any_thread_count():
+def test_kernel_same_bits_for_any_thread_count(with_threads):
     x, wt = _cl(37, 32, 16, 16), torch.randn(64, 32, 4, 4).bfloat16()
-    threads = torch.get_num_threads()
-    try:
-        torch.set_num_threads(1)
-        one = fused.extension().conv_amx(x, wt)
-        torch.set_num_threads(2)
-        two = fused.extension().conv_amx(x, wt)
-    finally:
-        torch.set_num_threads(threads)
-    assert torch.equal(one, two)
+    one = with_threads(1, lambda: fused.extension().conv_amx(x, wt))
+    assert torch.equal(one, with_threads(2, lambda: fused.extension().conv_amx(x, wt)))
 
 
 def test_kernel_errors_name_the_bad_input():
@@ -77,41 +69,19 @@ def test_odd_maps_fall_back_to_onednn():
     assert torch.equal(conv_amx.conv(x, wt), F.conv2d(x, wt, None, 2, 1))
 
 
-def test_conv_stacks_use_it_and_match_the_onednn_path(monkeypatch):
+def test_conv_stacks_use_it_and_match_the_onednn_path(monkeypatch, spy_extension, conv_stack_grads):
     """bf16 autocast, depth 16: the encoder's 16 -> 32, 32 -> 64 and 64 -> 128 convs and the
     input gradients of the decoder's 128 -> 64, 64 -> 32 and 32 -> 16 transposed convs (each
     a conv from the output's channels to the input's) run the kernel; the loss and every
     parameter gradient as with oneDNN's convs, to bf16 precision."""
-    torch.manual_seed(3)
-    enc, dec = ConvEncoder(3, 16), ConvDecoder(64, 3, 16)
-    obs = torch.randint(0, 256, (20, 3, 64, 64), dtype=torch.uint8)
-    feat = torch.randn(20, 64)
-    ext = fused.extension()
-    calls = []
-
-    class Spy:
-        def __getattr__(self, name):
-            if name == "conv_amx":
-                return lambda x, w: calls.append((w.shape[1], w.shape[0])) or ext.conv_amx(x, w)
-            return getattr(ext, name)
-
-    monkeypatch.setattr(fused, "extension", lambda: Spy())
-
-    def run(on):
-        monkeypatch.setattr(conv_amx, "ENABLED", on)
-        enc.zero_grad(set_to_none=True)
-        dec.zero_grad(set_to_none=True)
-        with torch.autocast("cpu", torch.bfloat16):
-            loss = enc(obs).float().square().mean() + dec(feat).float().square().mean()
-        loss.backward()
-        return loss.detach(), [p.grad.clone() for p in (*enc.parameters(), *dec.parameters())]
-
+    calls = spy_extension("conv_amx", lambda x, w: (w.shape[1], w.shape[0]))
     assert patch_grad.applies(torch.zeros(1, dtype=torch.bfloat16, requires_grad=True))
-    fast = run(True)
+    fast = conv_stack_grads(20)
     # (Cin, Cout) of each conv: the encoder's three, then the decoder's input gradients
     assert sorted(calls) == sorted([(16, 32), (32, 64), (64, 128), (64, 128), (32, 64), (16, 32)])
     calls.clear()
-    slow = run(False)
+    monkeypatch.setattr(conv_amx, "ENABLED", False)
+    slow = conv_stack_grads(20)
     assert calls == []
     torch.testing.assert_close(fast[0], slow[0], rtol=1e-2, atol=0)
     for a, e in zip(fast[1], slow[1]):

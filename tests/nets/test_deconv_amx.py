@@ -5,7 +5,6 @@ import torch
 import torch.nn.functional as F
 
 from s2hwm.nets import deconv_amx, fused, patch_grad
-from s2hwm.nets.layers import ConvDecoder, ConvEncoder
 
 pytestmark = pytest.mark.skipif(
     not deconv_amx.kernel_supports(16, 16), reason="AMX kernel not built or AMX not granted"
@@ -69,17 +68,10 @@ def test_cached_stores_give_the_same_bits():
     assert torch.equal(streamed, cached)
 
 
-def test_kernel_same_bits_for_any_thread_count():
+def test_kernel_same_bits_for_any_thread_count(with_threads):
     x, wt = _cl(37, 64, 8, 8), torch.randn(64, 32, 4, 4).bfloat16()
-    threads = torch.get_num_threads()
-    try:
-        torch.set_num_threads(1)
-        one = fused.extension().deconv_amx(x, wt)
-        torch.set_num_threads(2)
-        two = fused.extension().deconv_amx(x, wt)
-    finally:
-        torch.set_num_threads(threads)
-    assert torch.equal(one, two)
+    one = with_threads(1, lambda: fused.extension().deconv_amx(x, wt))
+    assert torch.equal(one, with_threads(2, lambda: fused.extension().deconv_amx(x, wt)))
 
 
 def test_kernel_errors_name_the_bad_input():
@@ -125,37 +117,13 @@ def test_autograd_nodes_match_onednn_ops():
             assert ((a - e).norm() / e.norm()).item() < 1e-2  # bf16 steps apart, not more
 
 
-def test_conv_stacks_use_it_and_match_the_onednn_path(monkeypatch):
+def test_conv_stacks_use_it_and_match_the_onednn_path(monkeypatch, spy_extension, conv_stack_grads):
     """bf16 autocast, depth 16: the decoder's three transposed convs and the encoder's input
     gradients (16 -> 32, 32 -> 64 and, through patch_grad, 64 -> 128) run the kernel; the loss
     and every parameter gradient as with oneDNN's ops, to bf16 precision."""
-    torch.manual_seed(3)
-    enc, dec = ConvEncoder(3, 16), ConvDecoder(64, 3, 16)
-    obs = torch.randint(0, 256, (4, 3, 64, 64), dtype=torch.uint8)
-    feat = torch.randn(4, 64)
-    ext = fused.extension()
-    calls = []
-
-    class Spy:
-        def __getattr__(self, name):
-            if name == "deconv_amx":
-                return lambda *a: calls.append(tuple(a[1].shape)) or ext.deconv_amx(*a)
-            return getattr(ext, name)
-
-    monkeypatch.setattr(fused, "extension", lambda: Spy())
-
-    def run(on):
-        monkeypatch.setattr(deconv_amx, "ENABLED", on)
-        enc.zero_grad(set_to_none=True)
-        dec.zero_grad(set_to_none=True)
-        with torch.autocast("cpu", torch.bfloat16):
-            loss = enc(obs).float().square().mean() + dec(feat).float().square().mean()
-        loss.backward()
-        grads = [p.grad.clone() for p in (*enc.parameters(), *dec.parameters())]
-        return loss.detach(), grads
-
+    calls = spy_extension("deconv_amx", lambda x, w: tuple(w.shape))
     assert patch_grad.applies(torch.zeros(1, dtype=torch.bfloat16, requires_grad=True))
-    fast = run(True)
+    fast = conv_stack_grads(4)
     # decoder 128 -> 64 (patch_grad), 64 -> 32, 32 -> 16; encoder input grads (weights [O, I])
     assert sorted(calls) == sorted(
         [
@@ -168,7 +136,8 @@ def test_conv_stacks_use_it_and_match_the_onednn_path(monkeypatch):
         ]
     )
     calls.clear()
-    slow = run(False)
+    monkeypatch.setattr(deconv_amx, "ENABLED", False)
+    slow = conv_stack_grads(4)
     assert calls == []
     torch.testing.assert_close(fast[0], slow[0], rtol=1e-2, atol=0)
     for a, e in zip(fast[1], slow[1]):

@@ -4,7 +4,6 @@ import pytest
 import torch
 
 from s2hwm.nets import deconv_amx, fused, patch_grad, wgrad_amx
-from s2hwm.nets.layers import ConvDecoder, ConvEncoder
 
 pytestmark = pytest.mark.skipif(
     not wgrad_amx.applies(
@@ -19,21 +18,15 @@ def _cl(*shape, seed=0):
     return torch.randn(*shape, generator=g).bfloat16().contiguous(memory_format=torch.channels_last)
 
 
-def _conv_wgrad(small: torch.Tensor, large: torch.Tensor) -> torch.Tensor:
-    """conv2d's weight gradient for output gradient `small`, input `large` (fp64 ATen)."""
-    w = torch.zeros(small.shape[1], large.shape[1], 4, 4, dtype=torch.float64)
+def _wgrad(g: torch.Tensor, x: torch.Tensor, transposed: bool = False, fp64: bool = True):
+    """ATen's weight gradient of conv2d (transposed: conv_transpose2d) for output gradient g
+    and input x, in fp64 (exact sums of the bf16 products) or in x's dtype (oneDNN)."""
+    cs, cl = (x.shape[1], g.shape[1]) if transposed else (g.shape[1], x.shape[1])
+    if fp64:
+        g, x = g.double(), x.double()
+    w = torch.zeros(cs, cl, 4, 4, dtype=x.dtype)
     return torch.ops.aten.convolution_backward(
-        small.double(),
-        large.double(),
-        w,
-        None,
-        [2, 2],
-        [1, 1],
-        [1, 1],
-        False,
-        [0, 0],
-        1,
-        [False, True, False],
+        g, x, w, None, [2, 2], [1, 1], [1, 1], transposed, [0, 0], 1, [False, True, False]
     )[1]
 
 
@@ -52,62 +45,29 @@ def test_kernel_is_the_weight_gradient_up_to_one_bf16_rounding(n, cs, cl, h, w):
     small, large = _cl(n, cs, h, w, seed=1), _cl(n, cl, 2 * h, 2 * w, seed=2)
     dw = fused.extension().wgrad_amx(small, large)
     assert dw.dtype == torch.bfloat16 and dw.shape == (cs, cl, 4, 4) and dw.is_contiguous()
-    ref = _conv_wgrad(small, large)  # exact sums of the bf16 products
+    ref = _wgrad(small, large)  # exact sums of the bf16 products
     # fp32 sums of n h w products (their rounding ~K 2^-24 of the sum of magnitudes), then one
     # bf16 rounding: within half a bf16 step of the exact value plus the sums' rounding
-    mag = _conv_wgrad(small.abs(), large.abs())
+    mag = _wgrad(small.abs(), large.abs())
     err = (dw.double() - ref).abs()
     bound = ref.abs() * 2.0**-8 * 1.0001 + mag * n * h * w * 2.0**-24
     assert (err <= bound).all(), (err - bound).max()
     # oneDNN's bf16 weight gradient is within the same bound
-    one = torch.ops.aten.convolution_backward(
-        small,
-        large,
-        torch.zeros(cs, cl, 4, 4).bfloat16(),
-        None,
-        [2, 2],
-        [1, 1],
-        [1, 1],
-        False,
-        [0, 0],
-        1,
-        [False, True, False],
-    )[1]
-    assert ((one.double() - ref).abs() <= bound).all()
+    assert ((_wgrad(small, large, fp64=False).double() - ref).abs() <= bound).all()
 
 
 def test_transposed_conv_weight_gradient():
     """conv_transpose2d(x, W [I, O, 4, 4]): small = x, large = the output gradient."""
     x, g = _cl(40, 64, 8, 8, seed=3), _cl(40, 32, 16, 16, seed=4)
-    w = torch.zeros(64, 32, 4, 4, dtype=torch.float64)
-    ref = torch.ops.aten.convolution_backward(
-        g.double(),
-        x.double(),
-        w,
-        None,
-        [2, 2],
-        [1, 1],
-        [1, 1],
-        True,
-        [0, 0],
-        1,
-        [False, True, False],
-    )[1]
+    ref = _wgrad(g, x, transposed=True)
     dw = wgrad_amx.weight_grad(x, g).double()
     assert ((dw - ref).abs() <= ref.abs() * 2.0**-8 * 1.0001 + 1e-6 * ref.abs().max()).all()
 
 
-def test_kernel_same_bits_for_any_thread_count():
+def test_kernel_same_bits_for_any_thread_count(with_threads):
     small, large = _cl(600, 64, 8, 8, seed=5), _cl(600, 32, 16, 16, seed=6)
-    threads = torch.get_num_threads()
-    try:
-        torch.set_num_threads(1)
-        one = fused.extension().wgrad_amx(small, large)
-        torch.set_num_threads(2)
-        two = fused.extension().wgrad_amx(small, large)
-    finally:
-        torch.set_num_threads(threads)
-    assert torch.equal(one, two)
+    one = with_threads(1, lambda: fused.extension().wgrad_amx(small, large))
+    assert torch.equal(one, with_threads(2, lambda: fused.extension().wgrad_amx(small, large)))
 
 
 def test_kernel_errors_name_the_bad_input():
@@ -134,41 +94,19 @@ def test_applies_only_to_bf16_and_supported_channels(monkeypatch):
     assert not wgrad_amx.applies(small.bfloat16(), large.bfloat16())
 
 
-def test_conv_stacks_use_it_and_match_the_other_paths(monkeypatch):
+def test_conv_stacks_use_it_and_match_the_other_paths(monkeypatch, spy_extension, conv_stack_grads):
     """bf16 autocast, depth 16: the weight gradients of the encoder's 16 -> 32, 32 -> 64,
     64 -> 128 convs and the decoder's 128 -> 64, 64 -> 32, 32 -> 16 transposed convs run the
     kernel; the parameter gradients as with oneDNN and the patch GEMM, to bf16 precision."""
-    torch.manual_seed(3)
-    enc, dec = ConvEncoder(3, 16), ConvDecoder(64, 3, 16)
-    obs = torch.randint(0, 256, (40, 3, 64, 64), dtype=torch.uint8)
-    feat = torch.randn(40, 64)
-    ext = fused.extension()
-    calls = []
-
-    class Spy:
-        def __getattr__(self, name):
-            if name == "wgrad_amx":
-                return lambda s, l: calls.append((s.shape[1], l.shape[1])) or ext.wgrad_amx(s, l)
-            return getattr(ext, name)
-
-    monkeypatch.setattr(fused, "extension", lambda: Spy())
-
-    def run(on):
-        monkeypatch.setattr(wgrad_amx, "ENABLED", on)
-        enc.zero_grad(set_to_none=True)
-        dec.zero_grad(set_to_none=True)
-        with torch.autocast("cpu", torch.bfloat16):
-            loss = enc(obs).float().square().mean() + dec(feat).float().square().mean()
-        loss.backward()
-        return [p.grad.clone() for p in (*enc.parameters(), *dec.parameters())]
-
+    calls = spy_extension("wgrad_amx", lambda s, l: (s.shape[1], l.shape[1]))
     assert patch_grad.applies(torch.zeros(1, dtype=torch.bfloat16, requires_grad=True))
     assert deconv_amx.ENABLED
-    fast = run(True)
+    fast = conv_stack_grads(40)
     # (small channels, large channels): encoder (output grad, input), decoder (input, output grad)
     assert sorted(calls) == sorted([(32, 16), (64, 32), (128, 64), (128, 64), (64, 32), (32, 16)])
     calls.clear()
-    slow = run(False)
+    monkeypatch.setattr(wgrad_amx, "ENABLED", False)
+    slow = conv_stack_grads(40)
     assert calls == []
-    for a, e in zip(fast, slow):
+    for a, e in zip(fast[1], slow[1]):
         assert ((a - e).norm() / e.norm()).item() < 2e-2

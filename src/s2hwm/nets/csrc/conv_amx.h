@@ -12,7 +12,7 @@
 // (oneDNN's bf16 conv computes the same, its sums in another order).
 #pragma once
 
-#include "deconv_amx.h"  // group, ASource, align64
+#include "deconv_amx.h"  // products, ASource, configure_tiles, align64
 
 #include <torch/extension.h>
 #include <ATen/Parallel.h>
@@ -28,7 +28,8 @@ namespace s2hwm_conv_amx {
 
 using s2hwm_deconv_amx::align64;
 using s2hwm_deconv_amx::ASource;
-using s2hwm_deconv_amx::group;
+using s2hwm_deconv_amx::configure_tiles;
+using s2hwm_deconv_amx::products;
 
 // x: N images [H, W, Cin] bf16 (channels-last); bt: the weights as B tiles
 // [column tile][chunk][16 pairs][16 outputs x 2]; y: N images [H / 2, W / 2, Cout] bf16.
@@ -50,12 +51,7 @@ void run(const uint16_t* x, const uint16_t* bt, uint16_t* y, int64_t N, int64_t 
       out_off[kb * 16 + r] = p * Cout;
     }
   at::parallel_for(0, (N + G - 1) / G, 1, [&](int64_t gb, int64_t ge) {
-    s2hwm_phase::TileConfig cfg;
-    for (int i = 0; i < 8; ++i) {
-      cfg.colsb[i] = 64;
-      cfg.rows[i] = 16;
-    }
-    _tile_loadconfig(&cfg);
+    configure_tiles();
     const int64_t nblk = rows ? G * blocks : blocks;
     std::vector<uint16_t> xp_mem(G * img + 32, 0);  // zero borders, interiors per image
     uint16_t* xp = align64(xp_mem.data());
@@ -81,20 +77,7 @@ void run(const uint16_t* x, const uint16_t* bt, uint16_t* y, int64_t N, int64_t 
         src.per_dy = 4 * Cin / 32;
         src.ndy = 4;
         float* co = cb + k0 * 16 * Cout;
-        if (NT == 1) {
-          switch (nr) {
-            case 4: group<4, 1>(src, bt, chunks, Cout, co); break;
-            case 3: group<3, 1>(src, bt, chunks, Cout, co); break;
-            case 2: group<2, 1>(src, bt, chunks, Cout, co); break;
-            default: group<1, 1>(src, bt, chunks, Cout, co); break;
-          }
-        } else {
-          for (int64_t t = 0; t < NT; t += 2) {
-            const uint16_t* bq = bt + t * chunks * 512;
-            if (nr == 2) group<2, 2>(src, bq, chunks, Cout, co + 16 * t);
-            else group<1, 2>(src, bq, chunks, Cout, co + 16 * t);
-          }
-        }
+        products(src, nr, bt, chunks, NT, Cout, co);
       }
       for (int64_t k = 0; k < nb; ++k) {  // fp32 -> bf16 rows of Cout
         const int64_t* oo = out_off.data() + 16 * (rows ? k % blocks : k);
@@ -111,11 +94,9 @@ void run(const uint16_t* x, const uint16_t* bt, uint16_t* y, int64_t N, int64_t 
   });
 }
 
-// Whether conv_amx runs these sizes (else the caller keeps oneDNN).
-inline bool supports(int64_t Cin, int64_t Cout) {
-  return s2hwm_phase::amx_permitted() && Cin >= 16 && Cin % 16 == 0 &&
-         (Cout == 16 || (Cout >= 32 && Cout % 32 == 0));
-}
+// Whether conv_amx runs these sizes (else the caller keeps oneDNN): deconv_amx's rule, as the
+// tile groups are the same.
+inline bool supports(int64_t Cin, int64_t Cout) { return s2hwm_deconv_amx::supports(Cin, Cout); }
 
 // x [N, Cin, H, W] bf16 channels-last (H, W even); weight [Cout, Cin, 4, 4] ->
 // y [N, Cout, H / 2, W / 2] bf16 channels-last = conv2d(x, weight, stride 2, padding 1).

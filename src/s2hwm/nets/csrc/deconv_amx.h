@@ -160,6 +160,36 @@ void group(const ASource& a, const uint16_t* bt, int64_t chunks, int64_t Cout, f
   store_all<NR, NC>(c_out, Cout);
 }
 
+// All eight tile registers as 16 rows x 64 bytes (the calling thread's configuration).
+inline void configure_tiles() {
+  s2hwm_phase::TileConfig cfg;
+  for (int i = 0; i < 8; ++i) {
+    cfg.colsb[i] = 64;
+    cfg.rows[i] = 16;
+  }
+  _tile_loadconfig(&cfg);
+}
+
+// nr <= 4 (one column tile, NT == 1) or nr <= 2 (column tile pairs) blocks of src against all
+// NT column tiles of bt: C = A B into co ([nr 16, Cout] fp32).
+inline void products(const ASource& src, int nr, const uint16_t* bt, int64_t chunks, int64_t NT,
+                     int64_t Cout, float* co) {
+  if (NT == 1) {
+    switch (nr) {
+      case 4: group<4, 1>(src, bt, chunks, Cout, co); break;
+      case 3: group<3, 1>(src, bt, chunks, Cout, co); break;
+      case 2: group<2, 1>(src, bt, chunks, Cout, co); break;
+      default: group<1, 1>(src, bt, chunks, Cout, co); break;
+    }
+    return;
+  }
+  for (int64_t t = 0; t < NT; t += 2) {
+    const uint16_t* bq = bt + t * chunks * 512;
+    if (nr == 2) group<2, 2>(src, bq, chunks, Cout, co + 16 * t);
+    else group<1, 2>(src, bq, chunks, Cout, co + 16 * t);
+  }
+}
+
 inline bool g_stream = true;  // non-temporal output stores (set_deconv_amx_stream: benchmarks)
 
 // 32 fp32 values rounded to bf16 into one 64-byte line (p 64-byte aligned), non-temporal.
@@ -204,12 +234,7 @@ void run(const uint16_t* x, const uint16_t* bt, uint16_t* y, int64_t N, int64_t 
       out_off[kb * 16 + r] = (2 * i * 2 * W + 2 * j) * Cout;
     }
   at::parallel_for(0, (N + G - 1) / G, 1, [&](int64_t gb, int64_t ge) {
-    s2hwm_phase::TileConfig cfg;
-    for (int i = 0; i < 8; ++i) {
-      cfg.colsb[i] = 64;
-      cfg.rows[i] = 16;
-    }
-    _tile_loadconfig(&cfg);
+    configure_tiles();
     const int64_t nblk = rows ? G * blocks : blocks;  // blocks per group and phase
     // zero borders, interiors per image; 64-byte aligned, as are all tile rows for Cin >= 32
     // (a row split over two cache lines costs ~40% in the products)
@@ -240,20 +265,7 @@ void run(const uint16_t* x, const uint16_t* bt, uint16_t* y, int64_t N, int64_t 
             src.dy_step = Wp * Cin;
             src.per_dy = per_dy;
             float* co = Cb[b] + k0 * 16 * Cout;
-            if (NT == 1) {
-              switch (nr) {
-                case 4: group<4, 1>(src, bp, chunks, Cout, co); break;
-                case 3: group<3, 1>(src, bp, chunks, Cout, co); break;
-                case 2: group<2, 1>(src, bp, chunks, Cout, co); break;
-                default: group<1, 1>(src, bp, chunks, Cout, co); break;
-              }
-            } else {
-              for (int64_t t = 0; t < NT; t += 2) {
-                const uint16_t* bq = bp + t * chunks * 512;
-                if (nr == 2) group<2, 2>(src, bq, chunks, Cout, co + 16 * t);
-                else group<1, 2>(src, bq, chunks, Cout, co + 16 * t);
-              }
-            }
+            products(src, nr, bp, chunks, NT, Cout, co);
           }
         }
         // fp32 -> bf16: output pixels (2i + a, 2j) and (2i + a, 2j + 1) side by side, 2 Cout

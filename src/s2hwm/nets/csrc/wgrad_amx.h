@@ -105,12 +105,7 @@ void run(const uint16_t* s, const uint16_t* l, float* acc_out, int64_t N, int64_
   std::vector<float> part_mem(nchunks * tiles * 256 + 16, 0.0f);
   float* part = align64(part_mem.data());
   at::parallel_for(0, nchunks, 1, [&](int64_t cb0, int64_t ce) {
-    s2hwm_phase::TileConfig cfg;
-    for (int i = 0; i < 8; ++i) {
-      cfg.colsb[i] = 64;
-      cfg.rows[i] = 16;
-    }
-    _tile_loadconfig(&cfg);
+    s2hwm_deconv_amx::configure_tiles();
     std::vector<uint16_t> b_mem(16 * pimg + 32, 0);  // borders stay zero
     uint16_t* bb = align64(b_mem.data());
     std::vector<uint16_t> a_mem(P * Cs * 32 + 32, 0);

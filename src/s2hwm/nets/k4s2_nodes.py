@@ -2,12 +2,12 @@
 
 The transposed conv (conv_transpose2d(x, w, None, 2, 1)) and the input gradient of the conv
 (conv2d(x, w, None, 2, 1)) are the same op; `deconv16` (fp32, 16 channels) and `deconv_amx`
-(bf16 AMX tiles) each have a kernel for it. These nodes run that kernel where the op occurs
-and leave the other side (a forward conv) to oneDNN; the weight gradients run as `wgrad_amx`
-where it applies (bf16), else oneDNN. `kernel(t, w)`
-takes a channels-last t and the weight as the transposed conv reads it ([C, O, 4, 4]: a
-ConvTranspose2d's weight, or a Conv2d's [O, C, 4, 4] for its input gradient). An optional
-`conv_kernel(t, w)` (`conv_amx`) runs the conv side: conv2d(t, w, None, 2, 1), w [O, C, 4, 4].
+(bf16 AMX tiles) each have a kernel for it. These nodes run that kernel where the op occurs.
+`kernel(t, w)` takes a channels-last t and the weight as the transposed conv reads it
+([C, O, 4, 4]: a ConvTranspose2d's weight, or a Conv2d's [O, C, 4, 4] for its input
+gradient). The other side (a forward conv, conv2d(t, w, None, 2, 1) with w [O, C, 4, 4]) runs
+as the optional `conv_kernel(t, w)` (`conv_amx`), else oneDNN; the weight gradients as
+`wgrad_amx` where it applies (bf16), else oneDNN.
 """
 
 from __future__ import annotations

@@ -9,7 +9,8 @@ larger maps (16 x 16 and up) are faster in oneDNN, and fp32 gains nothing, so on
 layers use it, only under CPU bf16 autocast. Same maths: the same sums, fp32 accumulation in
 the GEMM (oneDNN accumulates in fp32 as well), one rounding to bf16. The transposed conv (the
 decoder's forward, the encoder's input gradient) runs as `deconv_amx`'s kernel where it applies,
-and the weight gradient as `wgrad_amx`'s where that applies (the patch GEMM is its fallback).
+the conv (the encoder's forward, the decoder's input gradient) as `conv_amx`'s, and the weight
+gradient as `wgrad_amx`'s (the patch GEMM is its fallback).
 """
 
 from __future__ import annotations

@@ -1,7 +1,7 @@
 """Speed as a ratio to the public sheeprl DreamerV3, measured in the same minutes, N rounds.
 
     python bench/ratio_to_public.py --sheeprl-python /tmp/sheepvenv/bin/python [--rounds 3]
-        [--precisions fp32 bf16] [--threads 2] [--updates 4]
+        [--precisions fp32 bf16] [--threads 2] [--updates 4] [--order alternate|fixed]
 
 This VM's speed drifts between phases minutes apart (sheeprl itself reads 2.3-3.7 s per update
 on the same day), so a target stated in seconds passes or fails with the phase. Each round runs
@@ -11,6 +11,11 @@ reports sheeprl's seconds per update over ours: the issue's targets (<= 1.0 s fp
 bf16 where sheeprl takes 2.9 s) are ratios of 2.9 and 5.8. Prints one line per round and the
 median and range of each ratio; `--json PATH` also writes them. Run it on an idle machine (it
 prints the load average before and after each round).
+
+The order of the processes can bias a round on this VM: of two processes run one after the
+other, the second one tended to read slower, whichever it was (bench/README.md, Session 11).
+`--order alternate` (the default) therefore runs ours first in every second round; `fixed` runs
+sheeprl first in every round (Sessions 11-12's first 15 rounds). Each round records its order.
 """
 
 from __future__ import annotations
@@ -51,6 +56,12 @@ def main() -> None:
     p.add_argument("--threads", type=int, default=2)
     p.add_argument("--updates", type=int, default=4, help="timed updates per process (ours)")
     p.add_argument("--json", type=Path, default=None)
+    p.add_argument(
+        "--order",
+        choices=["alternate", "fixed"],
+        default="alternate",
+        help="alternate: ours first in every second round; fixed: sheeprl first always",
+    )
     args = p.parse_args()
     if not Path(args.sheeprl_python).exists():
         p.error(f"--sheeprl-python {args.sheeprl_python} does not exist")
@@ -67,17 +78,25 @@ def main() -> None:
     rounds = []
     for r in range(args.rounds):
         before = load()
-        row = {"sheeprl": seconds(public)}
+        ours_first = args.order == "alternate" and r % 2 == 1
+        row = {"order": "ours first" if ours_first else "sheeprl first"}
+        if not ours_first:
+            row["sheeprl"] = seconds(public)
         for prec in args.precisions:
             ours = [sys.executable, str(BENCH / "train_throughput.py"), "--precision", prec]
             ours += ["--threads", str(args.threads), "--updates", str(args.updates), "--no-flops"]
             row[prec] = seconds(ours)
+        if ours_first:
+            row["sheeprl"] = seconds(public)
         row["load"] = f"{before} -> {load()}"
         rounds.append(row)
         parts = [f"sheeprl {row['sheeprl']:.3f} s"]
         for k in args.precisions:
             parts.append(f"{k} {row[k]:.3f} s (ratio {row['sheeprl'] / row[k]:.2f})")
-        print(f"round {r + 1}: " + ", ".join(parts) + f"; load {row['load']}", flush=True)
+        print(
+            f"round {r + 1} ({row['order']}): " + ", ".join(parts) + f"; load {row['load']}",
+            flush=True,
+        )
     summary = {}
     for prec in args.precisions:
         ratios = [row["sheeprl"] / row[prec] for row in rounds]

@@ -117,6 +117,7 @@ ON = {
     "deconv_amx": (deconv_amx, "ENABLED", True),
     "wgrad_amx": (wgrad_amx, "ENABLED", True),
     "conv_amx": (conv_amx, "ENABLED", True),
+    "loop_amx": (observe_loop, "AMX_STEPS", True),
     "action_sampler": (flat, "sample_action", flat.sample_action),
     "batched_actor": (flat, "BATCHED_ACTOR", True),
 }
@@ -140,6 +141,7 @@ OFF = {
     "deconv_amx": False,
     "wgrad_amx": False,
     "conv_amx": False,
+    "loop_amx": False,
     "action_sampler": lambda logits, unimix: cdf_sample(
         unimix_probs(logits, unimix), torch.rand(logits.shape[0], device=logits.device)
     ),

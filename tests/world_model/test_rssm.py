@@ -242,6 +242,43 @@ def test_posterior_loop_node_equals_the_python_loop(over, monkeypatch):
     assert grads["start"].abs().sum() > 0  # rows 2, 3 carry the start state into the loop
 
 
+def test_posterior_loop_node_under_bf16_runs_its_products_as_amx_tiles(monkeypatch):
+    """Under bf16 autocast the node's per-step products run as AMX tiles on bf16-rounded
+    operands (observe_loop.AMX_STEPS): the first step's logits as the fp32 products give them
+    to bf16 precision; the gradients of every loop parameter finite and close."""
+    from s2hwm.nets import fused
+    from s2hwm.world_model import observe_loop
+
+    ext = fused.extension()
+    if ext is None or not hasattr(ext, "gemm16_amx"):
+        pytest.skip("AMX kernel not built")
+    wm = model(False)
+    T, B = 1, 16  # one step: no sample feeds back, so both paths see the same inputs
+    g = torch.Generator().manual_seed(4)
+    embed = torch.randn(T, B, wm.encoder.out_size, generator=g)
+    is_first = torch.ones(T, B, dtype=torch.bool)
+    prev_action = wm.prev_actions(torch.randint(0, 4, (T, B), generator=g), is_first)
+    noise = torch.rand(T, B, wm.cfg.stoch, generator=g)
+    start = wm.rssm.initial(B)
+    weights = observe_loop.weights(wm.rssm)
+
+    def run(amx):
+        monkeypatch.setattr(observe_loop, "AMX_STEPS", amx)
+        wm.zero_grad()
+        with torch.autocast("cpu", torch.bfloat16):
+            post, _ = wm.rssm.observe(embed, prev_action, is_first, start, noise=noise)
+        (post["logits"].exp().square().sum() + post["deter"].square().sum()).backward()
+        return post["logits"].detach(), [w.grad.clone() for w in weights if w.grad is not None]
+
+    fast, slow = run(True), run(False)
+    assert not torch.equal(fast[0], slow[0])  # the tiles ran
+    torch.testing.assert_close(fast[0], slow[0], rtol=0, atol=5e-2)
+    assert len(fast[1]) == len(slow[1]) > 8
+    for a, e in zip(fast[1], slow[1]):
+        assert torch.isfinite(a).all()
+        assert ((a - e).norm() / e.norm().clamp_min(1e-12)).item() < 3e-2
+
+
 def test_posterior_loop_node_not_used_with_context():
     from s2hwm.world_model import observe_loop
 

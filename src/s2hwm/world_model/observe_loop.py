@@ -18,6 +18,13 @@ from torch import Tensor
 
 from s2hwm.nets import fused
 
+# Under CPU bf16 autocast the loop's per-step products (three forward, four backward) run as
+# AMX tiles on bf16-rounded weights and rows with fp32 sums and outputs (`csrc/gemm16_amx.h`),
+# where the build has AMX: MKL's fp32 GEMM on 16 rows streams ~2 MB of fp32 weights per step
+# (bench/README.md, Session 12). fp32 runs ATen's products as before. Switchable for
+# benchmarks and tests (bench/fast_paths_ab.py: loop_amx).
+AMX_STEPS = True
+
 
 def applies(rssm, embed: Tensor, sample: bool) -> bool:
     """Whether `posterior_loop` can run this `observe` call."""
@@ -60,9 +67,9 @@ def weights(rssm) -> list[Tensor]:
 class _PosteriorLoop(torch.autograd.Function):
     @staticmethod
     def forward(ctx, meta, e_proj, a_proj, keep, noise, h0, z0, *W):
-        resets, S, K, blocks, unimix, eps = meta
+        resets, S, K, blocks, unimix, eps, amx = meta
         out = fused.extension().posterior_forward(
-            e_proj, a_proj, keep, resets, noise, h0, z0, list(W), S, K, blocks, unimix, eps
+            e_proj, a_proj, keep, resets, noise, h0, z0, list(W), S, K, blocks, unimix, eps, amx
         )
         hs, zs, raws, idx, saved = out[0], out[1], out[2], out[3], out[4:]
         ctx.meta = meta
@@ -73,7 +80,7 @@ class _PosteriorLoop(torch.autograd.Function):
     @staticmethod
     @torch.autograd.function.once_differentiable
     def backward(ctx, dhs, dzs, draws):
-        resets, S, K, blocks, unimix, _ = ctx.meta
+        resets, S, K, blocks, unimix, _, amx = ctx.meta
         keep, hs, idx, z0, *rest = ctx.saved_tensors
         saved, W = rest[: ctx.n_saved], rest[ctx.n_saved :]
         T, B = keep.shape[:2]
@@ -99,6 +106,7 @@ class _PosteriorLoop(torch.autograd.Function):
             K,
             blocks,
             unimix,
+            amx,
         )
         d_e, d_a, d_h0, d_z0, *d_w = grads
         d_w[4] = d_w[4] if W[4].numel() else None  # no GRU input bias (layer norm)
@@ -114,13 +122,15 @@ def posterior_loop(
     noise: Tensor,
     h0: Tensor,
     z0: Tensor,
+    bf16: bool = False,
 ) -> tuple[Tensor, Tensor, Tensor]:
     """The posterior loop: h_t, z_t (straight-through samples) and raw logits for all steps.
 
     e_proj [T, B, H] (W_e e_t + bias), a_proj [T, B, H] (W_a a_{t-1} + bias), keep [T, B, 1]
     (0 where is_first), resets: T flags (any is_first at t), noise [T, B, S] uniforms, h0 [B, D],
-    z0 [B, Z], all float32 -> hs [T, B, D], zs [T, B, Z], raws [T, B, Z]. Call only where
-    `applies`.
+    z0 [B, Z], all float32 -> hs [T, B, D], zs [T, B, Z], raws [T, B, Z]. bf16: the caller runs
+    under bf16 autocast (the per-step products then run as AMX tiles, `AMX_STEPS`). Call only
+    where `applies`.
     """
     meta = (
         list(resets),
@@ -129,6 +139,7 @@ def posterior_loop(
         rssm.gru.blocks,
         float(rssm.unimix),
         float(rssm.img_in_norm.eps),
+        AMX_STEPS and bf16,
     )
     if not (rssm.gru.norm.eps == rssm.post_norm.eps == rssm.img_in_norm.eps):
         raise ValueError("posterior_loop: the three LayerNorms must share eps")

@@ -288,12 +288,14 @@ class RSSM(nn.Module):
         m = start.get("context")
         hs, zs, raws, ms, rhos, gates = [], [], [], [], [], []
         resets = is_first.any(1).tolist()  # one host read; steps without resets skip the masks
-        # The loop's matmuls have B rows: bf16 would not speed them up but would add a cast per
-        # input, so the loop runs in fp32 even under bf16 autocast (same maths, more precise).
+        # The loop's matmuls have B rows: ATen's bf16 would not speed them up but would add a
+        # cast per input, so the loop runs in fp32 under bf16 autocast too, except its per-step
+        # products, which the node runs as AMX tiles there (observe_loop.AMX_STEPS).
         if observe_loop.applies(self, embed, sample):  # the loop as one C++ autograd node
+            bf16 = bf16_autocast(embed)
             with torch.autocast(embed.device.type, enabled=False):
                 hs, zs, raws = observe_loop.posterior_loop(
-                    self, e_proj.float(), a_proj.float(), keep, resets, noise, h, z
+                    self, e_proj.float(), a_proj.float(), keep, resets, noise, h, z, bf16
                 )
             post = self._state(hs, zs, raws, None, None, None)
             return post, {"logits": self._logp(self._prior_raw(hs, None))}

@@ -1062,6 +1062,9 @@ PYBIND11_MODULE(TORCH_EXTENSION_NAME, m) {
         "deconv_amx: non-temporal output stores (benchmarks)");
   m.def("deconv_amx_supports", &s2hwm_deconv_amx::supports, "whether deconv_amx runs these sizes");
 #endif
+#ifdef S2HWM_GEMM16_AMX
+  m.def("gemm16_amx", &s2hwm_gemm16::gemm16_amx, "x @ m (+ bias) (+ add) by AMX tiles (tests)");
+#endif
 #ifdef S2HWM_CONV_AMX
   m.def("conv_amx", &s2hwm_conv_amx::conv_amx, "k4 s2 p1 conv, bf16 AMX tiles");
   m.def("conv_amx_supports", &s2hwm_conv_amx::supports, "whether conv_amx runs these sizes");

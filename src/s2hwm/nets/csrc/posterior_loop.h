@@ -10,14 +10,49 @@
 // Included by ln_act.cpp (one extension module). See world_model/observe_loop.py.
 #pragma once
 
+#include "gemm16_amx.h"  // the per-step products as AMX tiles (bf16 autocast)
+
 #include <torch/extension.h>
 
 #include <algorithm>
+#include <optional>
 #include <vector>
 
 namespace s2hwm_posterior {
 
 using torch::Tensor;
+
+// The per-step product out = x W (+ bias) (+ add) for W [K, N] = m[k ldk + n ldn]: AMX tiles on
+// bf16-rounded weights and rows where `amx` (bf16 autocast) and the sizes fit, else ATen.
+struct StepGemm {
+#ifdef S2HWM_GEMM16_AMX
+  std::optional<s2hwm_gemm16::Weights> w;
+#endif
+  Tensor m;  // ATen's operand [K, N] (a view)
+  StepGemm(const Tensor& m_kn, bool amx) : m(m_kn) {
+#ifdef S2HWM_GEMM16_AMX
+    const int64_t K = m_kn.size(0), N = m_kn.size(1);
+    if (amx && s2hwm_gemm16::fits(K, N))
+      w = s2hwm_gemm16::prepare(m_kn.data_ptr<float>(), K, N, m_kn.stride(0), m_kn.stride(1));
+#else
+    (void)amx;
+#endif
+  }
+  // out [B, N] = x [B, K] m (+ bias [N]) (+ add [B, N]); bias and add may be undefined.
+  void run(const Tensor& x, const Tensor& bias, const Tensor& add, Tensor& out) const {
+#ifdef S2HWM_GEMM16_AMX
+    if (w) {
+      s2hwm_gemm16::gemm(x.data_ptr<float>(), x.size(0), *w,
+                         bias.defined() ? bias.data_ptr<float>() : nullptr,
+                         add.defined() ? add.data_ptr<float>() : nullptr, out.data_ptr<float>());
+      return;
+    }
+#endif
+    if (add.defined()) at::addmm_out(out, add, x, m);
+    else if (bias.defined()) at::addmm_out(out, bias, x, m);
+    else at::mm_out(out, x, m);
+  }
+};
 
 // Step tensors saved by the forward, [T, B, ...] (statistics [T, B, 1]).
 enum Saved {
@@ -129,7 +164,7 @@ inline void block_product_add(const float* __restrict__ x, const float* __restri
 inline std::vector<Tensor> forward(Tensor e_proj, Tensor a_proj, Tensor keep,
                                    std::vector<bool> resets, Tensor noise, Tensor h0, Tensor z0,
                                    std::vector<Tensor> W, int64_t S, int64_t K, int64_t blocks,
-                                   double unimix, double eps) {
+                                   double unimix, double eps, bool amx) {
   const Tensor &Wz = W[0], &w1 = W[1], &b1 = W[2], &Wi = W[3], &bi = W[4], &R = W[5],
                &w2 = W[6], &b2 = W[7], &Wph = W[8], &w3 = W[9], &b3 = W[10], &Wpo = W[11],
                &bpo = W[12];
@@ -140,6 +175,7 @@ inline std::vector<Tensor> forward(Tensor e_proj, Tensor a_proj, Tensor keep,
               "R: the recurrent blocks [G, d, 3d]");
   const Tensor WzT = Wz.t(), WiT = Wi.t(), WphT = Wph.t(), WpoT = Wpo.t();
   const Tensor WzTc = WzT.contiguous(), Rc = R.contiguous();
+  const StepGemm gi(WiT, amx), gph(WphT, amx), gpo(WpoT, amx);
   const auto opts = h0.options();
   const int64_t width[NSAVED] = {D, H, 1, 1, H, 3 * D, 1, 1, 3 * D, D, D, D, H, 1, 1, H, Z};
   std::vector<Tensor> sv(NSAVED);
@@ -171,18 +207,15 @@ inline std::vector<Tensor> forward(Tensor e_proj, Tensor a_proj, Tensor keep,
                         resets[t] ? keep[t].data_ptr<float>() : nullptr, f(pre1), B, S, H);
     }
     ln_forward_rows(f(pre1), f(w1), f(b1), f(x), p(M1, t), p(R1, t), B, H, feps, true);
-    if (bi.numel())
-      at::addmm_out(pre2, bi, x, WiT);
-    else
-      at::mm_out(pre2, x, WiT);
+    gi.run(x, bi.numel() ? bi : Tensor(), Tensor(), pre2);
     block_product_add(f(hin), f(Rc), f(pre2), B, blocks, d, 3 * d);
     ln_forward_rows(f(pre2), f(w2), f(b2), p(G, t), p(M2, t), p(R2, t), B, 3 * D, feps, false);
     h = hs[t];
     gru_forward(p(G, t), f(hin), p(RESET, t), p(CAND, t), p(UPDATE, t), f(h), B, blocks, d);
-    at::addmm_out(pre3, e_proj[t], h, WphT);
+    gph.run(h, Tensor(), e_proj[t], pre3);
     ln_forward_rows(f(pre3), f(w3), f(b3), f(y), p(M3, t), p(R3, t), B, H, feps, true);
     Tensor raw = raws[t];
-    at::addmm_out(raw, bpo, y, WpoT);
+    gpo.run(y, bpo, Tensor(), raw);
     sample_forward(f(raw), f(noise[t]), fmix, unimix > 0 ? fkeep : 1.0f, p(SOFT, t), f(zs[t]),
                    ip + t * B * S, B * S, S, K);
   }
@@ -240,7 +273,7 @@ inline void gru_backward(const float* __restrict__ g_h, const float* __restrict_
 inline std::vector<Tensor> backward(Tensor dhs, Tensor dzs, Tensor draws, Tensor hs, Tensor idx,
                                     Tensor z0, std::vector<Tensor> sv, Tensor keep,
                                     std::vector<bool> resets, std::vector<Tensor> W, int64_t S,
-                                    int64_t K, int64_t blocks, double unimix) {
+                                    int64_t K, int64_t blocks, double unimix, bool amx) {
   const Tensor &Wz = W[0], &w1 = W[1], &b1 = W[2], &Wi = W[3], &bi = W[4], &R = W[5],
                &w2 = W[6], &b2 = W[7], &Wph = W[8], &w3 = W[9], &b3 = W[10], &Wpo = W[11];
   const int64_t T = dhs.size(0), B = dhs.size(1), D = dhs.size(2), H = Wz.size(0);
@@ -255,6 +288,9 @@ inline std::vector<Tensor> backward(Tensor dhs, Tensor dzs, Tensor draws, Tensor
          g_hin = at::empty({B, D}, opts);
   Tensor dh = at::zeros({B, D}, opts), dz = at::zeros({B, Z}, opts);
   const Tensor RT = R.transpose(1, 2).contiguous();  // [G, 3d, d]
+  const StepGemm gpo(Wpo, amx), gph(Wph, amx), gi(Wi, amx), gz(Wz, amx);
+  Tensor g_y = at::empty({B, H}, opts), g_hout = at::empty({B, D}, opts),
+         g_x = at::empty({B, H}, opts), g_zin0 = at::empty({B, Z}, opts);
   const float mixkeep = unimix > 0 ? static_cast<float>(1.0 - unimix) : 1.0f;
   auto f = [](const Tensor& x) { return x.data_ptr<float>(); };
   float* base[NSAVED];
@@ -266,21 +302,22 @@ inline std::vector<Tensor> backward(Tensor dhs, Tensor dzs, Tensor draws, Tensor
     const Tensor g_z = (dzs[t] + dz).contiguous();
     Tensor g_raw = DRAW[t];
     sample_backward(f(g_z), at_t(SOFT), f(draws[t]), f(g_raw), B * S, K, mixkeep);
-    const Tensor g_y = at::mm(g_raw, Wpo);
+    gpo.run(g_raw, Tensor(), Tensor(), g_y);
     const Tensor dpre3_t = DPRE3[t], dpre2_t = DPRE2[t], dpre1_t = DPRE1[t];
     ln_backward_rows(at_t(PRE3), f(g_y), f(w3), f(b3), at_t(M3), at_t(R3), f(dpre3_t),
                      ac + 4 * 3 * D, ac + 5 * 3 * D, B, H, true);
-    const Tensor g_hout = at::addmm(g_h, dpre3_t, Wph);
+    gph.run(dpre3_t, Tensor(), g_h.contiguous(), g_hout);
     gru_backward(f(g_hout), at_t(HIN), at_t(RESET), at_t(CAND), at_t(UPDATE), at_t(G), f(g_hin),
                  f(g_gates), B, blocks, d);
     ln_backward_rows(at_t(PRE2), f(g_gates), f(w2), f(b2), at_t(M2), at_t(R2), f(dpre2_t),
                      ac + 2 * 3 * D, ac + 3 * 3 * D, B, 3 * D, false);
     Tensor g_prev = g_hin.clone();
     block_product_add(f(dpre2_t), f(RT), f(g_prev), B, blocks, 3 * d, d);
-    const Tensor g_x = at::mm(dpre2_t, Wi);
+    gi.run(dpre2_t, Tensor(), Tensor(), g_x);
     ln_backward_rows(at_t(PRE1), f(g_x), f(w1), f(b1), at_t(M1), at_t(R1), f(dpre1_t), ac,
                      ac + 3 * D, B, H, true);
-    Tensor g_zin = at::mm(dpre1_t, Wz);
+    gz.run(dpre1_t, Tensor(), Tensor(), g_zin0);
+    Tensor g_zin = g_zin0.clone();  // dz keeps it past the next step's product
     if (resets[t]) {
       const Tensor k = keep[t];
       g_prev = g_prev * k;

@@ -56,6 +56,9 @@ The paths (all on by default in the package):
   over 32 images per position (nets/wgrad_amx.py) vs oneDNN and the patch GEMM;
 - conv_amx (session 12): bf16: the conv stacks' k4 s2 p1 convs (the encoder's forward, the
   decoder's input gradients) as AMX tile GEMMs (nets/conv_amx.py) vs oneDNN;
+- loop_amx (session 12): bf16: the C++ posterior loop's per-step products as AMX tiles on
+  bf16-rounded operands (world_model/observe_loop.AMX_STEPS, csrc/gemm16_amx.h) vs ATen's
+  fp32 GEMMs;
 - action_sampler (session 11): the flat agents' imagination action sample as one kernel pass
   (agents/flat.sample_action) vs unimix_probs + cdf_sample's ATen ops;
 - batched_actor (session 11): bf16: the flat actor acts without autograd at each imagination

@@ -30,6 +30,12 @@ def kernel_supports(in_channels: int, out_channels: int) -> bool:
     return bool(ext.conv_amx_supports(in_channels, out_channels))
 
 
+def kernel_for(weight: Tensor):
+    """`conv` where the kernel runs conv2d(., weight, None, 2, 1) for weight [O, C, 4, 4], else
+    None (the caller keeps oneDNN)."""
+    return conv if kernel_supports(weight.shape[1], weight.shape[0]) else None
+
+
 def conv(x: Tensor, weight: Tensor) -> Tensor:
     """conv2d(x, weight, None, 2, 1) for bf16 channels-last x [N, C, H, W] and weight
     [O, C, 4, 4] (callers check `kernel_supports(C, O)`) -> [N, O, H/2, W/2] bf16

@@ -56,7 +56,7 @@ def conv_transpose(x: Tensor, weight: Tensor) -> Tensor:
     """conv_transpose2d(x, weight, None, 2, 1) for weight [C, O, 4, 4] in bf16 (callers check
     `applies(x, C, O)`). [N, C, H, W] -> [N, O, 2H, 2W] bf16 channels-last"""
     x, w = _bf16(x, weight)
-    conv = conv_amx.conv if conv_amx.kernel_supports(w.shape[1], w.shape[0]) else None
+    conv = conv_amx.kernel_for(w)
     with torch.autocast("cpu", enabled=False):
         return k4s2_nodes.conv_transpose(x, w, _kernel, conv)
 
@@ -66,6 +66,6 @@ def conv(x: Tensor, weight: Tensor) -> Tensor:
     the kernel (callers check `applies(x, O, C)`: the transposed op maps O channels to C).
     [N, C, H, W] -> [N, O, H/2, W/2] bf16 channels-last"""
     x, w = _bf16(x, weight)
-    conv = conv_amx.conv if conv_amx.kernel_supports(w.shape[1], w.shape[0]) else None
+    conv = conv_amx.kernel_for(w)
     with torch.autocast("cpu", enabled=False):
         return k4s2_nodes.conv(x, w, _kernel, conv)

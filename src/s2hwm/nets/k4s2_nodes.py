@@ -24,9 +24,9 @@ Kernel = Callable[[Tensor, Tensor], Tensor]
 
 
 def _weight_grad(g: Tensor, x: Tensor, weight: Tensor, transposed: bool) -> Tensor:
-    small, large = (x, g) if transposed else (g, x)  # the stride side is the small map
-    if wgrad_amx.applies(small, large):
-        return wgrad_amx.weight_grad(small, large)
+    gw = wgrad_amx.conv_weight_grad(g, x, transposed)
+    if gw is not None:
+        return gw
     return torch.ops.aten.convolution_backward(
         g, x, weight, None, [2, 2], [1, 1], [1, 1], transposed, [0, 0], 1, [False, True, False]
     )[1]

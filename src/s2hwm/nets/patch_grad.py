@@ -61,9 +61,8 @@ class _PatchGradConv(torch.autograd.Function):
             if deconv_amx.applies(x, weight.shape[0], weight.shape[1]):
                 return fused.extension().deconv_amx(x, weight)  # AMX tiles (nets/deconv_amx)
             return F.conv_transpose2d(x, weight, None, 2, 1)
-        if conv_amx.kernel_supports(weight.shape[1], weight.shape[0]):
-            return conv_amx.conv(x, weight)  # AMX tiles (nets/conv_amx)
-        return F.conv2d(x, weight, None, 2, 1)
+        conv = conv_amx.kernel_for(weight)  # AMX tiles (nets/conv_amx) where they apply
+        return conv(x, weight) if conv else F.conv2d(x, weight, None, 2, 1)
 
     @staticmethod
     @torch.autograd.function.once_differentiable
@@ -77,12 +76,8 @@ class _PatchGradConv(torch.autograd.Function):
             and deconv_amx.applies(g, weight.shape[0], weight.shape[1])
         ):  # the conv's input gradient is a transposed conv: AMX tiles (nets/deconv_amx)
             gx = fused.extension().deconv_amx(g, weight)
-        elif (
-            ctx.needs_input_grad[0]
-            and ctx.transposed
-            and conv_amx.kernel_supports(weight.shape[1], weight.shape[0])
-        ):  # the transposed conv's input gradient is a conv: AMX tiles (nets/conv_amx)
-            gx = conv_amx.conv(g, weight)
+        elif ctx.needs_input_grad[0] and ctx.transposed and conv_amx.kernel_for(weight):
+            gx = conv_amx.conv(g, weight)  # the transposed conv's input gradient is a conv
         elif ctx.needs_input_grad[0]:
             gx = torch.ops.aten.convolution_backward(
                 g,
@@ -97,9 +92,9 @@ class _PatchGradConv(torch.autograd.Function):
                 1,
                 [True, False, False],
             )[0]
-        small, large = (x, g) if ctx.transposed else (g, x)  # the stride side is the small map
-        if wgrad_amx.applies(small, large):  # AMX tiles (nets/wgrad_amx)
-            return gx, wgrad_amx.weight_grad(small, large), None
+        gw = wgrad_amx.conv_weight_grad(g, x, ctx.transposed)  # AMX tiles (nets/wgrad_amx)
+        if gw is not None:
+            return gx, gw, None
         if ctx.transposed:  # weight [I, O, 4, 4]: the windows are over the output gradient
             gw = _rows(x).t().mm(patches(g))  # [I, 16 O]
             gw = gw.view(x.shape[1], 4, 4, g.shape[1]).permute(0, 3, 1, 2)

@@ -33,6 +33,14 @@ def applies(small: Tensor, large: Tensor) -> bool:
     return bool(ext.wgrad_amx_supports(small.shape[1], large.shape[1]))
 
 
+def conv_weight_grad(g: Tensor, x: Tensor, transposed: bool) -> Tensor | None:
+    """The weight gradient of conv2d(x, W, None, 2, 1) (transposed: conv_transpose2d) for
+    output gradient g, by the kernel; None where it does not apply (the caller's fallback runs).
+    The stride side is the small map: g for a conv, x for a transposed conv."""
+    small, large = (x, g) if transposed else (g, x)
+    return weight_grad(small, large) if applies(small, large) else None
+
+
 def weight_grad(small: Tensor, large: Tensor) -> Tensor:
     """dW[cs, cl, ky, kx] = sum over (n, y, x) of small[n, cs, y, x] large[n, cl, 2y + ky - 1,
     2x + kx - 1] (zero outside the map), in bf16 (callers check `applies`).

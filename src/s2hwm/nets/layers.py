@@ -357,7 +357,15 @@ def sparse_linear(
         out = fused.onehot_linear_bf16(flat_index, weights[0][:, :Z], bias, flat_lin)
         if out is not None:
             return out.view(*lead, out_size)
-    if ONEHOT_REST_NODE and single and (z is not None or not torch.is_grad_enabled()):
+    # (without autocast only: under autocast without the kernels above, e.g. bf16 on CUDA, the
+    # general path below, whose ops autocast types; the node's backward would mix bf16 and fp32
+    # operands)
+    if (
+        ONEHOT_REST_NODE
+        and single
+        and not torch.is_autocast_enabled(index.device.type)
+        and (z is not None or not torch.is_grad_enabled())
+    ):
         r = rest[0].reshape(-1, sizes[0] - Z)
         if z is not None and torch.is_grad_enabled():
             out = _OneHotRestLinear.apply(flat_index, weights[0], bias, r, Z)

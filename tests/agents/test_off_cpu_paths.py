@@ -1,0 +1,96 @@
+"""The control flow of a run off the CPU (`--device cuda`), emulated on the CPU.
+
+No GPU has been available to this project's tests. On a GPU none of the C++ kernels runs
+(each checks for a CPU tensor), and neither do the CPU-only bf16 and one-hot paths
+(`layers.bf16_autocast` and `layers.onehot_prefix_applies` are False off the CPU). Here the
+extension is switched off and those two conditions are forced False. What remains is the
+ATen code a CUDA run executes, with autocast on where bf16 is asked for. Every method's agent
+must then train and act with finite results.
+
+This found a real bug: under bf16 autocast without the bf16 kernels, the fp32 one-hot node
+(`layers._OneHotRestLinear`) ran, and its backward multiplied bf16 by fp32 operands.
+"""
+
+from __future__ import annotations
+
+import gymnasium as gym
+import numpy as np
+import pytest
+import torch
+
+from s2hwm.agents import flat, make_agent
+from s2hwm.config import make_config
+from s2hwm.nets import fused, layers
+from s2hwm.world_model import rssm, world_model
+
+IMG = gym.spaces.Box(0, 255, (3, 64, 64), "uint8")
+VEC = gym.spaces.Box(-10, 10, (6,), "float32")
+DISC = gym.spaces.Discrete(9)
+
+
+def batch(obs: gym.spaces.Box, B: int = 3, T: int = 6, seed: int = 0) -> dict[str, torch.Tensor]:
+    g = torch.Generator().manual_seed(seed)
+    if obs is IMG:
+        o = torch.randint(0, 256, (B, T, *obs.shape), dtype=torch.uint8, generator=g)
+    else:
+        o = torch.randn(B, T, *obs.shape, generator=g)
+    is_first = torch.zeros(B, T, dtype=torch.bool)
+    is_first[:, 0] = True
+    is_terminal = torch.zeros(B, T, dtype=torch.bool)
+    is_terminal[0, -1] = True
+    return {
+        "obs": o,
+        "action": torch.randint(0, DISC.n, (B, T), generator=g),
+        "reward": torch.rand(B, T, generator=g),
+        "is_first": is_first,
+        "is_terminal": is_terminal,
+    }
+
+
+@pytest.fixture
+def off_cpu_paths(monkeypatch):
+    monkeypatch.setattr(fused, "_EXT", None)
+    monkeypatch.setattr(fused, "_TRIED", True)
+    for module in (layers, rssm, flat):
+        monkeypatch.setattr(module, "bf16_autocast", lambda x: False)
+    for module in (layers, world_model):
+        monkeypatch.setattr(module, "onehot_prefix_applies", lambda x: False)
+    assert fused.extension() is None
+
+
+@pytest.mark.parametrize("precision", ["fp32", "bf16"])
+@pytest.mark.parametrize(
+    "method, obs",
+    [("gas_dreamerv3", IMG), ("s2hwm_flat", IMG), ("dreamerv2", VEC), ("s2hwm", IMG)],
+)
+def test_train_and_act_without_the_cpu_paths(method, obs, precision, off_cpu_paths):
+    torch.manual_seed(0)
+    over = {"actor_critic": {"horizon": 4}, "train": {"precision": precision}}
+    agent = make_agent(make_config(method, "debug", over), obs, DISC)
+    for step in range(2):
+        metrics = agent.train_step(batch(obs, seed=step))
+        assert metrics, method
+        bad = {k: v for k, v in metrics.items() if not np.isfinite(v)}
+        assert not bad, bad
+    shape = (2, *obs.shape)
+    o = np.zeros(shape, obs.dtype)
+    action, state, _ = agent.policy(o, np.array([True, True]), None, mode="train")
+    action, _, _ = agent.policy(o, np.array([False, False]), state, mode="eval")
+    assert np.asarray(action).shape == (2,)
+    assert all(torch.isfinite(p).all() for p in agent.parameters())
+
+
+@pytest.mark.parametrize("method", ["gas_dreamerv3", "s2hwm"])
+def test_paper_preset_update_without_the_cpu_paths(method, off_cpu_paths):
+    """The `paper` preset's sizes (deter 2048, 16 classes, 3-layer MLPs, CNN depth 32) with its
+    bf16 autocast, on the CPU (the preset's device is cuda) with the off-CPU control flow."""
+    torch.manual_seed(0)
+    over = {"actor_critic": {"horizon": 3}, "train": {"device": "cpu"}}
+    if method == "s2hwm":
+        over["hierarchy"] = {"horizon": 3}
+    cfg = make_config(method, "paper", over)
+    assert cfg.train.precision == "bf16" and cfg.world_model.deter == 2048
+    agent = make_agent(cfg, IMG, DISC)
+    metrics = agent.train_step(batch(IMG, B=2, T=4))
+    bad = {k: v for k, v in metrics.items() if not np.isfinite(v)}
+    assert metrics and not bad, bad

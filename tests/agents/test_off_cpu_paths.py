@@ -5,7 +5,10 @@ No GPU has been available to this project's tests. On a GPU none of the C++ kern
 (`layers.bf16_autocast` and `layers.onehot_prefix_applies` are False off the CPU). Here the
 extension is switched off and those two conditions are forced False. What remains is the
 ATen code a CUDA run executes, with autocast on where bf16 is asked for. Every method's agent
-must then train and act with finite results.
+must then train and act with finite results. The updates and acting run under
+`torch.device("meta")`: a tensor made without a device (on a GPU: a CPU tensor among CUDA ones)
+becomes a meta tensor there and fails the step. Dropping `device=` from imagination's noise or
+its index offsets fails every case.
 
 This found a real bug: under bf16 autocast without the bf16 kernels, the fp32 one-hot node
 (`layers._OneHotRestLinear`) ran, and its backward multiplied bf16 by fp32 operands.
@@ -67,15 +70,19 @@ def test_train_and_act_without_the_cpu_paths(method, obs, precision, off_cpu_pat
     torch.manual_seed(0)
     over = {"actor_critic": {"horizon": 4}, "train": {"precision": precision}}
     agent = make_agent(make_config(method, "debug", over), obs, DISC)
-    for step in range(2):
-        metrics = agent.train_step(batch(obs, seed=step))
-        assert metrics, method
-        bad = {k: v for k, v in metrics.items() if not np.isfinite(v)}
-        assert not bad, bad
-    shape = (2, *obs.shape)
-    o = np.zeros(shape, obs.dtype)
-    action, state, _ = agent.policy(o, np.array([True, True]), None, mode="train")
-    action, _, _ = agent.policy(o, np.array([False, False]), state, mode="eval")
+    # Factory calls without a device would make meta tensors here, which fail when they meet
+    # the agent's tensors: on a GPU they would be CPU tensors meeting CUDA ones.
+    batches = [batch(obs, seed=step) for step in range(2)]
+    with torch.device("meta"):
+        for b in batches:
+            metrics = agent.train_step(b)
+            assert metrics, method
+            bad = {k: v for k, v in metrics.items() if not np.isfinite(v)}
+            assert not bad, bad
+        shape = (2, *obs.shape)
+        o = np.zeros(shape, obs.dtype)
+        action, state, _ = agent.policy(o, np.array([True, True]), None, mode="train")
+        action, _, _ = agent.policy(o, np.array([False, False]), state, mode="eval")
     assert np.asarray(action).shape == (2,)
     assert all(torch.isfinite(p).all() for p in agent.parameters())
 
@@ -91,6 +98,8 @@ def test_paper_preset_update_without_the_cpu_paths(method, off_cpu_paths):
     cfg = make_config(method, "paper", over)
     assert cfg.train.precision == "bf16" and cfg.world_model.deter == 2048
     agent = make_agent(cfg, IMG, DISC)
-    metrics = agent.train_step(batch(IMG, B=2, T=4))
+    b = batch(IMG, B=2, T=4)
+    with torch.device("meta"):  # as above
+        metrics = agent.train_step(b)
     bad = {k: v for k, v in metrics.items() if not np.isfinite(v)}
     assert metrics and not bad, bad

@@ -157,8 +157,9 @@ class DreamerAgent(nn.Module):
         out = {}
         for key in ("obs", "action", "reward", "is_first", "is_terminal"):
             value = batch[key]
-            out[key] = torch.as_tensor(np.asarray(value) if not torch.is_tensor(value) else value)
-            out[key] = out[key].to(self.device, non_blocking=True)
+            if not torch.is_tensor(value):
+                value = torch.from_numpy(np.asarray(value))  # on the CPU, no copy
+            out[key] = value.to(self.device, non_blocking=True)
         if not self.discrete:  # env bounds -> [-1, 1] network space
             a = out["action"].float()
             out["action"] = (2 * (a - self.act_low) / (self.act_high - self.act_low) - 1).clamp(

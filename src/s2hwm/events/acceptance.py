@@ -84,7 +84,7 @@ def _scan(step, g: Tensor, is_first: Tensor | None, since0: Tensor, extra: Tenso
             first = extra[:, t] if first is None else (first.bool() | extra[:, t].bool())
         accept, since = step(g[:, t], since, first)
         out.append(accept)
-    return torch.stack(out, 1) if out else torch.zeros(B, 0, dtype=torch.bool)
+    return torch.stack(out, 1) if out else torch.zeros(B, 0, dtype=torch.bool, device=g.device)
 
 
 def _since0(since0: int | Tensor, B: int, device) -> Tensor:
@@ -178,5 +178,5 @@ def segment_lengths(boundary: Tensor) -> Tensor:
         if idx.numel() > 1:
             gaps.append((idx[1:] - idx[:-1]).float())
     if not gaps:
-        return torch.tensor(float("nan"))
+        return torch.tensor(float("nan"), device=boundary.device)
     return torch.cat(gaps).mean()

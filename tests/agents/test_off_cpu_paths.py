@@ -16,38 +16,15 @@ This found a real bug: under bf16 autocast without the bf16 kernels, the fp32 on
 
 from __future__ import annotations
 
-import gymnasium as gym
 import numpy as np
 import pytest
 import torch
+from test_flat_agent import DISC, IMG, VEC, batch  # tests/agents is on sys.path (pytest)
 
 from s2hwm.agents import flat, make_agent
 from s2hwm.config import make_config
 from s2hwm.nets import fused, layers
 from s2hwm.world_model import rssm, world_model
-
-IMG = gym.spaces.Box(0, 255, (3, 64, 64), "uint8")
-VEC = gym.spaces.Box(-10, 10, (6,), "float32")
-DISC = gym.spaces.Discrete(9)
-
-
-def batch(obs: gym.spaces.Box, B: int = 3, T: int = 6, seed: int = 0) -> dict[str, torch.Tensor]:
-    g = torch.Generator().manual_seed(seed)
-    if obs is IMG:
-        o = torch.randint(0, 256, (B, T, *obs.shape), dtype=torch.uint8, generator=g)
-    else:
-        o = torch.randn(B, T, *obs.shape, generator=g)
-    is_first = torch.zeros(B, T, dtype=torch.bool)
-    is_first[:, 0] = True
-    is_terminal = torch.zeros(B, T, dtype=torch.bool)
-    is_terminal[0, -1] = True
-    return {
-        "obs": o,
-        "action": torch.randint(0, DISC.n, (B, T), generator=g),
-        "reward": torch.rand(B, T, generator=g),
-        "is_first": is_first,
-        "is_terminal": is_terminal,
-    }
 
 
 @pytest.fixture
@@ -72,7 +49,7 @@ def test_train_and_act_without_the_cpu_paths(method, obs, precision, off_cpu_pat
     agent = make_agent(make_config(method, "debug", over), obs, DISC)
     # Factory calls without a device would make meta tensors here, which fail when they meet
     # the agent's tensors: on a GPU they would be CPU tensors meeting CUDA ones.
-    batches = [batch(obs, seed=step) for step in range(2)]
+    batches = [batch(obs, DISC, seed=step) for step in range(2)]
     with torch.device("meta"):
         for b in batches:
             metrics = agent.train_step(b)
@@ -98,7 +75,7 @@ def test_paper_preset_update_without_the_cpu_paths(method, off_cpu_paths):
     cfg = make_config(method, "paper", over)
     assert cfg.train.precision == "bf16" and cfg.world_model.deter == 2048
     agent = make_agent(cfg, IMG, DISC)
-    b = batch(IMG, B=2, T=4)
+    b = batch(IMG, DISC, B=2, T=4)
     with torch.device("meta"):  # as above
         metrics = agent.train_step(b)
     bad = {k: v for k, v in metrics.items() if not np.isfinite(v)}

@@ -1,12 +1,14 @@
 """Seconds per agent update (world model + actor-critic) on synthetic data.
 
     python bench/train_throughput.py [--method gas_dreamerv3] [--precision fp32|bf16]
-        [--threads 2] [--updates 5] [--device cpu] [--profile]
+        [--threads 2] [--updates 5] [--device cpu] [--profile] [--preset issue|paper|cpu|debug]
 
 Default sizes (bench/README.md): batch 16 x 64, 3 x 64 x 64 uint8 images, 9 discrete actions,
 deter 256, hidden 256, units 256, stoch 32 x 32, CNN depth 16, horizon 15. Prints the load
 average, the measured 2048^3 matmul peak, seconds per update, the FLOPs of one update
-(torch.utils.flop_counter) and the fraction of the matmul peak reached.
+(torch.utils.flop_counter) and the fraction of the matmul peak reached. `--preset paper
+--device cuda` times the paper preset as it is (its bf16, its sizes; batch and length still
+from --batch / --length), the issue's GPU point.
 """
 
 from __future__ import annotations
@@ -95,7 +97,18 @@ def bench_config(method: str, device: str, precision: str, hierarchy_horizon: in
 def main() -> None:
     p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     p.add_argument("--method", default="gas_dreamerv3")
-    p.add_argument("--precision", default="fp32", choices=["fp32", "bf16"])
+    p.add_argument(
+        "--preset",
+        default="issue",
+        choices=["issue", "debug", "cpu", "paper"],
+        help="issue: the issue-3 configuration (bench_config); else that preset as it is",
+    )
+    p.add_argument(
+        "--precision",
+        default=None,
+        choices=["fp32", "bf16"],
+        help="default: fp32 for --preset issue, else the preset's own",
+    )
     p.add_argument("--threads", type=int, default=2)
     p.add_argument("--updates", type=int, default=5)
     p.add_argument("--warmup", type=int, default=2)
@@ -112,7 +125,16 @@ def main() -> None:
 
     torch.set_num_threads(args.threads)
     torch.manual_seed(0)
-    cfg = bench_config(args.method, args.device, args.precision, args.hierarchy_horizon)
+    if args.preset == "issue":
+        args.precision = args.precision or "fp32"
+        cfg = bench_config(args.method, args.device, args.precision, args.hierarchy_horizon)
+    else:  # e.g. the paper preset on a GPU: --preset paper --device cuda
+        train = {"device": args.device}
+        if args.precision:
+            train["precision"] = args.precision
+        cfg = make_config(args.method, args.preset, {"train": train})
+        args.precision = cfg.train.precision
+    print(f"preset {args.preset}, precision {args.precision}")
     obs_space = gym.spaces.Box(0, 255, (3, 64, 64), "uint8")
     act_space = gym.spaces.Discrete(9)
     agent = make_agent(cfg, obs_space, act_space)

@@ -18,11 +18,17 @@
 #define S2HWM_GEMM16_AMX 1
 namespace s2hwm_gemm16 {
 
-// The B operand [K, N] as tiles [N / 16][K / 32][16 pairs][16 outputs x 2] of bf16.
+// The B operand [K, N] as tiles [N / 16][K / 32][16 pairs][16 outputs x 2] of bf16. Move-only:
+// bv points into mem, which a copy would not carry along.
 struct Weights {
   std::vector<uint16_t> mem;
   uint16_t* bv = nullptr;
   int64_t K = 0, N = 0;
+  Weights() = default;
+  Weights(const Weights&) = delete;
+  Weights& operator=(const Weights&) = delete;
+  Weights(Weights&&) = default;
+  Weights& operator=(Weights&&) = default;
 };
 
 inline bool fits(int64_t K, int64_t N) {

@@ -16,25 +16,37 @@ This found a real bug: under bf16 autocast without the bf16 kernels, the fp32 on
 
 from __future__ import annotations
 
+import sys
+
 import numpy as np
 import pytest
 import torch
 from test_flat_agent import DISC, IMG, VEC, batch  # tests/agents is on sys.path (pytest)
 
-from s2hwm.agents import flat, make_agent
+import s2hwm.agents.hierarchy  # noqa: F401  (imported lazily by make_agent: patched below too)
+from s2hwm.agents import make_agent
 from s2hwm.config import make_config
 from s2hwm.nets import fused, layers
-from s2hwm.world_model import rssm, world_model
 
 
 @pytest.fixture
 def off_cpu_paths(monkeypatch):
     monkeypatch.setattr(fused, "_EXT", None)
     monkeypatch.setattr(fused, "_TRIED", True)
-    for module in (layers, rssm, flat):
-        monkeypatch.setattr(module, "bf16_autocast", lambda x: False)
-    for module in (layers, world_model):
-        monkeypatch.setattr(module, "onehot_prefix_applies", lambda x: False)
+    # every s2hwm module that imported one of the two conditions (all imported above)
+    cpu_only = (layers.bf16_autocast, layers.onehot_prefix_applies)
+    patched = set()
+    for name, module in list(sys.modules.items()):
+        if name == "s2hwm" or name.startswith("s2hwm."):
+            for attr, value in list(vars(module).items()):
+                if any(value is f for f in cpu_only):
+                    monkeypatch.setattr(module, attr, lambda x: False)
+                    patched.add(f"{name}.{attr}")
+    assert {
+        "s2hwm.world_model.rssm.bf16_autocast",
+        "s2hwm.agents.flat.bf16_autocast",
+        "s2hwm.world_model.world_model.onehot_prefix_applies",
+    } <= patched
     assert fused.extension() is None
 
 

@@ -174,6 +174,12 @@ class TrainConfig:
     threads: int = 0  # torch threads, 0 = leave as is
     keep_checkpoints: int = 3  # newest checkpoints kept in RUN_DIR/checkpoints (>= 1)
     keep_eval_checkpoints: bool = False  # also keep the checkpoints at eval steps (analyses)
+    # torch.compile the world model's step, heads and the policies (mode "default"); off by
+    # default: it costs compile time at start and after every shape change (bench/README.md).
+    compile: bool = False
+    # Which loop trains the method: "dreamer" (this package's world-model loop) or a baseline's
+    # registered runner (training/methods.py; method `ppo` sets "ppo").
+    runner: str = "dreamer"
 
 
 @dataclass
@@ -299,7 +305,7 @@ METHODS: dict[str, dict[str, Any]] = {
         },
         "actor_critic": {"entropy": 2e-3, "gamma": 0.99, "unimix": 0.0},
     },
-    "ppo": {"env": {"obs": "rgb"}},
+    "ppo": {"env": {"obs": "rgb"}, "train": {"runner": "ppo"}},
 }
 
 
@@ -467,6 +473,8 @@ def from_dict(data: dict[str, Any]) -> Config:
     """Rebuild a config from `to_dict` output (e.g. a run directory's config.yaml)."""
     cfg = Config()
     apply_overrides(cfg, data)
+    if "runner" not in data.get("train", {}):  # configs written before the field existed
+        cfg.train.runner = METHODS.get(cfg.method, {}).get("train", {}).get("runner", "dreamer")
     _validate(cfg)
     return cfg
 

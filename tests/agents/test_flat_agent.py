@@ -138,92 +138,27 @@ def test_hierarchy_hook_dispatches():
     assert not isinstance(agent, DreamerAgent)
 
 
-def test_cpu_agent_tunes_malloc_once():
-    from s2hwm.agents.agent import keep_freed_memory
+@pytest.mark.parametrize("method", ["gas_dreamerv3", "s2hwm"])
+def test_checkpoints_carry_a_version_and_refuse_other_formats(method):
+    """Both agents write one format: version, agent class, model, optimisers. An older layout
+    (no version) or another agent's checkpoint is refused with a message saying why."""
+    from s2hwm.agents.base import CHECKPOINT_VERSION, Agent, CheckpointVersionError
 
-    first = keep_freed_memory()
-    assert keep_freed_memory() == first  # idempotent; False only where libc is not glibc
-
-
-@pytest.mark.parametrize("precision", ["fp32", "bf16"])
-@pytest.mark.parametrize("method", ["gas_dreamerv3", "s2hwm_flat"])
-def test_imagination_without_feature_copies_is_the_same_update(method, precision, monkeypatch):
-    """The flat actor reads imagination's feature buffer in place (policy_copies=True: it
-    copies only what its graph keeps): the same update, bit for bit, as with a copy per step."""
-    from s2hwm.world_model.world_model import WorldModel
-
-    imagine = WorldModel.imagine
-
-    def with_copies(self, *args, policy_copies=False, **kw):
-        return imagine(self, *args, policy_copies=False, **kw)
-
-    b = batch(VEC, DISC)
-    results = []
-    for copies in (True, False):
-        agent = agent_for(method, VEC, DISC, train={"precision": precision})
-        if not copies:
-            monkeypatch.setattr(WorldModel, "imagine", with_copies)
-        torch.manual_seed(3)
-        metrics = [agent.train_step(b) for _ in range(2)]
-        results.append((metrics, [p.detach().clone() for p in agent.parameters()]))
-        monkeypatch.undo()
-    (m1, p1), (m2, p2) = results
-    assert m1 == m2
-    assert all(torch.equal(a, c) for a, c in zip(p1, p2))
+    agent = agent_for(method, VEC)
+    assert isinstance(agent, Agent)
+    state = agent.save_state()
+    assert state["version"] == CHECKPOINT_VERSION and state["agent"] == type(agent).__name__
+    assert set(state["optimizers"]) >= {"wm", "actor", "critic"}
+    with pytest.raises(CheckpointVersionError, match="version None.*reads version"):
+        agent.load_state({"model": state["model"], "opt_wm": {}})
+    other = agent_for("s2hwm" if method == "gas_dreamerv3" else "gas_dreamerv3", VEC)
+    with pytest.raises(CheckpointVersionError, match="agent"):
+        other.load_state(state)
+    weights = {k: v for k, v in state.items() if k != "optimizers"}
+    agent_for(method, VEC).load_state(weights, weights_only=True)  # weights only: no optimisers
 
 
-@pytest.mark.parametrize("dtype", [torch.float32, torch.bfloat16])
-def test_sample_action_is_cdf_sample_of_the_same_uniforms(dtype):
-    """The fused action sample (one kernel pass on CPU) draws the same uniforms as cdf_sample
-    and picks the same class but where a uniform falls within rounding of a CDF step."""
-    from s2hwm.agents.flat import sample_action
-    from s2hwm.nets.distributions import cdf_sample, unimix_probs
-
-    logits = (torch.randn(4096, 9, generator=torch.Generator().manual_seed(0)) * 3).to(dtype)
-    torch.manual_seed(7)
-    got = sample_action(logits, 0.01)
-    torch.manual_seed(7)
-    want = cdf_sample(unimix_probs(logits, 0.01), torch.rand(4096))
-    assert got.dtype == torch.float32 and got.shape == (4096, 9)
-    assert torch.equal(got.sum(-1), torch.ones(4096))  # one-hot rows
-    assert (got != want).any(-1).float().mean().item() < 1e-3
-
-
-def test_batched_actor_under_bf16_gives_the_per_step_outputs_and_gradients(monkeypatch):
-    """bf16: the actor acting without autograd per step and running once over all H N states
-    for the loss gives the per-step path's policy outputs and actor gradients (bf16 roundings
-    of the same sums apart), from the same rollout (the same seeds, actions and states)."""
-    from s2hwm.agents import flat
-
-    cfg = make_config("gas_dreamerv3", "debug", {"train": {"precision": "bf16"}})
-    agent = make_agent(cfg, gym.spaces.Box(0, 255, (3, 64, 64), "uint8"), gym.spaces.Discrete(5))
-    g = torch.Generator().manual_seed(0)
-    B, T = 4, 8
-    batch = {
-        "obs": torch.randint(0, 256, (B, T, 3, 64, 64), dtype=torch.uint8, generator=g),
-        "action": torch.randint(0, 5, (B, T), generator=g),
-        "reward": torch.rand(B, T, generator=g),
-        "is_first": torch.zeros(B, T, dtype=torch.bool),
-        "is_terminal": torch.zeros(B, T, dtype=torch.bool),
-    }
-    with agent._autocast():
-        post, _, _, _ = agent.wm.loss(agent._to_device(batch))
-    start = {k: v.detach().reshape(B * T, *v.shape[2:]) for k, v in post.items()}
-    cont = torch.ones(B * T)
-    out = {}
-    for batched in (False, True):
-        monkeypatch.setattr(flat, "BATCHED_ACTOR", batched)
-        torch.manual_seed(3)
-        with agent._autocast():
-            actor_loss, _, _, traj = agent.ac.loss(agent.wm, start, cont)
-        agent.zero_grad(set_to_none=True)
-        actor_loss.backward()
-        grads = [p.grad.clone() for p in agent.ac.actor.parameters() if p.grad is not None]
-        out[batched] = (traj["policy_out"].detach().float(), traj["action"].clone(), grads)
-    (po_a, act_a, g_a), (po_b, act_b, g_b) = out[False], out[True]
-    assert po_a.shape == po_b.shape == (cfg.actor_critic.horizon, B * T, 5)
-    assert torch.equal(act_a, act_b)  # the same rollout
-    assert ((po_a - po_b).abs().max() / po_a.abs().max()).item() < 2e-2
-    assert len(g_a) == len(g_b) > 0
-    for a, b in zip(g_a, g_b):
-        assert ((a - b).norm() / a.norm().clamp_min(1e-12)).item() < 5e-2
+def test_non_finite_metrics_stop_the_update():
+    agent = agent_for("gas_dreamerv3", VEC)
+    with pytest.raises(FloatingPointError, match="wm/x"):
+        agent.finish({"wm/x": float("nan"), "wm/y": 1.0})

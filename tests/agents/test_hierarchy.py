@@ -8,11 +8,10 @@ import pytest
 import torch
 
 from s2hwm.agents import make_agent
-from s2hwm.agents.hierarchy import GoalAutoencoder, HierarchicalAgent, next_values
+from s2hwm.agents.hierarchy import GoalAutoencoder, HierarchicalAgent
 from s2hwm.config import make_config
 from s2hwm.envs.toy import KeyDoor
 from s2hwm.events.acceptance import accept_manager
-from s2hwm.nets.layers import Rows
 
 
 def agent_for(method="s2hwm", **sections):
@@ -134,32 +133,18 @@ def test_bootstrap_omega_extremes():
             assert torch.allclose(b_m, (1 - omega) * b_short + omega * b_event)
 
 
-def test_worker_bootstrap_values_reuse_the_critic_pass():
-    """next_values: V([f_{t+1}, eta_t]) for every t, recomputed only at goal switches."""
+def test_imagined_codes_change_only_at_accepted_updates():
+    """The manager's code is carried between its update points; the goal is its decoding."""
     agent, _ = agent_for("s2hwm", events={"manager_min_gap": 2, "manager_max_gap": 3})
     post, *_ = agent.wm.loss(batch())
     start = {k: v.detach().flatten(0, 1) for k, v in post.items()}
     traj = agent.imagine(start, 8)
-    Z = agent.wm.rssm.zsize
-    index, z, rest = traj["stoch_index"], traj["feat"][..., :Z], traj["feat"][..., Z:]
-    goal, update = traj["goal"], traj["update"]
-    assert update[1:-1].any() and not update[1:-1].all()  # switches and carried goals
-    critic = agent.worker_critic
-    with torch.no_grad():  # the twohot output layer starts at zero: give it values to compare
-        for w in critic.net.parameters():
-            w.normal_(0.0, 0.3)
-    goals = Rows(traj["code"], traj["goal_table"])
-    assert torch.equal(goals.dense(), goal)
-    dist = critic.dist(index[:-1], z[:-1], rest[:-1], Rows(traj["code"][:-1], goals.table))
-    dense = critic.dist(index[:-1], z[:-1], rest[:-1], goal[:-1])  # the goal as a dense input
-    assert torch.allclose(dist.mean, dense.mean, rtol=1e-5, atol=1e-6)
-    full = critic.value_onehot(index[1:], rest[1:], goal[:-1])  # every x_next directly
-    got = next_values(critic, dist, index, rest, goals, update)
-    assert got.shape == full.shape
-    assert torch.allclose(got, full, rtol=1e-5, atol=1e-6)
-    # At a switch, x_next keeps the old goal: it is not the critic's value of state t+1.
-    t, n = update[1:-1].nonzero(as_tuple=True)
-    assert not torch.allclose(got[t, n], dist.mean[t + 1, n].detach())
+    code, update = traj["code"], traj["update"]
+    assert update[0].all() and update[1:-1].any() and not update[1:-1].all()
+    carried = ~update[1:]
+    assert torch.equal(code[1:][carried], code[:-1][carried])
+    table = agent.goal_ae.goal_table()
+    torch.testing.assert_close(traj["goal"], table[code])
 
 
 def test_train_step_metrics_and_checkpoint_roundtrip(tmp_path):
@@ -224,22 +209,3 @@ def test_bf16_precision_trains_and_acts(method):
     action, state, extras = agent.policy(obs, np.array([True, True]), state, mode="train")
     assert action.shape == (2,) and state["goal"].dtype == torch.float32
     assert extras["gate"].dtype == np.float32
-
-
-@pytest.mark.parametrize("method", ["s2hwm", "gas_dreamerv3"])
-def test_fp32_one_hot_layer_node_gives_the_same_updates_bit_for_bit(method, monkeypatch):
-    """The fp32 one-hot first layers as one autograd node (layers.ONEHOT_REST_NODE) against
-    the general path, on KeyDoor's debug-preset agents (the learning test's models): the same
-    metrics and weights after three updates, bit for bit (fp32 numerics left as they were)."""
-    import s2hwm.nets.layers as layers
-
-    results = []
-    for node in (True, False):
-        monkeypatch.setattr(layers, "ONEHOT_REST_NODE", node)
-        agent, _ = agent_for(method)
-        torch.manual_seed(5)
-        metrics = [agent.train_step(batch(seed=i)) for i in range(3)]
-        results.append((metrics, [p.detach().clone() for p in agent.parameters()]))
-    (m1, p1), (m2, p2) = results
-    assert m1 == m2
-    assert all(torch.equal(a, b) for a, b in zip(p1, p2))

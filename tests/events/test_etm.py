@@ -27,15 +27,14 @@ def test_chain_feeds_predicted_z_back_and_keeps_context():
     etm = make_etm()
     seen = []
 
-    def fake_predict(x, index):
-        assert torch.equal(index, etm.z_index(x[:, :6]))  # z's one-hot positions go along
+    def fake_predict(x):
         seen.append(x.clone())
         n = x.shape[0]
         z = torch.zeros(n, 6)
         z[:, len(seen) % 6] = 1.0
         ones = torch.ones(n)
         out = {"z": z, "duration": 2 * ones, "reward": ones * len(seen), "cont": ones}
-        return out | {"index": etm.z_index(z)}
+        return out
 
     etm.predict = fake_predict
     z0 = F.one_hot(torch.tensor([0, 1]), 6).float()
@@ -47,34 +46,6 @@ def test_chain_feeds_predicted_z_back_and_keeps_context():
         assert torch.equal(seen[j][:, :6], out["z"][j - 1])  # x_j = [z^_j, m~_H]
         assert torch.equal(seen[j][:, 6:], m)
     assert out["reward"][:, 0].tolist() == [1.0, 2.0, 3.0]
-
-
-def test_index_path_is_the_dense_product():
-    """Reading z by its one-hot positions (first layers) changes no value and no gradient."""
-    torch.manual_seed(0)
-    etm = make_etm()
-    gen = torch.Generator().manual_seed(1)
-    z, m, z_next, dur, rew = synthetic(32, gen)
-    x = etm.event_state(z, m)
-    index = etm.z_index(z)
-    assert index.shape == (32, 2)
-    assert torch.equal(F.one_hot(index, 6).sum(-2).float(), z)
-    term = torch.zeros(32)
-    grads = []
-    for idx in (None, index):
-        etm.zero_grad()
-        torch.manual_seed(5)  # the same posterior mode samples
-        loss, _ = etm.loss(x, z_next, dur, rew, term, idx)
-        loss.backward()
-        grads.append((loss.detach(), [p.grad.clone() for p in etm.parameters()]))
-    (l0, g0), (l1, g1) = grads
-    assert torch.allclose(l0, l1, rtol=1e-6)
-    for a, b in zip(g0, g1):
-        assert torch.allclose(a, b, rtol=1e-5, atol=1e-7)
-    dense, sparse = etm.predict(x), etm.predict(x, index)
-    for k in ("z", "duration", "reward", "cont"):
-        assert torch.allclose(dense[k], sparse[k], rtol=1e-5, atol=1e-6), k
-    assert torch.equal(sparse["index"], etm.z_index(sparse["z"]))
 
 
 def synthetic(n, gen):

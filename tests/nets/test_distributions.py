@@ -130,23 +130,16 @@ def test_categorical_kl_known_value():
 
 
 @pytest.mark.parametrize("dtype", [torch.float32, torch.bfloat16])
-def test_twohot_mean_without_autograd_leaves_log_prob_its_gradient(dtype, monkeypatch):
+def test_twohot_mean_without_autograd_leaves_log_prob_its_gradient(dtype):
     """TwoHot.mean under no_grad (the critic's value) and then log_prob with autograd (its
-    loss): the loss still reaches the logits, also where the mean falls back to the fp32
-    logits (no bf16 kernel)."""
-    from s2hwm.nets import fused
-
-    for kernel in (True, False):
-        if not kernel:
-            monkeypatch.setattr(fused, "twohot_mean_bf16", lambda *a: None)
-        raw = torch.randn(4, 255).to(dtype).requires_grad_()
-        dist = TwoHot(raw)
-        with torch.no_grad():
-            mean = dist.mean
-        want = TwoHot(raw.detach()).mean
-        torch.testing.assert_close(mean, want, rtol=1e-4, atol=1e-4)
-        (grad,) = torch.autograd.grad(-dist.log_prob(torch.ones(4)).sum(), raw)
-        assert grad.abs().sum() > 0
+    loss): the loss still reaches the logits."""
+    raw = torch.randn(4, 255).to(dtype).requires_grad_()
+    dist = TwoHot(raw)
+    with torch.no_grad():
+        mean = dist.mean
+    torch.testing.assert_close(mean, TwoHot(raw.detach()).mean)
+    (grad,) = torch.autograd.grad(-dist.log_prob(torch.ones(4)).sum(), raw)
+    assert grad.abs().sum() > 0
 
 
 @pytest.mark.parametrize("dtype", [torch.float32, torch.bfloat16])

@@ -156,12 +156,10 @@ def _rss_bytes() -> int:
 @pytest.mark.skipif(not os.path.exists("/proc/self/statm"), reason="needs /proc")
 def test_replay_storage_is_committed_only_where_written():
     """A replay reserves capacity x obs bytes (GBs for images); the pages must stay
-    uncommitted until written, also with malloc's mmap off (agents.agent.keep_freed_memory)
-    and a replay freed before it with other memory allocated after it (a reused process)."""
-    from s2hwm.agents.agent import keep_freed_memory
+    uncommitted until written, also with a replay freed before it and other memory allocated
+    after it (a reused process)."""
     from s2hwm.training.replay import lazy_zeros
 
-    keep_freed_memory()
     shape = (1, 120_000, 4, 64, 64)  # ~2 GB of uint8
     first = lazy_zeros(shape, np.uint8)
     first[0, :10] = 1

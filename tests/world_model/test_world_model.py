@@ -4,6 +4,7 @@ import torch
 
 from s2hwm.config import ConfigError, make_config
 from s2hwm.nets.distributions import MSE, TwoHot
+from s2hwm.nets.layers import pixels
 from s2hwm.world_model import WorldModel
 
 IMG = gym.spaces.Box(0, 255, (2, 64, 64), "uint8")
@@ -58,7 +59,7 @@ def test_dreamerv2_config_switches_behaviour():
     assert isinstance(v3.heads["reward"](feat), TwoHot)
     assert isinstance(v2.heads["reward"](feat), MSE)
     assert v3.encoder.symlog and not v2.encoder.symlog
-    assert v2.rssm.act_name == "elu" and v2.rssm.unimix == 0.0
+    assert isinstance(v2.rssm.img_in[-1], torch.nn.ELU) and v2.rssm.unimix == 0.0
     # KL balancing changes the KL term: same model, two KL configs.
     b = batch(VEC)
     wm = make("gas_dreamerv3", free_bits=0.0)
@@ -81,13 +82,13 @@ def test_coarse_heads_can_read_the_observation_embedding():
     wm = make("s2hwm_flat", VEC, coarse_input="embed", units=48)
     e, m = wm.encoder.out_size, wm.rssm.msize
     assert e != wm.rssm.zsize
-    assert wm.heads["coarse_reward"].net.first.in_sizes == [e + m]
+    assert wm.heads["coarse_reward"].net.net[0].in_features == e + m
     thick = make("s2hwm_flat", VEC, units=48)
-    assert thick.heads["coarse_reward"].net.first.in_sizes == [wm.rssm.zsize + m]
+    assert thick.heads["coarse_reward"].net.net[0].in_features == wm.rssm.zsize + m
     _, _, metrics, loss = wm.loss(batch(VEC))
     assert torch.isfinite(loss) and "wm/coarse_reward_loss" in metrics
     loss.backward()
-    assert wm.heads["coarse_reward"].net.out.weights[0].grad.abs().sum() > 0  # zero-init out
+    assert wm.heads["coarse_reward"].net.net[-1].weight.grad.abs().sum() > 0  # zero-init out
     with pytest.raises(ConfigError, match="coarse_input"):
         make_config("s2hwm", "debug", {"world_model": {"coarse_input": "h"}})
 
@@ -181,37 +182,12 @@ def test_training_reduces_the_loss():
     assert losses[-1] < 0.7 * losses[0]
 
 
-def test_fused_image_nll_equals_mean_negative_log_prob():
+def test_image_nll_is_the_squared_error_summed_over_pixels():
+    """The image term: sum over C, H, W of (decoded - target)^2 per step, target in [-0.5, 0.5]."""
     wm = make("gas_dreamerv3", IMG)
-    feat = torch.randn(4, wm.feat_size)
-    target = torch.rand(4, 2, 64, 64) - 0.5
     head = wm.heads["decoder"]
-    expected = -head(feat).log_prob(target).mean()
-    assert head.nll(feat, target).item() == pytest.approx(expected.item(), rel=1e-5)
-
-
-@pytest.mark.parametrize("method", ["gas_dreamerv3", "s2hwm_flat"])
-def test_cpu_fused_paths_give_the_aten_loss_and_gradients(method, monkeypatch):
-    """The C++ fast paths (pixels, fused LayerNorm + SiLU, phase-layout image loss) change no
-    maths: the image world model's loss and gradients equal the plain ATen ops' (fp32)."""
-    from s2hwm.nets import fused, layers
-
-    if fused.extension() is None:
-        pytest.skip("extension not built")
-    monkeypatch.setattr(layers, "FUSE_MIN_ROWS", 8)  # this small batch's rows take the kernel
-
-    def run():
-        wm = make(method, IMG)
-        torch.manual_seed(1)
-        _, _, _, loss = wm.loss(batch(IMG, B=4, T=6))
-        loss.backward()
-        return loss.detach(), {n: p.grad for n, p in wm.named_parameters() if p.grad is not None}
-
-    loss_f, grads_f = run()
-    monkeypatch.setattr(fused, "_EXT", None)  # every fused path falls back to ATen
-    loss_a, grads_a = run()
-    torch.testing.assert_close(loss_f, loss_a, rtol=1e-5, atol=1e-5)
-    assert grads_f.keys() == grads_a.keys()
-    for name in grads_a:
-        err = ((grads_f[name] - grads_a[name]).norm() / (grads_a[name].norm() + 1e-12)).item()
-        assert err < 1e-4, (name, err)
+    feat = torch.randn(4, wm.feat_size)
+    obs = torch.randint(0, 256, (4, *IMG.shape), dtype=torch.uint8)
+    target = obs.float() / 255 - 0.5
+    want = ((head.net(feat).float() - target) ** 2).sum((1, 2, 3))
+    torch.testing.assert_close(head.nll(feat, pixels(obs)), want)

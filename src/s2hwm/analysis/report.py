@@ -36,11 +36,7 @@ Evaluator = Callable[[Run, str, int, int], None]
 
 def default_evaluator(run: Run, setting: str, step: int, episodes: int) -> None:
     """Deterministic evaluation of one checkpoint, by the method's own evaluator."""
-    if run.method == "ppo":
-        from s2hwm.agents import ppo
-
-        ppo.evaluate(run.path, setting=setting, episodes=episodes, step=step)
-        return
+    import s2hwm.baselines  # noqa: F401  (registers the baselines' runners, e.g. PPO's)
     from s2hwm.training.eval_run import evaluate
 
     evaluate(

@@ -19,6 +19,8 @@ def build_parser() -> argparse.ArgumentParser:
         prog="s2hwm",
         description="S2-HWM: sparse event-structured hierarchical world model for surgical robots",
     )
+    import s2hwm.baselines  # noqa: F401  (registers the baselines' runners, e.g. PPO's)
+
     sub = parser.add_subparsers(dest="command", metavar="COMMAND")
     for name in SUBCOMMANDS:
         try:

@@ -3,7 +3,7 @@
 `run_sweep` plans one run per (method, seed) under `out/` (named as `s2hwm train` names runs:
 `<method>-<env>-<obs>-s<seed>`), skips the finished ones, and runs the rest as Ray tasks
 (1 CPU each, torch limited to that many threads), at most `max_concurrent` at a time. A task is
-the plain train entry point (`s2hwm.training.loop.train`, or `s2hwm.agents.ppo.train` for
+the plain train entry point (`s2hwm.training.loop.train`, or `s2hwm.baselines.ppo.train` for
 `ppo`), which resumes a half-done run from its newest checkpoint; optionally it then evaluates
 the final checkpoint on the given settings, and finally writes `RUN_DIR/done`. Killing the
 sweep at any moment loses at most the work since each run's last checkpoint.
@@ -127,26 +127,19 @@ def train_one(run: SweepRun) -> dict[str, Any]:
     """The body of one Ray task: train (or resume), evaluate, mark done."""
     import torch
 
+    import s2hwm.baselines  # noqa: F401  (registers the baselines' runners, e.g. PPO's)
+    from s2hwm.training.eval_run import evaluate
+    from s2hwm.training.loop import train
+
     torch.set_num_threads(max(1, run.threads))
     cfg = make_config(run.method, run.preset, run.overrides)
     start = time.time()
     before = trained_step(run.run_dir)
     if before < cfg.train.steps:
-        if cfg.method == "ppo":
-            from s2hwm.agents.ppo import train
-        else:
-            from s2hwm.training.loop import train
         train(cfg, run.run_dir, progress=False)
     step = trained_step(run.run_dir)
     for setting in _evals_missing(run, step):
-        if cfg.method == "ppo":
-            from s2hwm.agents.ppo import evaluate
-
-            evaluate(run.run_dir, setting=setting, episodes=run.eval_episodes, step=step)
-        else:
-            from s2hwm.training.eval_run import evaluate
-
-            evaluate(run.run_dir, setting=setting, episodes=run.eval_episodes)
+        evaluate(run.run_dir, setting=setting, episodes=run.eval_episodes)
     info = {
         "step": step,
         "resumed_from": before,

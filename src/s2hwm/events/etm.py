@@ -27,14 +27,7 @@ from s2hwm.nets.distributions import (
     twohot_nll,
     unimix_logp,
 )
-from s2hwm.nets.layers import sparse_linear
-
-
-def mlp(inp: int, units: int, layers: int) -> nn.Sequential:
-    mods: list[nn.Module] = []
-    for i in range(layers):
-        mods += [nn.Linear(inp if i == 0 else units, units), nn.LayerNorm(units), nn.SiLU()]
-    return nn.Sequential(*mods)
+from s2hwm.nets.layers import MLP
 
 
 class ETM(nn.Module):
@@ -58,11 +51,9 @@ class ETM(nn.Module):
         zdim = self.zdim = stoch * classes
         xdim = zdim + context_size
         self.context_size = context_size
-        self.prior_net = nn.Sequential(mlp(xdim, cfg.units, 1), nn.Linear(cfg.units, cfg.modes))
-        self.post_net = nn.Sequential(
-            mlp(xdim + zdim, cfg.units, 1), nn.Linear(cfg.units, cfg.modes)
-        )
-        self.body = mlp(xdim + cfg.modes, cfg.units, cfg.layers)
+        self.prior_net = MLP(xdim, cfg.units, 1, out=cfg.modes)
+        self.post_net = MLP(xdim + zdim, cfg.units, 1, out=cfg.modes)
+        self.body = MLP(xdim + cfg.modes, cfg.units, cfg.layers)
         self.z_head = nn.Linear(cfg.units, zdim)
         # Durations are integers in [0, max_len]: twohot on integer bins is a categorical.
         self.max_len = max_len
@@ -80,65 +71,40 @@ class ETM(nn.Module):
         parts = [z.detach()] + ([m.detach()] if m is not None and self.context_size else [])
         return torch.cat(parts, -1)
 
-    def z_index(self, z: Tensor) -> Tensor:
-        """Flat positions of the ones of a one-hot z [..., stoch * classes] -> int64 [..., stoch].
+    def prior_logits(self, x: Tensor) -> Tensor:
+        """x [..., X] -> log p(u | x) [..., U]"""
+        return unimix_logp(self.prior_net(x), self.unimix)
 
-        z_tau is always one-hot here (a posterior sample, or the argmax one-hot of a chained
-        prediction), so the first layers read it as a gather-sum of weight columns
-        (`onehot_linear`, same maths) instead of a dense product with a mostly-zero vector.
-        """
-        S, C = self.stoch, self.classes
-        z = z.detach().reshape(*z.shape[:-1], S, C)
-        return z.argmax(-1) + torch.arange(S, device=z.device) * C
-
-    def _first(self, linear: nn.Linear, x: Tensor, index: Tensor | None, *more: Tensor) -> Tensor:
-        """linear([x, *more]); with `index`, the z part of x [..., Z] is read by its indices."""
-        if index is None:
-            return linear(torch.cat([x, *more], -1) if more else x)
-        Z = self.zdim
-        rest = (x[..., Z:], *more)
-        return sparse_linear(index, x[..., :Z], rest, [linear.weight], linear.bias)
-
-    def prior_logits(self, x: Tensor, index: Tensor | None = None) -> Tensor:
-        """x [..., X] (index: z's one-hot positions [..., S], optional) -> log p(u | x) [..., U]"""
-        mlp_, out = self.prior_net
-        return unimix_logp(out(mlp_[1:](self._first(mlp_[0], x, index))), self.unimix)
-
-    def post_logits(self, x: Tensor, z_next: Tensor, index: Tensor | None = None) -> Tensor:
+    def post_logits(self, x: Tensor, z_next: Tensor) -> Tensor:
         """x [..., X], z_next [..., Z] probabilities -> log q(u | x, z_next) [..., U]"""
-        mlp_, out = self.post_net
-        return unimix_logp(out(mlp_[1:](self._first(mlp_[0], x, index, z_next))), self.unimix)
+        return unimix_logp(self.post_net(torch.cat([x, z_next], -1)), self.unimix)
 
-    def heads(self, x: Tensor, u: Tensor, index: Tensor | None = None) -> dict[str, Tensor]:
+    def heads(self, x: Tensor, u: Tensor) -> dict[str, Tensor]:
         """Eq. (etm-transition): logits of z^, duration and reward, and continuation logit."""
-        feat = self.body[1:](self._first(self.body[0], x, index, u))
-        z_logits = self.z_head(feat).reshape(*feat.shape[:-1], self.stoch, self.classes)
+        feat = self.body(torch.cat([x, u], -1))
+        z_logits = self.z_head(feat).float().reshape(*feat.shape[:-1], self.stoch, self.classes)
         return {
             "z": unimix_logp(z_logits, self.unimix),
-            "duration": self.dur_head(feat),
-            "reward": self.rew_head(feat),
-            "cont": self.cont_head(feat).squeeze(-1),
+            "duration": self.dur_head(feat).float(),
+            "reward": self.rew_head(feat).float(),
+            "cont": self.cont_head(feat).float().squeeze(-1),
         }
 
     @torch.no_grad()
-    def predict(self, x: Tensor, index: Tensor | None = None) -> dict[str, Tensor]:
+    def predict(self, x: Tensor) -> dict[str, Tensor]:
         """One imagined event step with the prior's most probable mode.
 
-        x: [N, X] (index: z's one-hot positions [N, S], optional) -> z (one-hot of the most
-        probable class per latent) [N, stoch * classes], its `index` [N, S], duration [N]
-        (expected, at least 1), reward [N], cont [N] probability.
+        x: [N, X] -> z (one-hot of the most probable class per latent) [N, stoch * classes],
+        duration [N] (expected, at least 1), reward [N], cont [N] probability.
         """
-        mode = self.prior_logits(x, index).argmax(-1)
+        mode = self.prior_logits(x).argmax(-1)
         u = F.one_hot(mode, self.modes).float()
-        out = self.heads(x, u, index)
-        cls = out["z"].argmax(-1)  # [N, S]
-        S, C = self.stoch, self.classes
-        z = F.one_hot(cls, C).to(out["z"].dtype).flatten(-2)
+        out = self.heads(x, u)
+        z = F.one_hot(out["z"].argmax(-1), self.classes).float().flatten(-2)
         dur = twohot_expectation(out["duration"], 0.0, float(self.max_len)).clamp(min=1.0)
         rew = symexp(twohot_expectation(out["reward"]))
         return {
             "z": z,
-            "index": cls + torch.arange(S, device=cls.device) * C,
             "duration": dur,
             "reward": rew,
             "cont": torch.sigmoid(out["cont"]),
@@ -148,15 +114,13 @@ class ETM(nn.Module):
     def chain(self, z0: Tensor, m: Tensor | None, steps: int) -> dict[str, Tensor]:
         """K chained event steps from x_0 = [z0, m] with the context m retained (DESIGN.md 7).
 
-        z0: one-hot [N, stoch * classes], m: [N, d] -> z [K, N, Z], index [K, N, S],
-        duration/reward/cont [K, N].
+        z0: one-hot [N, stoch * classes], m: [N, d] -> z [K, N, Z], duration/reward/cont [K, N].
         """
-        z, index = z0, self.z_index(z0)
-        outs = []
+        z, outs = z0, []
         for _ in range(steps):
-            out = self.predict(self.event_state(z, m), index)
+            out = self.predict(self.event_state(z, m))
             outs.append(out)
-            z, index = out["z"], out["index"]
+            z = out["z"]
         return {k: torch.stack([o[k] for o in outs]) for k in outs[0]}
 
     # ------------------------------------------------------------------------- training
@@ -167,23 +131,21 @@ class ETM(nn.Module):
         duration: Tensor,
         reward: Tensor,
         terminal: Tensor,
-        index: Tensor | None = None,
     ) -> tuple[Tensor, dict[str, Tensor]]:
         """ETM loss on M valid segments.
 
         x: [M, X]; z_next_probs: [M, stoch, classes] posterior probabilities at tau_{i+1};
-        duration, reward, terminal: [M]; index: the one-hot positions of x's z [M, S]
-        (optional; `z_index`).
+        duration, reward, terminal: [M].
         """
         cfg = self.cfg
         z_next = z_next_probs.flatten(-2)
-        post = self.post_logits(x, z_next, index)
-        prior = self.prior_logits(x, index)
+        post = self.post_logits(x, z_next)
+        prior = self.prior_logits(x)
         # Straight-through sample of the posterior mode.
         probs = post.exp()
         sample = F.one_hot(torch.multinomial(probs, 1).squeeze(-1), self.modes).float()
         u = sample + probs - probs.detach()
-        out = self.heads(x, u, index)
+        out = self.heads(x, u)
         loss_state = -(z_next_probs * out["z"]).sum((-2, -1))
         loss_duration = twohot_nll(out["duration"], duration, 0.0, float(self.max_len))
         loss_reward = twohot_nll(out["reward"], symlog(reward))
@@ -240,7 +202,7 @@ class ETM(nn.Module):
             x = self.event_state(post["stoch"], post.get("context"))
             x, z_probs = x[valid], z_probs[valid]
             dur, rew, term = seg["duration"][valid], seg["reward"][valid], seg["terminal"][valid]
-        loss, parts = self.loss(x, z_probs, dur, rew, term, self.z_index(x[:, : self.zdim]))
+        loss, parts = self.loss(x, z_probs, dur, rew, term)
         self.opt.zero_grad(set_to_none=True)
         loss.backward()
         nn.utils.clip_grad_norm_(self.parameters(), self.cfg.grad_clip)

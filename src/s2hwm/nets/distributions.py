@@ -12,8 +12,6 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor
 
-from s2hwm.nets import fused
-
 TWOHOT_LOW = -20.0  # DreamerV3: bins uniform in symlog space on [-20, 20]
 TWOHOT_HIGH = 20.0
 
@@ -79,29 +77,8 @@ def twohot_nll_logp(
 ) -> Tensor:
     """twohot_nll from log-probabilities logp = log softmax(logits) [..., K]. -> [...]"""
     k, w = twohot_index(y, logp.shape[-1], low, high)
-    lo, hi = _BinPair.apply(logp, k)
-    return -((1 - w) * lo + w * hi)
-
-
-class _BinPair(torch.autograd.Function):
-    """logp[..., k] and logp[..., k + 1] as one node: its backward scatters both gradients
-    into one zero tensor (two gathers would each zero-fill a [..., K] gradient and autograd
-    would add them; the values are the same: the two positions differ)."""
-
-    @staticmethod
-    def forward(ctx, logp: Tensor, k: Tensor):
-        idx = torch.stack([k, k + 1], -1)  # [..., 2]
-        pair = logp.gather(-1, idx)
-        ctx.save_for_backward(idx)
-        ctx.shape = logp.shape
-        return pair[..., 0], pair[..., 1]
-
-    @staticmethod
-    @torch.autograd.function.once_differentiable
-    def backward(ctx, g_lo: Tensor, g_hi: Tensor):
-        (idx,) = ctx.saved_tensors
-        grad = torch.zeros(ctx.shape, dtype=g_lo.dtype, device=g_lo.device)
-        return grad.scatter_add_(-1, idx, torch.stack([g_lo, g_hi], -1)), None
+    pair = logp.gather(-1, torch.stack([k, k + 1], -1))  # [..., 2]
+    return -((1 - w) * pair[..., 0] + w * pair[..., 1])
 
 
 def twohot_expectation(
@@ -116,39 +93,19 @@ class TwoHot:
     """Twohot-over-symlog regression head output (reward, critic): mean = symexp(E[b])."""
 
     def __init__(self, logits: Tensor, transform: bool = True):
-        self.raw = logits  # as the head gave them (bf16 under autocast)
-        self._logits: Tensor | None = None
+        self.logits = logits.float()
         self.transform = transform  # symlog/symexp around the bins
-        self._logp: Tensor | None = None  # log softmax, shared by several log_prob calls
-
-    @property
-    def logits(self) -> Tensor:
-        """fp32 logits [..., K] (cast once, when first needed; a cast made without autograd
-        from logits that have a graph is not kept, so later log_probs still get gradients)."""
-        if self._logits is not None:
-            return self._logits
-        logits = self.raw.float()
-        if torch.is_grad_enabled() or not self.raw.requires_grad:
-            self._logits = logits
-        return logits
 
     @property
     def mean(self) -> Tensor:
-        m = None
-        if self._logits is None:  # bf16 logits without autograd: one pass, no fp32 copy
-            bins = twohot_bins(self.raw.shape[-1], self.raw.device)
-            m = fused.twohot_mean_bf16(self.raw, bins)
-        if m is None:
-            m = twohot_expectation(self.logits)
+        m = twohot_expectation(self.logits)
         return symexp(m) if self.transform else m
 
     mode = mean
 
     def log_prob(self, x: Tensor) -> Tensor:
         y = symlog(x) if self.transform else x
-        if self._logp is None:
-            self._logp = F.log_softmax(self.logits, -1)
-        return -twohot_nll_logp(self._logp, y)
+        return -twohot_nll(self.logits, y)
 
 
 class MSE:
@@ -198,23 +155,9 @@ class Bernoulli:
 def unimix_probs(logits: Tensor, unimix: float) -> Tensor:
     """p = (1 - u) softmax(logits) + u / K  (DreamerV3 unimix). [..., K] -> [..., K]"""
     probs = torch.softmax(logits.float(), -1)
-    if unimix > 0:  # one fused pass: u / K + (1 - u) p
-        probs = torch.add(
-            _constant(unimix / logits.shape[-1], probs.device), probs, alpha=1 - unimix
-        )
+    if unimix > 0:
+        probs = (1 - unimix) * probs + unimix / logits.shape[-1]
     return probs
-
-
-_CONSTANTS: dict = {}
-
-
-def _constant(value: float, device) -> Tensor:
-    """A cached 0-d tensor (no host-to-device copy per call on CUDA)."""
-    key = (value, str(device))
-    if key not in _CONSTANTS:
-        with torch.inference_mode(False):  # a normal tensor even if first made in inference
-            _CONSTANTS[key] = torch.tensor(value, device=device)
-    return _CONSTANTS[key]
 
 
 def unimix_logp(logits: Tensor, unimix: float) -> Tensor:
@@ -256,30 +199,13 @@ def cdf_index(probs: Tensor, u: Tensor) -> Tensor:
     return (probs.cumsum(-1) <= u.unsqueeze(-1)).sum(-1).clamp_(max=K - 1)
 
 
-class _SampleStraightThrough(torch.autograd.Function):
-    """cdf_sample in the forward pass, identity gradient to probs: one autograd node instead of
-    the sample plus `straight_through`'s two elementwise ops (it runs at every RSSM step)."""
-
-    @staticmethod
-    def forward(ctx, probs: Tensor, u: Tensor) -> Tensor:
-        return cdf_sample(probs, u)
-
-    @staticmethod
-    def backward(ctx, grad: Tensor):
-        return grad, None
-
-
 def cdf_sample_st(probs: Tensor, u: Tensor) -> Tensor:
-    """straight_through(cdf_sample(probs, u), probs), fused. [..., K], [...] -> [..., K]"""
-    if probs.requires_grad and torch.is_grad_enabled():
-        return _SampleStraightThrough.apply(probs, u)
-    return cdf_sample(probs, u)
+    """straight_through(cdf_sample(probs, u), probs). [..., K], [...] -> [..., K]"""
+    return straight_through(cdf_sample(probs, u), probs)
 
 
 def straight_through(sample: Tensor, probs: Tensor) -> Tensor:
     """sample in the forward pass, d/dprobs = identity in the backward pass. [..., K]"""
-    if not (probs.requires_grad and torch.is_grad_enabled()):
-        return sample  # no graph: skip two elementwise passes
     return sample + (probs - probs.detach())
 
 

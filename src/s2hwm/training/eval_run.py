@@ -7,6 +7,7 @@ from pathlib import Path
 from typing import Any
 
 from s2hwm import config as config_lib
+from s2hwm.training import methods
 from s2hwm.training.checkpoint import CheckpointError, Checkpoints, load_checkpoint
 from s2hwm.training.envs import make_env
 from s2hwm.training.evaluate import eval_seed, run_episodes, save_records, write_json
@@ -61,10 +62,10 @@ def evaluate(
     records beside it (episodes_<setting>_<step>.npz).
     """
     paths = RunPaths(Path(run_dir))
-    if paths.config.exists() and config_lib.load_yaml(paths.config).method == "ppo":
-        from s2hwm.agents import ppo  # sb3 checkpoints (.zip), its own evaluator
-
-        return ppo.evaluate(run_dir, setting=setting, episodes=episodes, checkpoint=checkpoint)
+    run_cfg = methods.run_config(run_dir)
+    runner = methods.external_runner(run_cfg) if run_cfg is not None else None
+    if runner is not None:  # a baseline with its own checkpoints and evaluator
+        return runner.evaluate(run_dir, setting=setting, episodes=episodes, checkpoint=checkpoint)
     if setting is not None and setting not in SETTINGS:
         raise ValueError(f"setting {setting!r} is not one of {', '.join(SETTINGS)}")
     cfg, agent, data, path = load_agent(run_dir, checkpoint, device, agent_factory)

@@ -29,6 +29,7 @@ from tqdm import tqdm
 from s2hwm import config as config_lib
 from s2hwm.config import Config, ConfigError
 from s2hwm.training import checkpoint as ckpt_lib
+from s2hwm.training import methods
 from s2hwm.training.checkpoint import Checkpoints
 from s2hwm.training.driver import Driver
 from s2hwm.training.envs import make_env, make_vector_env, row_spec
@@ -399,10 +400,9 @@ def train(
     progress: bool = True,
 ) -> dict[str, Any]:
     """Train (or resume) a run; returns the final counters and the run directory."""
-    if config.method == "ppo":
-        from s2hwm.agents import ppo  # stable-baselines3 keeps its own loop
-
-        return ppo.train(config, run_dir, progress=progress)
+    runner = methods.external_runner(config)
+    if runner is not None:  # a baseline with its own loop (training.methods)
+        return runner.train(config, run_dir, progress=progress)
     return Trainer(config, run_dir, agent_factory, progress).run()
 
 

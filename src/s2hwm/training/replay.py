@@ -32,10 +32,8 @@ class ReplayError(RuntimeError):
 
 def lazy_zeros(shape: tuple[int, ...], dtype) -> np.ndarray:
     """A zero array in its own anonymous memory map: the kernel commits its pages only when
-    they are written, and returns them when the array is freed. (np.zeros goes through malloc,
-    and with malloc's mmap turned off, agents.agent.keep_freed_memory, a process that already
-    freed a replay gets its next one from the heap and memsets all of it: 8 GB resident at
-    once for 500k 4 x 64 x 64 observations.)"""
+    they are written, and returns them when the array is freed, so a 500k-step replay of
+    4 x 64 x 64 observations costs memory only as it fills."""
     count = int(np.prod(shape, dtype=np.int64))
     dtype = np.dtype(dtype)
     buf = mmap.mmap(-1, max(1, count * dtype.itemsize))

@@ -15,26 +15,16 @@ Public API (stable; used by agents/ and events/; see docs/architecture.md):
 
 from __future__ import annotations
 
-from collections.abc import Callable
-
 import gymnasium as gym
 import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
 from s2hwm.config import WorldModelConfig
-from s2hwm.nets.layers import OneHotPrefix, autocast_input, onehot_prefix_applies
-from s2hwm.world_model import heads as heads_mod
-from s2hwm.world_model.heads import (
-    ContHead,
-    ImageHead,
-    ScalarHead,
-    VectorHead,
-    image_inputs,
-    make_encoder,
-)
+from s2hwm.nets.layers import pixels
+from s2hwm.world_model.heads import ContHead, ImageHead, ScalarHead, VectorHead, make_encoder
 from s2hwm.world_model.losses import kl_loss, sparsity_loss
-from s2hwm.world_model.rssm import RSSM, State
+from s2hwm.world_model.rssm import RSSM, Policy, State
 
 
 def is_image_space(space: gym.Space) -> bool:
@@ -122,16 +112,10 @@ class WorldModel(nn.Module):
         return self.rssm.img_step(prev, prev_action, sample)
 
     def imagine(
-        self,
-        start: State,
-        policy: Callable[[Tensor, int], Tensor],
-        horizon: int,
-        grad: bool = False,
-        policy_grad: bool = False,
-        policy_copies: bool = False,
+        self, start: State, policy: Policy, horizon: int, grad: bool = False
     ) -> dict[str, Tensor]:
         """See RSSM.imagine: start [N] -> time-major trajectory [H+1, N, ...]."""
-        return self.rssm.imagine(start, policy, horizon, grad, policy_grad, policy_copies)
+        return self.rssm.imagine(start, policy, horizon, grad)
 
     # ------------------------------------------------------------ training
 
@@ -179,37 +163,25 @@ class WorldModel(nn.Module):
         cont = 1.0 - batch["is_terminal"].transpose(0, 1).float()
         prev_action = self.prev_actions(batch["action"].transpose(0, 1), is_first)
         T, B = is_first.shape
-        Z = self.rssm.zsize
         calls = self._tick()  # 0 without the buffer (no context, or neither knob set)
         if cfg.context:
             self.rssm.gate_grad = self.gate_grad(calls)
 
         if self.image:  # one preprocessing pass gives the decoder target and encoder input
-            target, pixels_in = image_inputs(obs)
-            embed = self.encoder.encode_pixels(pixels_in).view(T, B, -1)
+            target = pixels(obs.reshape(T * B, *self.obs_shape))
+            embed = self.encoder.encode_pixels(target).view(T, B, -1)
         else:
             target = obs.float().reshape(T * B, *self.obs_shape)
             embed = self.embed(obs)
         post, prior = self.rssm.observe(embed, prev_action, is_first, start)
-        feat = self.rssm.feat(post)  # [T, B, F]
-        flat = autocast_input(feat.reshape(T * B, -1))  # cast once for the three heads
-        terms: dict[str, Tensor] = {}
+        feat = self.rssm.feat(post).reshape(T * B, -1)  # [T B, F]
         recon = "image" if self.image else "vector"
         scale = cfg.image_scale if self.image else cfg.vector_scale
-        # Image: the batch mean of the per-step NLL (a scalar term, fused kernel); vectors: [T, B]
-        # first layers that read z by its one-hot indices (heads.DECODER_ONEHOT, HEADS_ONEHOT)
-        dec_onehot = self.image and heads_mod.DECODER_ONEHOT
-        head_onehot = not cfg.context and heads_mod.HEADS_ONEHOT
-        onehot = None
-        if (dec_onehot or head_onehot) and onehot_prefix_applies(flat):
-            onehot = OneHotPrefix(self.rssm.onehot_index(post["stoch"]).view(T * B, -1), Z)
-        dec = self.heads["decoder"]
-        nll = dec.nll(flat, target, onehot) if dec_onehot else dec.nll(flat, target)
-        terms[recon] = (_steps(nll, T, B), scale)
-        h_onehot = onehot if head_onehot else None
-        rew = -self.heads["reward"](flat, h_onehot).log_prob(reward.reshape(T * B)).view(T, B)
+        terms: dict[str, tuple[Tensor, float]] = {}
+        terms[recon] = (self.heads["decoder"].nll(feat, target).view(T, B), scale)
+        rew = -self.heads["reward"](feat).log_prob(reward.reshape(T * B)).view(T, B)
         terms["reward"] = (rew, cfg.reward_scale)
-        con = -self.heads["cont"](flat, h_onehot).log_prob(cont.reshape(T * B)).view(T, B)
+        con = -self.heads["cont"](feat).log_prob(cont.reshape(T * B)).view(T, B)
         terms["cont"] = (con, cfg.cont_scale)
         kl, dyn, rep = kl_loss(post["logits"], prior["logits"], cfg)
         terms["kl"] = (kl, 1.0)
@@ -225,8 +197,8 @@ class WorldModel(nn.Module):
             terms["coarse_cont"] = (-self.heads["coarse_cont"](coarse_feat).log_prob(cont), c)
             if "coarse_decoder" in self.heads:
                 cflat = coarse_feat.reshape(T * B, -1)
-                nll = self.heads["coarse_decoder"].nll(cflat, target)
-                terms[f"coarse_{recon}"] = (_steps(nll, T, B), c)
+                nll = self.heads["coarse_decoder"].nll(cflat, target).view(T, B)
+                terms[f"coarse_{recon}"] = (nll, c)
             gate = post["gate"]
             metrics["wm/sparsity_loss"] = sparsity_loss(gate, cfg.sparse_free)
             metrics["wm/gate_open"] = (gate > 0).float().mean()
@@ -247,11 +219,6 @@ class WorldModel(nn.Module):
         metrics["wm/loss"] = total
         metrics = {k: v.detach() for k, v in metrics.items()}
         return swap(post), swap(prior), metrics, total
-
-
-def _steps(nll: Tensor, T: int, B: int) -> Tensor:
-    """[T * B] per-step values -> [T, B]; a scalar (already the mean) stays a scalar."""
-    return nll if nll.dim() == 0 else nll.view(T, B)
 
 
 def _entropy(logp: Tensor) -> Tensor:

@@ -14,8 +14,8 @@ bit-identical continuation.
 Budget: `train.steps` counts environment transitions (sb3's `num_timesteps`); the replay-based
 runs count replay rows, one more per episode (its reset row), i.e. under 1% on PegTransfer.
 
-PPO keeps its own training loop (sb3's), so this module uses the env factory, evaluation and
-logging of `s2hwm.training` rather than the other way round.
+PPO keeps its own training loop (sb3's): this module uses the env factory, evaluation and
+logging of `s2hwm.training` and registers itself as the runner `ppo` (`training.methods`).
 """
 
 from __future__ import annotations
@@ -36,6 +36,7 @@ from stable_baselines3.common.vec_env import DummyVecEnv
 
 from s2hwm import config as config_lib
 from s2hwm.config import Config
+from s2hwm.training import methods
 
 _CKPT = re.compile(r"^ckpt_(\d+)\.zip$")
 
@@ -258,7 +259,7 @@ def train(config: Config, run_dir: str | Path | None = None, progress: bool = Tr
 
     cfg = config
     if cfg.method != "ppo":
-        raise ValueError(f"s2hwm.agents.ppo.train needs method 'ppo', got {cfg.method!r}")
+        raise ValueError(f"s2hwm.baselines.ppo.train needs method 'ppo', got {cfg.method!r}")
     run_dir = Path(run_dir) if run_dir is not None else default_run_dir(cfg)
     run_dir.mkdir(parents=True, exist_ok=True)
     if (run_dir / "config.yaml").exists():
@@ -293,3 +294,6 @@ def train(config: Config, run_dir: str | Path | None = None, progress: bool = Tr
         logger.close()
         env.close()
     return {"run_dir": str(run_dir), "env_steps": int(model.num_timesteps)}
+
+
+methods.register("ppo", methods.Runner(train=train, evaluate=evaluate))

@@ -8,8 +8,8 @@ import numpy as np
 import pytest
 from gymnasium import spaces
 
-from s2hwm.agents import ppo
 from s2hwm.analysis.rundirs import checkpoint_steps, find_runs, read_eval, read_metrics
+from s2hwm.baselines import ppo
 from s2hwm.config import ConfigError, make_config, parse_set
 
 CORRIDOR = [

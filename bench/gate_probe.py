@@ -9,7 +9,7 @@ episodes: the gate open fraction (mean of g over dimensions and steps), the frac
 with any open gate (event steps), and how event steps line up with the post-hoc phase changes
 of `info["phase"]`: the fraction of phase changes with an event step within +/-2 steps, next
 to its chance level (`s2hwm.analysis.alignment`, the KeyDoor test's measure: each episode's
-event steps placed at random, hypergeometric; until session 5 this script used the binomial
+event steps placed at random, hypergeometric; an earlier version used the binomial
 1 - (1 - p_event)^w at the pooled event density). Episode starts (step 0, where the context is
 always written) count in neither (before 2026-12-14 they did, which inflated KeyDoor's hits:
 its pickup is at step 2).

@@ -13,7 +13,7 @@ chance (the test's measure), the gate open fraction, per-rollout offsets of gate
 (steps >= 1) from the pickup; and a `CURVE` line of (env step, logged gate open fraction,
 coarse reward loss). `"flash": true` uses a KeyDoor whose key flag shows on the pickup step
 only (a transient cue). One run takes 4-9 minutes on one thread; the runs behind
-docs/paper_to_code.md ("Learning test settings", session 4) were made with this script.
+docs/paper_to_code.md ("Learning test settings") were made with this script.
 """
 
 from __future__ import annotations

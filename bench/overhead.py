@@ -38,7 +38,7 @@ def main() -> None:
         type=int,
         default=15,
         help="S²-HWM's imagination horizon (15: the flat agent's, as the issue asks; 16: "
-        "DESIGN.md's default for the hierarchy)",
+        "the hierarchy's default)",
     )
     args = p.parse_args()
     torch.set_num_threads(args.threads)

@@ -13,7 +13,7 @@ median and range of each ratio; `--json PATH` also writes them. Run it on an idl
 prints the load average before and after each round).
 
 The order of the processes can bias a round on this VM: of two processes run one after the
-other, the second one tended to read slower, whichever it was (bench/README.md, Session 11).
+other, the second one tended to read slower, whichever it was (bench/README.md).
 `--order alternate` (the default) therefore runs ours first in every second round; `fixed` runs
 sheeprl first in every round (Sessions 11-12's first 15 rounds). Each round records its order.
 """

@@ -77,7 +77,7 @@ def make_batch(B: int, T: int, channels: int, actions: int, device: str) -> dict
 def bench_config(method: str, device: str, precision: str, hierarchy_horizon: int = 15):
     """The issue's configuration on the cpu preset: deter/hidden/units 256, stoch 32 x 32, CNN
     depth 16, horizon 15. That is horizon 15 for every method; S²-HWM's own default is
-    Director's 16 (DESIGN.md 7), which hierarchy_horizon=16 measures."""
+    Director's 16 (docs/design.md §5), which hierarchy_horizon=16 measures."""
     over = {
         "world_model": {
             "deter": 256,

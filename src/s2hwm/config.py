@@ -3,7 +3,7 @@
 A `Config` is built as: defaults -> preset overlay (`debug`, `cpu`, `paper`) -> method overlay
 (`s2hwm`, `gas_dreamerv3`, ...) -> user `--set key=value` overrides. Every step is validated:
 unknown keys and values of the wrong type are errors that name the key and what is allowed.
-Each field's comment gives its meaning and the source of its default (paper, DESIGN.md, or the
+Each field's comment gives its meaning and the source of its default (paper, docs/design.md, or the
 DreamerV3/THICK/Director reference).
 """
 
@@ -33,7 +33,7 @@ class EnvConfig:
 
 @dataclass
 class WorldModelConfig:
-    # Sizes (DESIGN.md 8; DreamerV3 12M is deter 2048 / hidden 256 / classes 16 / depth 16).
+    # Sizes (docs/design.md §10; DreamerV3 12M is deter 2048 / hidden 256 / classes 16 / depth 16).
     deter: int = 256
     hidden: int = 256
     stoch: int = 32  # number of categorical latents
@@ -79,17 +79,17 @@ class WorldModelConfig:
     # THICK has a coarse image decoder; off by default: the image decoder is the costliest head
     # on CPU (vector observations always get a coarse decoder).
     coarse_image: bool = False
-    # What the coarse heads read besides m: "stoch" = z_t (THICK, DESIGN.md 4) or "embed" = the
-    # observation's embedding e_t, which holds no memory, so what the observation does not show
-    # (a held key) must come from m (docs/paper_to_code.md: with "stoch" the posterior z copies
-    # the stage from h and the context is never needed on KeyDoor).
+    # What the coarse heads read besides m: "stoch" = z_t (THICK, docs/design.md §2) or
+    # "embed" = the observation's embedding e_t, which holds no memory, so what the observation
+    # does not show (a held key) must come from m (docs/paper_to_code.md: with "stoch" the
+    # posterior z copies the stage from h and the context is never needed on KeyDoor).
     coarse_input: str = "stoch"
     # Gradient of the gate rho = ReLU(tanh(pre)): "relu" (THICK/GateL0RD: none while closed) or
     # "through" (tanh's gradient also where closed; same forward values) or "through_candidate"
     # ("through", and the candidate m~ gets the gradient of an open gate, d m / d m~ = 1).
     gate_grad: str = "relu"
     # World-model training calls with `relu` gate gradients before `gate_grad` applies (0: from
-    # the start). An experiment knob (docs/paper_to_code.md, session 5), not in the paper.
+    # the start). An experiment knob (docs/paper_to_code.md), not in the paper.
     gate_grad_after: int = 0
 
 
@@ -115,7 +115,7 @@ class ActorCriticConfig:
 
 @dataclass
 class EventsConfig:
-    # Acceptance rules on event evidence g (DESIGN.md 5).
+    # Acceptance rules on event evidence g (docs/design.md §3).
     manager_threshold: float = 1.0  # sum_i g_{t,i} needed to accept a manager update
     manager_min_gap: int = 4
     manager_max_gap: int = 32
@@ -160,7 +160,7 @@ class TrainConfig:
     steps: int = 100_000  # total env steps
     batch_size: int = 16
     batch_length: int = 64
-    train_ratio: float = 64.0  # replayed steps per env step (DESIGN.md 8: 64 cpu, 512 paper)
+    train_ratio: float = 64.0  # replayed steps per env step (docs/design.md §7: 64 cpu, 512 paper)
     replay_capacity: int = 500_000
     replay_chunk: int = 1024  # steps per persisted replay chunk
     prefill_random: int = 7000  # GAS: 7k random + 3k scripted-oracle steps

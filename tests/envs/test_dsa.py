@@ -1,4 +1,4 @@
-"""DSA4-depth channels (DESIGN.md section 3) and the RGB view."""
+"""DSA4-depth channels (docs/design.md §1) and the RGB view."""
 
 from __future__ import annotations
 

@@ -1,4 +1,4 @@
-"""Acceptance rules on hand-made gate sequences with known answers (DESIGN.md 5)."""
+"""Acceptance rules on hand-made gate sequences with known answers (docs/design.md §3)."""
 
 import torch
 

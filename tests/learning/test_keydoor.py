@@ -139,8 +139,8 @@ OVERRIDES = {
     # behind it get none, and on this task the context is never written after the episode
     # start (module docstring).
     "world_model": {"lr": 1e-3, "gate_grad": "through_candidate"},
-    # Episodes are 9-24 steps: DESIGN.md's max gap (32) and ETM max length (32) are sized for
-    # 300-step PegTransfer episodes. The min gap is DESIGN.md's 4: with a live context, events
+    # Episodes are 9-24 steps: the default max gap (32) and ETM max length (32) are sized for
+    # 300-step PegTransfer episodes. The min gap is the default 4: with a live context, events
     # every 2 steps made the manager drop its goals before the key was found.
     "events": {"manager_min_gap": 4, "manager_max_gap": 8, "etm_max_len": 8},
     # The worker also sees the task reward (Director: helps where the task reward is usable).

@@ -1,4 +1,4 @@
-"""The debug preset learns the toy Corridor (DESIGN.md 8: `debug` = seconds to minutes, tests).
+"""The debug preset learns the toy Corridor (docs/design.md §10: `debug` is for tests).
 
 Part of the default suite (CI): about 3 minutes on 2 cores. Print the curve with
 `python -m pytest -q tests/training/test_learning.py -s`.

@@ -1,4 +1,6 @@
-"""Hierarchical S²-HWM agent: codebook, manager, worker, event-extended bootstrap (DESIGN.md 7).
+"""Hierarchical S²-HWM agent: codebook, manager, worker, event-extended bootstrap.
+
+Design: docs/design.md §5 (hierarchy) and §6 (the manager bootstrap B_M).
 
 Eq. (hierarchical-policy): at accepted update points tau_i the manager samples a code
 c_i ~ pi_M(. | F_i), F_i = f_{tau_i}, whose decoded goal eta_i = E(c_i) conditions the worker

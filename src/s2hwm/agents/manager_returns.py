@@ -1,4 +1,4 @@
-"""Returns of the hierarchical policy (DESIGN.md 7): pure functions on time-major tensors.
+"""Returns of the hierarchical policy (docs/design.md §5): pure functions on time-major tensors.
 
 Imagination indexing (time-major, N starts): states t = 0..H; transition t leads from state t
 to state t + 1. `reward[t]` and `cont[t]` belong to transition t (reward on arriving at t + 1,
@@ -90,13 +90,14 @@ def event_bootstrap(
     gamma: float,
     seg_cont: Tensor | None = None,
 ) -> Tensor:
-    """Event-level continuation B_event from K chained ETM steps (DESIGN.md 7).
+    """Event-level continuation B_event from K chained ETM steps (docs/design.md §6).
 
     seg_reward, duration: [K, N] = (R^_j, Delta^_j), j = 1..K; final_value: [N] = V_M at the
     K-th predicted event state. D_j = D_{j-1} + Delta^_j, D_0 = 0:
       B_event = sum_j gamma^{D_{j-1}} C_{j-1} R^_j + gamma^{D_K} C_K V_M.
     seg_cont [K, N] (optional) is the ETM's probability that segment j does not end the episode;
-    C_j = prod_{l <= j} seg_cont_l, C_0 = 1 (all ones reproduces DESIGN.md's recursion exactly).
+    C_j = prod_{l <= j} seg_cont_l, C_0 = 1 (all ones is exactly the recursion of
+    docs/design.md §6).
     """
     K = seg_reward.shape[0]
     D = torch.zeros_like(final_value)

@@ -9,9 +9,9 @@ from __future__ import annotations
 
 import numpy as np
 
-# Post-hoc semantic phases (DESIGN.md 3), in task order; evaluation only.
+# Post-hoc semantic phases (docs/design.md §1), in task order; evaluation only.
 PHASES = ("approach-source", "approach-grasp", "grasp-lift", "place-align", "release-stable")
-# The 9-way discrete interface in GAS's order (DESIGN.md 3).
+# The 9-way discrete interface in GAS's order (docs/design.md §1).
 ACTIONS = ("x-", "x+", "y-", "y+", "z-", "z+", "yaw-", "yaw+", "grip")
 
 _ALIASES = {

@@ -1,6 +1,6 @@
 """Event timeline of one evaluated episode: phases, gates, accepted boundaries, codes, actions.
 
-DESIGN.md 9: "per episode, gates, accepted boundaries, manager codes and phase labels". Rows
+docs/design.md §8: "per episode, gates, accepted boundaries, manager codes and phase labels". Rows
 share the time axis; accepted manager updates are dashed vertical lines through every row.
 Rows whose data the episode lacks (e.g. no gates for a flat agent) are left out.
 """

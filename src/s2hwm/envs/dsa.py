@@ -1,4 +1,4 @@
-"""Camera and the DSA4-depth observation (DESIGN.md section 3).
+"""Camera and the DSA4-depth observation (docs/design.md §1).
 
 Per step we render at most twice at 64 x 64 with TinyRenderer (no shadows): one global view
 (RGB + depth) and one zoomed view (depth + segmentation). The zoomed view uses an off-axis

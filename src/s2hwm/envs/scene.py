@@ -1,9 +1,10 @@
 """PegTransfer scene geometry: peg board, pegs and triangular blocks, built in code.
 
 All lengths are world units, i.e. SurRoL's metres x S (S = 5). Facts taken from SurRoL (peg
-positions, block size, masses, friction) are in `shared/reference/surrol.md`; the shapes are our
-own: the block is a triangular prism with a hexagonal through-hole, made of six convex pieces
-(one per side of the hole) so that a peg really passes through it.
+positions, block size, masses, friction) are listed in docs/envs.md with their SurRoL
+source; the shapes are our own: the block is a triangular prism with a hexagonal
+through-hole, made of six convex pieces (one per side of the hole) so that a peg really
+passes through it.
 """
 
 from __future__ import annotations

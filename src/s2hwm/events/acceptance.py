@@ -1,4 +1,4 @@
-"""Acceptance rules: event evidence g -> accepted boundaries (DESIGN.md 5).
+"""Acceptance rules: event evidence g -> accepted boundaries (docs/design.md §3).
 
 The sparse context emits dimension-wise event evidence g_t in {0, 1}^d (straight-through gates).
 Manager scheduling and ETM segment construction apply separate rules to the same evidence
@@ -102,7 +102,7 @@ def accept_manager(
     fixed_k: int = 0,
     since0: int | Tensor | None = None,
 ) -> Tensor:
-    """Manager update points: g [B, T, d], is_first [B, T] -> [B, T] bool (DESIGN.md 5)."""
+    """Manager update points: g [B, T, d], is_first [B, T] -> [B, T] bool (docs/design.md §3)."""
     B = g.shape[0]
     start = min_gap if fixed_k <= 0 else fixed_k
     s0 = _since0(start if since0 is None else since0, B, g.device)
@@ -129,7 +129,7 @@ def accept_etm(
     is_last: Tensor | None = None,
     since0: int | Tensor = 1,
 ) -> Tensor:
-    """ETM segment boundaries: g [B, T, d], is_first [B, T] -> [B, T] bool (DESIGN.md 5).
+    """ETM segment boundaries: g [B, T, d], is_first [B, T] -> [B, T] bool (docs/design.md §3).
 
     With `is_last` given, episode ends are boundaries too (THICK's option), so the segment that
     collects a terminal reward ends inside its own episode instead of at the next reset.

@@ -1,11 +1,11 @@
-"""Event Transition Model (paper Eq. etm-transition; DESIGN.md 6).
+"""Event Transition Model (paper Eq. etm-transition; docs/design.md §4).
 
 The ETM models transitions between accepted ETM boundaries at event resolution. From the event
 state x_i = [z_{tau_i}, m_{tau_i}] (stop-gradient) and a categorical transition mode u_i it
 predicts the next-boundary stochastic state z_{tau_{i+1}}, the duration Delta_i and the summed
 segment reward R_i. The posterior q(u | x_i, z_{tau_{i+1}}) is used in training, the prior
 p(u | x_i) (its most probable mode) in imagination. A continuation head (probability that the
-segment does not end the episode) lets chained predictions stop at episode ends; DESIGN.md 7's
+segment does not end the episode) lets chained predictions stop at episode ends; docs/design.md §6's
 recursion is the special case of continuation 1.
 
 The ETM has its own Adam optimiser and never sends gradients into the world model.
@@ -67,7 +67,7 @@ class ETM(nn.Module):
 
     # ----------------------------------------------------------------------------- model
     def event_state(self, z: Tensor, m: Tensor | None) -> Tensor:
-        """x = [z, m], stop-gradient (DESIGN.md 6)."""
+        """x = [z, m], stop-gradient (docs/design.md §4)."""
         parts = [z.detach()] + ([m.detach()] if m is not None and self.context_size else [])
         return torch.cat(parts, -1)
 
@@ -112,7 +112,7 @@ class ETM(nn.Module):
 
     @torch.no_grad()
     def chain(self, z0: Tensor, m: Tensor | None, steps: int) -> dict[str, Tensor]:
-        """K chained event steps from x_0 = [z0, m] with the context m retained (DESIGN.md 7).
+        """K chained event steps from x_0 = [z0, m] with the context m retained (docs/design.md §6).
 
         z0: one-hot [N, stoch * classes], m: [N, d] -> z [K, N, Z], duration/reward/cont [K, N].
         """

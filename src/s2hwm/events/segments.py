@@ -9,7 +9,7 @@ transition leaving step tau_i + k, i.e. replay reward[tau_i + k + 1], so
 R_i = sum_{t = tau_i + 1}^{tau_{i+1}} reward[t].
 
 A segment is a training target only if its end boundary lies inside the sampled sequence
-(DESIGN.md 5), it does not start on an episode's last step and it does not end on a reset
+(docs/design.md §4), it does not start on an episode's last step and it does not end on a reset
 (a reset observation is no consequence of the segment).
 """
 
@@ -85,8 +85,8 @@ def etm_segments(
 def boundary_targets(boundary: Tensor, x: Tensor) -> tuple[Tensor, Tensor]:
     """State at the *next* accepted boundary after each t: x [B, T, ...] -> ([B, T, ...], valid).
 
-    Used for the goal autoencoder (DESIGN.md 7: it encodes h at the next accepted boundary of a
-    replayed segment, i.e. what that segment reaches).
+    Used for the goal autoencoder (docs/design.md §5: it encodes h at the next accepted
+    boundary of a replayed segment, i.e. what that segment reaches).
     """
     end = next_boundary_index(boundary.bool())
     return gather_time(x, end), end < boundary.shape[1]

@@ -1,6 +1,6 @@
 """Prefill policies: uniform random actions and a scripted oracle.
 
-GAS prefilled 7k random + 3k oracle steps (reference/gas.md); the counts are
+GAS prefilled 7k random + 3k oracle steps (GAS's PegTransfer setup; docs/envs.md); the counts are
 `train.prefill_random` and `train.prefill_oracle`, the same for every method.
 
 Oracle protocol: an environment (or one of its wrappers) with a method `oracle_action()` that

@@ -118,6 +118,7 @@ def main() -> None:
     p.add_argument("--hierarchy-horizon", type=int, default=15, help="s2hwm imagination horizon")
     p.add_argument("--profile", action="store_true", help="print a torch.profiler op table")
     p.add_argument("--no-flops", action="store_true", help="skip the FLOP count")
+    p.add_argument("--compile", action="store_true", help="train.compile: torch.compile the nets")
     p.add_argument(
         "--omp-passive", action="store_true", help="OMP_WAIT_POLICY=PASSIVE (shared machines)"
     )
@@ -134,7 +135,8 @@ def main() -> None:
             train["precision"] = args.precision
         cfg = make_config(args.method, args.preset, {"train": train})
         args.precision = cfg.train.precision
-    print(f"preset {args.preset}, precision {args.precision}")
+    cfg.train.compile = args.compile
+    print(f"preset {args.preset}, precision {args.precision}, compile {args.compile}")
     obs_space = gym.spaces.Box(0, 255, (3, 64, 64), "uint8")
     act_space = gym.spaces.Discrete(9)
     agent = make_agent(cfg, obs_space, act_space)
@@ -146,8 +148,15 @@ def main() -> None:
     )
     print(f"before: {load()}")
     peak32 = matmul_peak(torch.float32, args.device)
-    peak16 = matmul_peak(torch.bfloat16, args.device)
-    print(f"matmul 2048^3 peak: fp32 {peak32:.0f} GFLOP/s, bf16 {peak16:.0f} GFLOP/s")
+    print(f"matmul 2048^3 peak: fp32 {peak32:.0f} GFLOP/s")
+    peak16 = None
+    if args.precision == "bf16":  # 1024^3, bounded: CPUs without bf16 units take minutes at 2048
+        peak16 = matmul_peak(torch.bfloat16, args.device, n=1024, reps=2)
+        print(f"matmul 1024^3 peak: bf16 {peak16:.0f} GFLOP/s")
+    if args.compile:
+        t = time.perf_counter()
+        agent.train_step(batch)
+        print(f"compile (first update): {time.perf_counter() - t:.1f} s")
 
     for _ in range(args.warmup):
         agent.train_step(batch)
@@ -193,13 +202,13 @@ def phase_flops(agent, batch) -> tuple[int, int]:
     """FLOPs of the two halves of an update, run as train_step runs them (no optimiser step)."""
     B, T = batch["is_first"].shape
     with FlopCounterMode(display=False) as wm_counter:
-        with agent._autocast():
+        with agent.autocast():
             post, _, _, loss = agent.wm.loss(batch)
         loss.backward()
     start = {k: v.detach().reshape(B * T, *v.shape[2:]) for k, v in post.items()}
     cont = 1.0 - batch["is_terminal"].reshape(B * T).float()
     with FlopCounterMode(display=False) as ac_counter:
-        with agent._autocast():
+        with agent.autocast():
             actor_loss, critic_loss, _, _ = agent.ac.loss(agent.wm, start, cont)
         (actor_loss + critic_loss).backward()
     agent.zero_grad(set_to_none=True)

@@ -12,7 +12,7 @@ import gymnasium as gym
 import numpy as np
 import torch
 
-from s2hwm.agents.base import Agent, adam
+from s2hwm.agents.base import Agent, adam, compile_networks
 from s2hwm.agents.flat import FlatActorCritic
 from s2hwm.agents.hierarchy import HierarchicalAgent
 from s2hwm.config import Config
@@ -38,6 +38,8 @@ class DreamerAgent(Agent):
             "actor": adam(self.ac.actor.parameters(), ac.actor_lr, ac.eps),
             "critic": adam(self.ac.critic.parameters(), ac.critic_lr, ac.eps),
         }
+        if cfg.train.compile:
+            compile_networks(self)
 
     # ------------------------------------------------------------ acting
 

@@ -37,6 +37,31 @@ def adam(params, lr: float, eps: float) -> torch.optim.Adam:
         return torch.optim.Adam(params, lr=lr, eps=eps, foreach=True)
 
 
+def compile_networks(root: nn.Module) -> int:
+    """torch.compile every network block under root in place (`nn.Module.compile`: parameter
+    names and checkpoints are unchanged). The blocks, not the update: the update's Python
+    control flow (time loops, acceptance rules) stays eager. -> number of blocks compiled"""
+    import torch._dynamo
+
+    from s2hwm.nets.layers import MLP, BlockGRU, ConvDecoder, ConvEncoder
+
+    blocks = (MLP, BlockGRU, ConvEncoder, ConvDecoder)
+    # Every MLP instance shares MLP.forward's code object, and dynamo's recompile limit (8) is
+    # per code object: with a dozen MLPs of different shapes it would fall back to eager.
+    count = sum(isinstance(m, blocks) for m in root.modules())
+    limit = max(64, 4 * count)
+    torch._dynamo.config.recompile_limit = max(torch._dynamo.config.recompile_limit, limit)
+    torch._dynamo.config.accumulated_recompile_limit = max(
+        torch._dynamo.config.accumulated_recompile_limit, 4 * limit
+    )
+    count = 0
+    for module in root.modules():
+        if isinstance(module, blocks):
+            module.compile()
+            count += 1
+    return count
+
+
 class Agent(nn.Module):
     """Base of the flat (DreamerAgent) and hierarchical agents: a world model and its helpers."""
 

@@ -31,7 +31,7 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
-from s2hwm.agents.base import Agent, adam
+from s2hwm.agents.base import Agent, adam, compile_networks
 from s2hwm.agents.manager_returns import (
     event_bootstrap,
     manager_bootstrap,
@@ -210,6 +210,8 @@ class HierarchicalAgent(Agent):
         if self.use_etm:
             self.etm.opt = adam(self.etm.parameters(), cfg.etm.lr, 1e-8)
             self.optimizers["etm"] = self.etm.opt
+        if cfg.train.compile:
+            compile_networks(self)
 
     # ------------------------------------------------------------------------- policies
     def manager_dist(self, feat: Tensor) -> OneHotCategorical:

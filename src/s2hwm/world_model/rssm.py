@@ -82,7 +82,11 @@ class RSSM(nn.Module):
             self.coarse = MLP(M + Z + A, H, 1, out=Z, act=cfg.act, norm_kind=cfg.norm)
         self.gru = BlockGRU(H + M, D, cfg.gru_blocks, cfg.norm)
         self.prior = MLP(D + M, H, 1, out=Z, act=cfg.act, norm_kind=cfg.norm)
-        self.post = MLP(D + M + embed_size, H, 1, out=Z, act=cfg.act, norm_kind=cfg.norm)
+        # The posterior's hidden layer W [h, m, e] as W_hm [h, m] + W_e e: `observe` projects
+        # the embeddings of all steps in one product before its time loop.
+        self.post_in = linear(D + M, H, bias=cfg.norm == "none")
+        self.post_embed = linear(embed_size, H, bias=False)
+        self.post_out = nn.Sequential(norm(H, cfg.norm), activation(cfg.act), linear(H, Z))
 
     # ------------------------------------------------------------ state helpers
 
@@ -117,13 +121,19 @@ class RSSM(nn.Module):
         """raw logits [N, S*K] -> (straight-through one-hot z [N, S*K], log-probs [N, S, K])."""
         raw = raw.float().view(*raw.shape[:-1], self.stoch, self.classes)
         probs = unimix_probs(raw, self.unimix)
+        logp = torch.log(probs) if self.unimix > 0 else unimix_logp(raw, 0.0)
         if sample:
             u = torch.rand(probs.shape[:-1], device=raw.device)
             hard = cdf_sample(probs, u)
         else:
             hard = (probs == probs.amax(-1, keepdim=True)).to(probs.dtype)
-        z = straight_through(hard, probs).flatten(-2)
-        return z, unimix_logp(raw, self.unimix)
+        return straight_through(hard, probs).flatten(-2), logp
+
+    def _posterior(self, state: State, embed_proj: Tensor, sample: bool) -> State:
+        """q(z_t | h_t, m_t, e_t) from the step's deterministic part; embed_proj = W_e e_t."""
+        pre = self.post_in(self._cat(state["deter"], state.get("context"))) + embed_proj
+        state["stoch"], state["logits"] = self._dist(self.post_out(pre), sample)
+        return state
 
     def _core(self, prev: State, action: Tensor) -> State:
         """Deterministic part of a step: h_t and the context. prev: state [N], action [N, A]"""
@@ -163,12 +173,15 @@ class RSSM(nn.Module):
 
         prev: state [N]; prev_action [N, A]; embed [N, E]; is_first [N] bool -> state [N]
         """
-        keep = (~is_first.bool()).float().unsqueeze(-1)
-        prev = {k: v * keep if v.dim() == 2 else v for k, v in prev.items()}
-        state = self._core(prev, prev_action * keep)
-        raw = self.post(self._cat(state["deter"], state.get("context"), embed))
-        state["stoch"], state["logits"] = self._dist(raw, sample)
-        return state
+        return self._obs_step(prev, prev_action, self.post_embed(embed), is_first, sample)
+
+    def _obs_step(self, prev, prev_action, embed_proj, is_first, sample) -> State:
+        """obs_step on a projected embedding; is_first None: no reset at this step."""
+        if is_first is not None:
+            keep = (~is_first.bool()).float().unsqueeze(-1)
+            prev = {k: v * keep if v.dim() == 2 else v for k, v in prev.items()}
+            prev_action = prev_action * keep
+        return self._posterior(self._core(prev, prev_action), embed_proj, sample)
 
     def observe(
         self,
@@ -186,9 +199,12 @@ class RSSM(nn.Module):
         T, B = embed.shape[:2]
         state = start if start is not None else self.initial(B, embed.device)
         z0 = state["stoch"]
+        embed_proj = self.post_embed(embed)  # [T, B, H]: all steps in one product
+        resets = is_first.any(1).tolist()  # one host read; steps without a reset skip the masks
         steps = []
         for t in range(T):
-            state = self.obs_step(state, prev_action[t], embed[t], is_first[t], sample)
+            first = is_first[t] if resets[t] else None
+            state = self._obs_step(state, prev_action[t], embed_proj[t], first, sample)
             steps.append(state)
         post = {k: torch.stack([s[k] for s in steps]) for k in steps[0]}
         # The prior is not needed to advance the posterior: one batched pass after the loop.

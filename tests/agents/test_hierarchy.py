@@ -8,7 +8,7 @@ import pytest
 import torch
 
 from s2hwm.agents import make_agent
-from s2hwm.agents.hierarchy import GoalAutoencoder, HierarchicalAgent
+from s2hwm.agents.hierarchy import GoalAutoencoder, HierarchicalAgent, next_values
 from s2hwm.config import make_config
 from s2hwm.envs.toy import KeyDoor
 from s2hwm.events.acceptance import accept_manager
@@ -145,6 +145,28 @@ def test_imagined_codes_change_only_at_accepted_updates():
     assert torch.equal(code[1:][carried], code[:-1][carried])
     table = agent.goal_ae.goal_table()
     torch.testing.assert_close(traj["goal"], table[code])
+
+
+def test_worker_bootstrap_values_are_the_critic_of_the_next_state_under_the_old_goal():
+    """next_values: V([f_{t+1}, eta_t]) for every t, the critic run only at goal switches."""
+    agent, _ = agent_for("s2hwm", events={"manager_min_gap": 2, "manager_max_gap": 3})
+    post, *_ = agent.wm.loss(batch())
+    start = {k: v.detach().flatten(0, 1) for k, v in post.items()}
+    traj = agent.imagine(start, 8)
+    feat, goal, update = traj["feat"], traj["goal"], traj["update"]
+    assert update[1:-1].any() and not update[1:-1].all()  # switches and carried goals
+    critic = agent.worker_critic
+    with torch.no_grad():  # the twohot output layer starts at zero: give it values to compare
+        for w in critic.net.parameters():
+            w.normal_(0.0, 0.3)
+    x = torch.cat([feat[:-1], goal[:-1]], -1)
+    full = critic.value(torch.cat([feat[1:], goal[:-1]], -1))  # every x_next directly
+    x_last = torch.cat([feat[-1], goal[-2]], -1)
+    got = next_values(critic, critic.value(x), x, x_last, update, feat.shape[-1])
+    torch.testing.assert_close(got, full, rtol=1e-5, atol=1e-6)
+    # At a switch, x_next keeps the old goal: it is not the critic's value of state t+1.
+    t, n = update[1:-1].nonzero(as_tuple=True)
+    assert not torch.allclose(got[t, n], critic.value(x)[t + 1, n])
 
 
 def test_train_step_metrics_and_checkpoint_roundtrip(tmp_path):

@@ -407,7 +407,6 @@ class HierarchicalAgent(Agent):
             # Critic inputs: x = f for the manager's critics, x = [f, eta] for the worker's,
             # eta the goal active at the state (goals are worker inputs, not trained through it).
             x_w = torch.cat([feat[:-1], goal[:-1].to(feat.dtype)], -1)  # states 0..H-1
-            x_w_next = torch.cat([feat[1:], goal[:-1].to(feat.dtype)], -1)  # V([f_{t+1}, eta_t])
             dist_g = self.worker_critic.dist(x_w)
             dist_m = self.manager_critic.dist(feat[:-1])
             dist_x = self.expl_critic.dist(feat[:-1])
@@ -426,14 +425,18 @@ class HierarchicalAgent(Agent):
                 # Worker: goal-reaching reward under the goal active during the transition, one
                 # critic per reward (Director), returns cut at goal switches.
                 r_g = maxcos(goal[:-1], deter[1:])
-                v_g_next = self.worker_critic.value(x_w_next)
+                x_last = torch.cat([feat[-1], goal[-2].to(feat.dtype)], -1)
+                F_ = feat.shape[-1]
+                v_g_next = next_values(self.worker_critic, dist_g.mean, x_w, x_last, update, F_)
                 ret_g = worker_returns(r_g, icont, v_g_next, update[1:], ac.gamma, ac.lam)
                 adv_w = (
                     hc.worker_goal_weight * (ret_g - dist_g.mean) / self.worker_norm.update(ret_g)
                 )
                 ret_e = None
                 if dist_e is not None:
-                    v_e_next = self.worker_extr_critic.value(x_w_next)
+                    v_e_next = next_values(
+                        self.worker_extr_critic, dist_e.mean, x_w, x_last, update, F_
+                    )
                     ret_e = worker_returns(reward, cont, v_e_next, update[1:], ac.gamma, ac.lam)
                     scale = self.worker_extr_norm.update(ret_e)
                     adv_w = adv_w + hc.worker_extr_weight * (ret_e - dist_e.mean) / scale
@@ -522,6 +525,25 @@ class HierarchicalAgent(Agent):
         return self.finish(metrics)
 
 
+@torch.no_grad()
+def next_values(
+    critic: Critic, values: Tensor, x: Tensor, x_last: Tensor, update: Tensor, feat_size: int
+) -> Tensor:
+    """V([f_{t+1}, eta_t]) for t = 0..H-1, the worker critics' bootstrap. -> [H, N]
+
+    values: the critic's V(x_t) for x_t = [f_t, eta_t], t < H [H, N]; x: those x_t [H, N, X];
+    x_last: [f_H, eta_{H-1}] [N, X]; update: [H+1, N] goal switches; feat_size: F, the f part
+    of x. Where the goal does not switch at t + 1 < H, [f_{t+1}, eta_t] is x_{t+1}, whose value
+    is values[t + 1]; the critic runs only where it switches and at the horizon.
+    """
+    v_next = torch.cat([values[1:], critic.value(x_last)[None].to(values.dtype)], 0)
+    t, n = update[1:-1].nonzero(as_tuple=True)  # switches at states t + 1 in 1..H-1
+    if t.numel():
+        x_next = torch.cat([x[t + 1, n, :feat_size], x[t, n, feat_size:]], -1)
+        v_next[t, n] = critic.value(x_next).to(values.dtype)
+    return v_next
+
+
 def _mean_gap(boundary: Tensor) -> Tensor:
     """Mean number of steps between consecutive accepted boundaries (0 if there are none)."""
     B, T = boundary.shape
@@ -532,4 +554,4 @@ def _mean_gap(boundary: Tensor) -> Tensor:
     return gaps.mean() if gaps.numel() else torch.zeros((), device=boundary.device)
 
 
-__all__ = ["Critic", "GoalAutoencoder", "HierarchicalAgent"]
+__all__ = ["Critic", "GoalAutoencoder", "HierarchicalAgent", "next_values"]

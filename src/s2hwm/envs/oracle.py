@@ -19,10 +19,11 @@ from s2hwm.envs.tool import WORKSPACE_HIGH, WORKSPACE_LOW, YAW_LIMIT
 
 POS_TOL = 0.0051  # half a discrete step: a closer waypoint cannot be reached
 YAW_TOL = math.radians(2.01)
-SAFE_Z = 3.62  # tip height that clears the blocks with open jaws
+SAFE_Z = scene.PEG_TOP + 0.03  # tip height whose open jaws clear the pegs and blocks
 CARRY_Z = scene.BLOCK_REST_Z + 0.16  # carried block centre height that clears the pegs
 RELEASE_DZ = 0.004
 LOWERING_TOL = 0.01  # open the jaws this high above the resting height
+SLIP_DZ = scene.BLOCK_HALF_H - scene.GRASP_DEPTH + 0.015  # tip this far above the block: slipped
 OUTER_JAW_R = 0.045  # distance of the outer jaw from the block centre
 CLEARANCE = 0.065  # keep the outer jaw this far from other blocks' centres
 
@@ -68,8 +69,13 @@ class Oracle:
 
     def act(self) -> int:
         e = self.env
-        tip = e.tool.target
+        tip = e.tip_pos
         if e.held:
+            if not e.welded and tip[2] - e.block_pos[2] > SLIP_DZ:
+                # Friction alone did not lift the block (it slipped out of the jaws before the
+                # weld): open and grasp again.
+                self._failed_closes += 1
+                return TOGGLE
             self._failed_closes = 0
             err = np.max(np.abs(e.goal_position[:2] - e.block_pos[:2]))
             # Once lowering over the peg the block may shift a little in the jaws: accept that
@@ -87,6 +93,10 @@ class Oracle:
             return TOGGLE
         self._lowering = False
         if not e.jaw_open:
+            if all(e._jaw_contacts()):
+                # Both jaws on the block: the grasp activates before the next physics step;
+                # start lifting (by friction until the weld).
+                return 5
             # Closed without a grasp: open again (and go a little deeper next time).
             self._failed_closes = self._failed_closes + 1
             return TOGGLE

@@ -28,6 +28,7 @@ from s2hwm.envs.observations import OBS_MODES
 from s2hwm.envs.phases import CLEAR_Z, phase_label
 from s2hwm.envs.tool import (
     INITIAL_TIP,
+    PIVOT_OFFSET,
     WORKSPACE_HIGH,
     WORKSPACE_LOW,
     YAW_LIMIT,
@@ -56,9 +57,13 @@ GOAL_XY_TOL = 0.025  # SurRoL's success tolerances (world units)
 GOAL_Z_TOL = 0.02
 STILL_SPEED = 0.02  # block speed (world units / s) counted as still
 STILL_STEPS = 3  # consecutive still steps for a placement to count
-LIFT_FOR_GRASP = 0.01  # friction lift (above the height at activation) that fixes the grasp
+# SurRoL's PegTransfer._meet_contact_constraint_requirement: the grasp is welded once friction
+# alone has lifted the block centre above goal z + 0.01 x S, the goal z being the pegs'
+# mid-height: 0.069 above a resting block, about 7 discrete z+ steps.
+WELD_Z = scene.PEG_Z + 0.01 * scene.SCALE
+WELD_MIN_UP = math.cos(math.radians(10.0))  # ours: no weld while the block tilts > 10 deg
 GRASP_FORCE = 20.0  # SurRoL's grasp constraint max force
-DROP_WINDOW = (1, 12)  # perturb: the grasp breaks at this (uniform) step of the lift
+DROP_WINDOW = (1, 10)  # perturb: the grasp breaks at this (uniform) carried step over the board
 
 
 class PegTransferEnv(gym.Env):
@@ -137,9 +142,7 @@ class PegTransferEnv(gym.Env):
         self.blocks = [scene.create_block(c, scene.TARGET_RGBA)]
         self.blocks += [scene.create_block(c, scene.DISTRACTOR_RGBA) for _ in range(3)]
         self.target = self.blocks[0]
-        self.tool = Tool(c)
-        for body in [self.board, *self.pegs]:
-            self.tool.ignore_collisions_with(body)
+        self.tool = Tool(c)  # collides with the board, the pegs and the blocks (SurRoL)
         self.observer = observations.Observer(c, self.obs_mode, self.randomize)
         self.camera = self.observer.camera
         self._grasp_cid: int | None = None
@@ -193,7 +196,6 @@ class PegTransferEnv(gym.Env):
         self.transfers_done = 0
         self.still_steps = 0
         self.activated = False
-        self.activation_z = 0.0
         self.lifted_clear = False
         self.carried_steps = 0
         self.dropped = False
@@ -226,12 +228,16 @@ class PegTransferEnv(gym.Env):
             vec[:4] = np.clip(vec[:4], -1, 1)
         self.steps += 1
 
-        raw = self.tool.target + vec[:3] * POS_STEP
-        tip = np.clip(raw, WORKSPACE_LOW, WORKSPACE_HIGH)
+        # SurRoL's _set_action: the command is the *measured* pose plus the action (no
+        # wind-up), the pivot clipped to the workspace with SurRoL's margins.
+        raw = self.tip_pos + vec[:3] * POS_STEP
+        tip = self.tool.clip_tip(raw)
         hit_limit = bool(np.any(tip != raw))
-        yaw = float(np.clip(self.tool.yaw + vec[3] * YAW_STEP, -YAW_LIMIT, YAW_LIMIT))
+        yaw = float(np.clip(self.tip_yaw + vec[3] * YAW_STEP, -YAW_LIMIT, YAW_LIMIT))
         if self.jaw_open:
             self._release_grasp()
+        else:
+            self._activate()
         self.tool.command(tip, yaw, self.jaw_open)
         self._simulate(SUBSTEPS)
         self._read_state()
@@ -286,26 +292,33 @@ class PegTransferEnv(gym.Env):
             for link in self.tool.jaw_links
         )
 
+    def _activate(self) -> None:
+        """SurRoL's PsmEnv._activate (before the physics step, jaw commanded closed): the grasp
+        activates when both jaw links touch the target block."""
+        if not self.activated and all(self._jaw_contacts()):
+            self.activated = True
+            self.lifted_clear = False
+
     def _update_grasp(self) -> None:
-        """SurRoL's rule: closing with both jaws on the block activates the grasp; once the
-        block has been lifted by friction a fixed constraint holds it; losing contact (or
-        opening, see step) releases it."""
-        if self.jaw_open:
-            return
-        left, right = self._jaw_contacts()
+        """SurRoL's PsmEnv._step_callback (after the physics step): an activated grasp is
+        welded (a fixed constraint keeping the current relative pose) once friction alone has
+        lifted the block above WELD_Z (ours: and the block is upright within 10 deg); a welded
+        grasp is released when neither jaw touches the block. Opening the jaw releases it
+        (see step)."""
         if not self.activated:
-            if left and right:
-                self.activated = True
-                self.activation_z = float(self.block_pos[2])
-                self.lifted_clear = False
             return
-        if not (left or right):
+        if self._grasp_cid is None:
+            if self.block_pos[2] > WELD_Z and self.block_up_z() > WELD_MIN_UP:
+                self._attach()
+        elif not any(self._jaw_contacts()):
             self._release_grasp()
             return
-        if self._grasp_cid is None and self.block_pos[2] > self.activation_z + LIFT_FOR_GRASP:
-            self._attach()
         if self.block_pos[2] > scene.BLOCK_REST_Z + CLEAR_Z:
             self.lifted_clear = True
+
+    def block_up_z(self) -> float:
+        """z component of the target block's up axis (1 when upright)."""
+        return float(p.getMatrixFromQuaternion(self.block_orn)[8])
 
     def _attach(self) -> None:
         c = self.client
@@ -338,17 +351,21 @@ class PegTransferEnv(gym.Env):
 
     @property
     def held(self) -> bool:
+        """The grasp is active (both jaws closed on the block; welded or not yet)."""
         return self.activated
+
+    @property
+    def welded(self) -> bool:
+        return self._grasp_cid is not None
 
     def _maybe_drop(self) -> None:
         """Perturb setting: once per episode, in the second transfer, break the grasp at a
-        random step of the lift (DROP_WINDOW) while the block still rides up its source
-        peg, so that it falls back down the peg and must be grasped again. (Dropped higher,
-        over the board, the light block tumbles onto its side and cannot be re-grasped from
-        above.)"""
+        random step (DROP_WINDOW) of the carry after the welded block has cleared the pegs,
+        over the board: the jaws spring open and the block falls (see docs/envs.md for how
+        it lands)."""
         if not (self.setting.drop and self.transfers_done == 1 and not self.dropped):
             return
-        if self._grasp_cid is None or not self._threaded_on_source():
+        if self._grasp_cid is None or not self._cleared_pegs():
             return
         self.carried_steps += 1
         if self.carried_steps >= self._drop_after:
@@ -359,11 +376,10 @@ class PegTransferEnv(gym.Env):
             self.dropped = True
             self.drop_step = self.steps
 
-    def _threaded_on_source(self) -> bool:
-        d = np.linalg.norm(scene.PEG_XY - self.block_pos[:2], axis=1)
-        d[self.goal_peg] = np.inf
-        peg_top = scene.PEG_Z + scene.PEG_LENGTH / 2
-        return bool(d.min() < 0.012 and self.block_pos[2] - scene.BLOCK_HALF_H < peg_top)
+    def _cleared_pegs(self) -> bool:
+        """The block's bottom face is above the peg tops and its centre over the board."""
+        over_board = np.all(np.abs(self.block_pos[:2] - scene.BOARD_CENTER[:2]) < scene.BOARD_HALF[:2])
+        return bool(over_board and self.block_pos[2] - scene.BLOCK_HALF_H > scene.PEG_TOP)
 
     def _placed(self) -> bool:
         if self.activated or not self.jaw_open:

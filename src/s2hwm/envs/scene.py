@@ -21,8 +21,11 @@ SCALE = 5.0
 PEG_Z = 3.5405  # peg mid-height (world)
 PEG_RADIUS = 0.001 * SCALE
 PEG_LENGTH = 0.028 * SCALE
-BOARD_TOP = PEG_Z - PEG_LENGTH / 2
 BOARD_HALF = (0.103 * SCALE / 2, 0.154 * SCALE / 2, 0.022 * SCALE / 2)
+# SurRoL's PegTransfer.POSE_BOARD z (0.6861 x S) is the centre of the board's collision box, so
+# its top face is 0.6861 x S + 0.011 x S; the pegs (mid-height PEG_Z) stand 0.125 proud of it.
+BOARD_TOP = 0.6861 * SCALE + BOARD_HALF[2]
+PEG_TOP = PEG_Z + PEG_LENGTH / 2
 BOARD_CENTER = (2.70, 0.0, BOARD_TOP - BOARD_HALF[2])
 
 _HEX = [(2.585, -0.135), (2.815, -0.135), (2.6425, -0.0354), (2.7575, -0.0354)]
@@ -38,13 +41,15 @@ BLOCK_R = 0.010 * SCALE  # triangle circumradius
 BLOCK_R_IN = BLOCK_R / 2  # triangle inradius (edge midpoints)
 BLOCK_HEIGHT = 0.0145 * SCALE
 BLOCK_HALF_H = BLOCK_HEIGHT / 2
-HOLE_R = 0.0044 * SCALE  # hexagon circumradius (inradius = HOLE_R * cos 30)
+HOLE_R = 0.0048 * SCALE  # hexagon circumradius, as SurRoL's block mesh (inradius HOLE_R cos 30)
 CHAMFER = 0.0016 * SCALE  # corner cut along each edge
 BLOCK_MASS = 0.01
 BLOCK_REST_Z = BOARD_TOP + BLOCK_HALF_H  # centre height of a block resting on the board
 # Edge outward normals in the block frame; grasp points sit on the wall centre line.
 EDGE_ANGLES = np.radians([-90.0, 30.0, 150.0])
-WALL_MID_R = (BLOCK_R_IN + HOLE_R * math.cos(math.pi / 6)) / 2
+# SurRoL's grasp waypoints sit at the edge midpoints (R/2 from the centre, the wall's outer
+# face); there the open inner jaw falls midway between the peg and the hole wall.
+WALL_MID_R = BLOCK_R_IN
 GRASP_DEPTH = 0.012
 
 TARGET_RGBA = (0.85, 0.15, 0.12, 1.0)

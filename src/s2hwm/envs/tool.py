@@ -17,25 +17,35 @@ import pybullet as p
 
 from s2hwm.envs.scene import SCALE, prism_visual, regular_polygon
 
-# Workspace of the tool tip (world units), as SurRoL's effective PSM workspace.
+# Jaws short and thin enough that, open (+-20 deg), the inner jaw fits between the peg and the
+# block's hole wall while the outer one passes outside the wall (the tool collides with pegs).
+JAW_LENGTH = 0.006 * SCALE
+PIVOT_ABOVE_TIP = 0.004 * SCALE  # the tip (grasp point) lies this far below the jaw pivots
+PIVOT_OFFSET = np.array([0.0, 0.0, PIVOT_ABOVE_TIP])
+
+# SurRoL's PSM workspace (PsmEnv.workspace_limits1, world units). It bounds the jaw pivot
+# (SurRoL's EEF link, the point its IK drives), not the tip between the jaws.
 WORKSPACE_LOW = np.array([2.5, -0.25, 3.426])
 WORKSPACE_HIGH = np.array([3.0, 0.25, 3.776])
+# SurRoL's _set_action clips the commanded EEF position to the workspace widened by these
+# margins ("to ensure convergence"): 0.02 in x and y on both sides, 0.08 above.
+CLIP_LOW = WORKSPACE_LOW - np.array([0.02, 0.02, 0.0])
+CLIP_HIGH = WORKSPACE_HIGH + np.array([0.02, 0.02, 0.08])
 YAW_LIMIT = math.radians(90.0)  # jaws are symmetric under 180 deg, so +-90 covers every grasp
-INITIAL_TIP = np.array([WORKSPACE_LOW[0], WORKSPACE_HIGH[1], WORKSPACE_HIGH[2]])
+# SurRoL's start pose: the EEF at (x_min, y_max, z_max) of the workspace, yaw 0, jaw open.
+INITIAL_PIVOT = np.array([WORKSPACE_LOW[0], WORKSPACE_HIGH[1], WORKSPACE_HIGH[2]])
+INITIAL_TIP = INITIAL_PIVOT - PIVOT_OFFSET
 JAW_OPEN = math.radians(20.0)
 JAW_CLOSED = 0.0
-
-JAW_LENGTH = 0.012 * SCALE
-PIVOT_ABOVE_TIP = 0.008 * SCALE  # the tip (grasp point) lies this far below the jaw pivots
-JAW_HALF = (0.0012 * SCALE, 0.0004 * SCALE, JAW_LENGTH / 2)  # (along wall, thickness, length)
-JAW_PIVOT_Y = JAW_HALF[1] + 0.0005 * SCALE  # closed jaws leave a 1 mm (unscaled) gap
+JAW_HALF = (0.0012 * SCALE, 0.0003 * SCALE, JAW_LENGTH / 2)  # (along wall, thickness, length)
+JAW_PIVOT_Y = JAW_HALF[1] + 0.0001 * SCALE  # closed jaws leave a 0.2 mm (unscaled) gap
 WRIST_HALF = (0.0018 * SCALE, 0.0018 * SCALE, 0.003 * SCALE)
 SHAFT_RADIUS = 0.0025 * SCALE
 SHAFT_LENGTH = 0.25 * SCALE
 RCM = np.array([2.30, 0.0, 4.35])
 
 TOOL_FORCE = 30.0  # max force of the driving constraint
-JAW_FORCE = 0.05  # jaw motor torque (N m): a few N of squeeze lifts a 10 g block
+JAW_FORCE = 2.0  # jaw motor force of each jaw joint (SurRoL's Psm.move_jaw)
 
 GREY = (0.55, 0.57, 0.60, 1.0)
 DARK = (0.25, 0.25, 0.27, 1.0)
@@ -126,10 +136,6 @@ class Tool:
         self.yaw = 0.0
         self.jaw_open = True
 
-    def ignore_collisions_with(self, body: int) -> None:
-        for link in (-1, 0, 1):
-            p.setCollisionFilterPair(self.body, body, link, -1, 0, physicsClientId=self.client)
-
     def reset(self, tip: np.ndarray, yaw: float, jaw_open: bool) -> None:
         """Teleport to a pose (used at episode reset only)."""
         c = self.client
@@ -186,6 +192,10 @@ class Tool:
             else (0, 0, 0, 1)
         )
         p.resetBasePositionAndOrientation(self.shaft, center, q, physicsClientId=self.client)
+
+    def clip_tip(self, tip: np.ndarray) -> np.ndarray:
+        """Clip a commanded tip position so that its pivot stays in SurRoL's clip box."""
+        return np.clip(tip + PIVOT_OFFSET, CLIP_LOW, CLIP_HIGH) - PIVOT_OFFSET
 
     def tip_pose(self) -> tuple[np.ndarray, float]:
         pos, orn = p.getBasePositionAndOrientation(self.body, physicsClientId=self.client)

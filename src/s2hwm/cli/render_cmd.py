@@ -28,6 +28,10 @@ def run(args: argparse.Namespace) -> int:
     from s2hwm.envs.oracle import Oracle
     from s2hwm.envs.video import write_png
 
+    if args.seed < 0:
+        raise ValueError(f"--seed {args.seed} is negative; allowed: an integer >= 0")
+    if args.scale < 1:
+        raise ValueError(f"--scale {args.scale} is below 1; allowed: an integer >= 1")
     env = make_env(
         setting=args.setting, obs="dsa4", randomize=args.randomize, render_mode="rgb_array"
     )
@@ -40,7 +44,7 @@ def run(args: argparse.Namespace) -> int:
         stem = os.path.join(args.out, f"{step:03d}_{info['phase']}")
         for c in range(obs.shape[0]):
             write_png(f"{stem}_dsa{c}.png", obs[c], args.scale)
-        write_png(f"{stem}_rgb64.png", env.unwrapped.camera.render()[0], args.scale)
+        write_png(f"{stem}_rgb64.png", env.unwrapped.render_rgb(), args.scale)
         write_png(f"{stem}_rgb256.png", env.render())
         written.append(stem)
 

@@ -57,9 +57,9 @@ class Camera:
         self.size = size
         self.set_pose(EYE, TARGET)
 
-    def set_pose(self, eye: np.ndarray, target: np.ndarray) -> None:
+    def set_pose(self, eye: np.ndarray, target: np.ndarray, up=(0.0, 0.0, 1.0)) -> None:
         self.eye, self.target = np.asarray(eye, float), np.asarray(target, float)
-        self.view = p.computeViewMatrix(self.eye, self.target, (0, 0, 1))
+        self.view = p.computeViewMatrix(self.eye, self.target, tuple(up))
         self.proj = p.computeProjectionMatrixFOV(FOV, 1.0, NEAR, FAR)
         self._view = _mat(self.view)
         self._vp = _mat(self.proj) @ self._view
@@ -177,31 +177,68 @@ def zoom_depth_channel(depth: np.ndarray, mask: np.ndarray, lo: float, hi: float
     return np.where(mask, v, 0).astype(np.uint8)
 
 
+NOISE_RENDER_SCALE = 3  # with noise on, render at 3 x 64 and area-downsample after the noise
+
+
+def area_downsample(img: np.ndarray, k: int) -> np.ndarray:
+    """Mean over k x k blocks (cv2's INTER_AREA for an integer factor)."""
+    h, w = img.shape[0] // k, img.shape[1] // k
+    return img[: h * k, : w * k].reshape(h, k, w, k).astype(np.float32).mean(axis=(1, 3))
+
+
 class ImageNoise:
-    """GAS-style training-time image noise on the depth and mask channels (1-3)."""
+    """GAS's ImageNoise wrapper, applied at render resolution (before area downsampling).
 
-    def __init__(self, salt_pepper: float = 0.05, cutout_prob: float = 0.3):
+    On the uint8 depth images: salt and pepper (5% of the pixels, half set to 1 and half to 0,
+    as GAS writes them), uniform integer noise in [-1, 1], a 3 x 3 Gaussian blur (sigma 0.8).
+    Then cut-outs on the depth images and the masks together: 2-8 filled circles (radius
+    0.01-0.2 x half the side) and 2-10 rectangles (0.1-0.2 x the side), kept only if every
+    non-empty mask keeps at least 60% of its pixels (GAS's cutout_all_amount_range), with up
+    to 3 tries.
+    """
+
+    def __init__(self, salt_pepper: float = 0.05, min_mask_kept: float = 0.6, tries: int = 3):
         self.salt_pepper = salt_pepper
-        self.cutout_prob = cutout_prob
+        self.min_mask_kept = min_mask_kept
+        self.tries = tries
 
-    def __call__(self, obs: np.ndarray, rng: np.random.Generator) -> np.ndarray:
-        x = obs[1:].astype(np.float32)
-        # 3 x 3 Gaussian blur, sigma 0.8 (separable).
+    def depth(self, img: np.ndarray, rng: np.random.Generator) -> np.ndarray:
+        x = img.copy().reshape(-1)
+        n = int(math.ceil(self.salt_pepper * x.size / 2))
+        x[rng.integers(0, x.size, n)] = 1
+        x[rng.integers(0, x.size, n)] = 0
+        x = x.reshape(img.shape).astype(np.float32)
+        x = np.clip(x + rng.integers(-1, 2, size=x.shape), 0, 255)
         k = np.exp(-np.array([1.0, 0.0, 1.0]) / (2 * 0.8**2))
         k /= k.sum()
-        pad = np.pad(x, ((0, 0), (1, 1), (1, 1)), mode="edge")
-        x = k[0] * pad[:, :-2] + k[1] * pad[:, 1:-1] + k[2] * pad[:, 2:]
-        x = k[0] * x[:, :, :-2] + k[1] * x[:, :, 1:-1] + k[2] * x[:, :, 2:]
-        x += rng.integers(-1, 2, size=x.shape)
-        sp = rng.random(x.shape)
-        x[sp < self.salt_pepper / 2] = 0
-        x[sp > 1 - self.salt_pepper / 2] = 255
-        n = x.shape[-1]
-        for ch in range(x.shape[0]):
-            if rng.random() < self.cutout_prob:
-                h, w = rng.integers(3, 10, size=2)
-                r, c = rng.integers(0, n - h), rng.integers(0, n - w)
-                x[ch, r : r + h, c : c + w] = 0
-        out = obs.copy()
-        out[1:] = np.clip(x, 0, 255).astype(np.uint8)
-        return out
+        pad = np.pad(x, 1, mode="edge")
+        x = k[0] * pad[:-2] + k[1] * pad[1:-1] + k[2] * pad[2:]
+        x = k[0] * x[:, :-2] + k[1] * x[:, 1:-1] + k[2] * x[:, 2:]
+        return np.clip(np.round(x), 0, 255).astype(np.uint8)
+
+    def cutout_mask(self, shape: tuple[int, int], rng: np.random.Generator) -> np.ndarray:
+        """Boolean [H, W]: True where the cut-outs fall."""
+        h, w = shape
+        rows, cols = np.mgrid[0:h, 0:w]
+        cut = np.zeros(shape, bool)
+        for _ in range(int(rng.integers(2, 9))):
+            r = rng.uniform(0.01, 0.2) * min(h, w) / 2
+            cr, cc = rng.uniform(0, h), rng.uniform(0, w)
+            cut |= (rows - cr) ** 2 + (cols - cc) ** 2 <= r * r
+        for _ in range(int(rng.integers(2, 11))):
+            rh, rw = rng.uniform(0.1, 0.2) * h, rng.uniform(0.1, 0.2) * w
+            cr, cc = rng.uniform(0, h), rng.uniform(0, w)
+            cut |= (np.abs(rows - cr) <= rh / 2) & (np.abs(cols - cc) <= rw / 2)
+        return cut
+
+    def cutouts(self, masks: dict[str, np.ndarray], rng: np.random.Generator) -> np.ndarray:
+        """A cut-out pattern that keeps enough of every mask (all False if none does)."""
+        shape = next(iter(masks.values())).shape
+        for _ in range(self.tries):
+            cut = self.cutout_mask(shape, rng)
+            if all(
+                m.sum() == 0 or (m & ~cut).sum() >= self.min_mask_kept * m.sum()
+                for m in masks.values()
+            ):
+                return cut
+        return np.zeros(shape, bool)

@@ -20,7 +20,13 @@ STATE_DIM = 20
 WS_CENTER = (WORKSPACE_LOW + WORKSPACE_HIGH) / 2
 _UNIT_CUBE = np.array([[x, y, z] for x in (0, 1) for y in (0, 1) for z in (0, 1)], float)
 WS_CORNERS = WORKSPACE_LOW + _UNIT_CUBE * (WORKSPACE_HIGH - WORKSPACE_LOW)
-CAMERA_JITTER = 0.02  # randomize: eye and target move by up to this (world units)
+# randomize: GAS's camera noise (its dvrk_cam_setting): pitch +-10 deg, up vector tilted +-5 deg
+# (a roll; GAS also draws +-11 deg of roll but never applies it), target xy +-0.01 x S, distance
+# +-0.05 x S against its 0.8 x S, i.e. +-6.25% of ours.
+PITCH_JITTER = math.radians(10.0)
+UP_JITTER = math.radians(5.0)
+TARGET_JITTER = 0.01 * scene.SCALE
+DISTANCE_JITTER = 0.05 / 0.8
 WINDOW_JITTER = 0.1  # randomize: width x U(1 -+ 0.1), centre +- 0.1 x width (GAS)
 
 
@@ -65,14 +71,18 @@ class Observer:
 
     def new_episode(self, rng: np.random.Generator) -> None:
         """Camera pose and depth windows; jittered per episode only with randomize=True."""
-        eye, target = dsa.EYE.copy(), dsa.TARGET.copy()
+        target, pitch, dist, up = dsa.TARGET.copy(), dsa.PITCH, dsa.CAMERA_DISTANCE, (0, 0, 1)
         self.zoom_width, self.zoom_shift = dsa.ZOOM_DEPTH_WIDTH, 0.0
         if self.randomize:
-            eye += rng.uniform(-CAMERA_JITTER, CAMERA_JITTER, 3)
-            target += rng.uniform(-CAMERA_JITTER, CAMERA_JITTER, 3)
+            pitch += rng.uniform(-PITCH_JITTER, PITCH_JITTER)
+            tilt = rng.uniform(-UP_JITTER, UP_JITTER)
+            up = (0.0, math.sin(tilt), math.cos(tilt))
+            target[:2] += rng.uniform(-TARGET_JITTER, TARGET_JITTER, 2)
+            dist *= 1 + rng.uniform(-DISTANCE_JITTER, DISTANCE_JITTER)
             self.zoom_width *= rng.uniform(1 - WINDOW_JITTER, 1 + WINDOW_JITTER)
             self.zoom_shift = rng.uniform(-WINDOW_JITTER, WINDOW_JITTER) * self.zoom_width
-        self.camera.set_pose(eye, target)
+        eye = target + dist * np.array([math.cos(pitch), 0.0, math.sin(pitch)])
+        self.camera.set_pose(eye, target, up)
         lo, hi = self.camera.depth_range(WS_CORNERS)
         if self.randomize:
             w = (hi - lo) * rng.uniform(1 - WINDOW_JITTER, 1 + WINDOW_JITTER)
@@ -84,13 +94,16 @@ class Observer:
         if self.mode == "state":
             return state_vector(env)
         if self.mode == "rgb":
-            rgb, _, _ = self.camera.render()
-            return np.ascontiguousarray(rgb.transpose(2, 0, 1))
-        obs = self.dsa4(env)
-        return self.noise(obs, rng) if self.randomize else obs
+            return np.ascontiguousarray(env.render_rgb().transpose(2, 0, 1))
+        return self.dsa4(env, rng=rng if self.randomize else None)
 
-    def dsa4(self, env, debug: dict | None = None) -> np.ndarray:
-        """uint8 [4, 64, 64]; fills `debug` with intermediate images if given."""
+    def dsa4(
+        self, env, debug: dict | None = None, rng: np.random.Generator | None = None
+    ) -> np.ndarray:
+        """uint8 [4, 64, 64]; fills `debug` with intermediate images if given. With `rng`, GAS's
+        image noise is applied at render resolution (3 x 64) before area downsampling."""
+        if rng is not None:
+            return self._noisy_dsa4(env, rng)
         cam = self.camera
         goal_top = env.goal_position.copy()
         goal_top[2] = scene.PEG_Z + scene.PEG_LENGTH / 2
@@ -127,3 +140,37 @@ class Observer:
                 tip_px=px[0],
             )
         return np.stack([ch0, ch1, ch2, ch3])
+
+    def _noisy_dsa4(self, env, rng: np.random.Generator) -> np.ndarray:
+        cam, k = self.camera, dsa.NOISE_RENDER_SCALE
+        size = cam.size * k
+        goal_top = env.goal_position.copy()
+        goal_top[2] = scene.PEG_TOP
+        ndc, depth = cam.project(np.stack([env.tip_pos, env.block_pos, goal_top]))
+        window = cam.zoom_window(ndc[0])
+        _, gdepth, _ = cam.render(size=size)
+        _, zdepth, zseg = cam.render_zoom(ndc[0], size=size)
+        ids = {
+            "tool": env.tool.body,
+            "shaft": env.tool.shaft,
+            "block": env.target,
+            "goal": env.pegs[env.goal_peg],
+        }
+        masks = dsa.mask_classes(zseg, ids)
+        px = cam.ndc_to_pixel(ndc)
+        ch0 = dsa.spotlight_channel(
+            cam.size, window, {"tip": px[0], "block": px[1], "goal": px[2]}, env.jaw_open
+        )
+        center = depth[0] + self.zoom_shift
+        zlo, zhi = center - self.zoom_width / 2, center + self.zoom_width / 2
+        zfull = dsa.zoom_depth_channel(zdepth, np.ones_like(masks["tip"]), zlo, zhi)
+        zfull = self.noise.depth(zfull, rng)
+        cut = self.noise.cutouts(masks, rng)
+        masks = {name: m & ~cut for name, m in masks.items()}
+        gripper_block = masks["tip"] | masks["base"] | masks["block"]
+        ch1 = np.where(gripper_block, zfull, 0).astype(np.uint8)
+        ch2 = dsa.mask_id_channel(masks)
+        gfull = self.noise.depth(dsa.depth_to_uint8(gdepth, *self.global_range), rng)
+        gfull[self.noise.cutouts({}, rng)] = 0
+        out = [dsa.area_downsample(c, k) for c in (ch1, ch2, gfull)]
+        return np.stack([ch0, *(np.clip(np.round(c), 0, 255).astype(np.uint8) for c in out)])

@@ -63,6 +63,7 @@ STILL_STEPS = 3  # consecutive still steps for a placement to count
 WELD_Z = scene.PEG_Z + 0.01 * scene.SCALE
 WELD_MIN_UP = math.cos(math.radians(10.0))  # ours: no weld while the block tilts > 10 deg
 GRASP_FORCE = 20.0  # SurRoL's grasp constraint max force
+START_MIN_Z = scene.PEG_TOP + 0.02  # random start: the open jaws' ends clear the pegs
 DROP_WINDOW = (1, 10)  # perturb: the grasp breaks at this (uniform) carried step over the board
 
 
@@ -81,6 +82,7 @@ class PegTransferEnv(gym.Env):
       action_noise: uniform noise of this amplitude on the continuous action (GAS: 0.04).
       max_steps: override the setting's step limit.
       render_mode: None or "rgb_array" (render() returns a 256 x 256 view).
+      random_start: GAS's random tool start pose (else SurRoL's fixed one).
     """
 
     metadata = {"render_modes": ["rgb_array"], "render_fps": 5}
@@ -97,6 +99,7 @@ class PegTransferEnv(gym.Env):
         action_noise: float = 0.0,
         max_steps: int | None = None,
         render_mode: str | None = None,
+        random_start: bool = True,
     ):
         if setting not in SETTINGS:
             raise ValueError(f"unknown setting {setting!r}; allowed: {', '.join(SETTINGS)}")
@@ -112,11 +115,17 @@ class PegTransferEnv(gym.Env):
             raise ValueError("virtual_clutch and action_noise must be >= 0")
         self.setting_name = setting
         self.setting = SETTINGS[setting]
-        self.max_steps = int(max_steps or self.setting.max_steps)
+        if max_steps is not None and (isinstance(max_steps, bool) or int(max_steps) != max_steps or max_steps < 1):
+            raise ValueError(
+                f"max_steps {max_steps!r} is not a positive integer; allowed: an int >= 1, or "
+                f"None for the setting's limit ({self.setting.max_steps})"
+            )
+        self.max_steps = int(self.setting.max_steps if max_steps is None else max_steps)
         self.obs_mode, self.action_mode = obs, action_mode
         self.randomize, self.shaping = bool(randomize), bool(shaping)
         self.virtual_clutch, self.action_noise = int(virtual_clutch), float(action_noise)
         self.render_mode = render_mode
+        self.random_start = bool(random_start)
         self._init_seed = seed
         self.action_space = action_space(action_mode)
         self.observation_space = observations.observation_space(obs)
@@ -143,6 +152,7 @@ class PegTransferEnv(gym.Env):
         self.blocks += [scene.create_block(c, scene.DISTRACTOR_RGBA) for _ in range(3)]
         self.target = self.blocks[0]
         self.tool = Tool(c)  # collides with the board, the pegs and the blocks (SurRoL)
+        self.goal_marker = scene.create_goal_marker(c)
         self.observer = observations.Observer(c, self.obs_mode, self.randomize)
         self.camera = self.observer.camera
         self._grasp_cid: int | None = None
@@ -185,7 +195,7 @@ class PegTransferEnv(gym.Env):
             p.changeDynamics(
                 block, -1, activationState=p.ACTIVATION_STATE_WAKE_UP, physicsClientId=c
             )
-        self.tool.reset(INITIAL_TIP, 0.0, jaw_open=True)
+        self.tool.reset(*self._start_pose(rng), jaw_open=True)
         self._simulate(int(round(SETTLE_SECONDS / SUBSTEP_SECONDS)))
         for block in self.blocks:  # resting blocks sleep until the tool touches them
             p.changeDynamics(block, -1, activationState=p.ACTIVATION_STATE_SLEEP, physicsClientId=c)
@@ -204,6 +214,18 @@ class PegTransferEnv(gym.Env):
         self._needs_reset = False
         self._read_state()
         return self._observation(), self._info()
+
+    def _start_pose(self, rng: np.random.Generator) -> tuple[np.ndarray, float]:
+        """SurRoL's start (pivot at (x_min, y_max, z_max), yaw 0) or, with random_start, GAS's
+        (PegTransferMod._env_setup): the pivot uniform in the middle half of the workspace on
+        each axis and yaw uniform in +-162 deg, which with symmetric jaws is +-90 deg. Ours:
+        the tip starts no lower than START_MIN_Z, so that the open jaws clear the pegs."""
+        if not self.random_start:
+            return INITIAL_TIP.copy(), 0.0
+        mid, half = (WORKSPACE_LOW + WORKSPACE_HIGH) / 2, (WORKSPACE_HIGH - WORKSPACE_LOW) / 2
+        tip = mid + rng.uniform(-0.5, 0.5, 3) * half - PIVOT_OFFSET
+        tip[2] = max(tip[2], START_MIN_Z)
+        return tip, float(rng.uniform(-YAW_LIMIT, YAW_LIMIT))
 
     # ----------------------------------------------------------------- step
     def step(self, action):
@@ -452,7 +474,24 @@ class PegTransferEnv(gym.Env):
     def _observation(self) -> np.ndarray:
         return self.observer.observe(self, self.np_random)
 
+    def show_goal_marker(self, show: bool) -> None:
+        """Put SurRoL's red goal sphere at the goal (the goal peg's mid-height) or park it out of
+        view. It is drawn in RGB views only; DSA4 renders park it (GAS's DSA has no goal
+        marker; DSA4 shows the goal peg through its own mask and spotlight)."""
+        goal = (*scene.PEG_XY[self.goal_peg], scene.PEG_Z) if show else scene.MARKER_PARK
+        p.resetBasePositionAndOrientation(
+            self.goal_marker, goal, (0, 0, 0, 1), physicsClientId=self.client
+        )
+
+    def render_rgb(self, size: int | None = None) -> np.ndarray:
+        """The global RGB view with the goal marker, uint8 [size, size, 3]."""
+        self.show_goal_marker(True)
+        try:
+            return self.camera.render(size=size)[0]
+        finally:
+            self.show_goal_marker(False)
+
     def render(self):
         if self.render_mode != "rgb_array":
             return None
-        return self.camera.render(size=256)[0]
+        return self.render_rgb(256)

@@ -242,3 +242,17 @@ def grasp_points(pos: np.ndarray, orn: tuple[float, ...]) -> tuple[np.ndarray, n
     )
     normals = np.stack([[math.cos(a), math.sin(a), 0.0] for a in EDGE_ANGLES])
     return pos + local @ rot.T, normals @ rot.T
+
+
+GOAL_MARKER_RADIUS = 0.003 * SCALE  # SurRoL's sphere.urdf (radius 3 mm, red)
+GOAL_MARKER_RGBA = (1.0, 0.0, 0.0, 1.0)
+MARKER_PARK = (0.0, 0.0, -10.0)  # out of every view
+
+
+def create_goal_marker(client: int) -> int:
+    """SurRoL's goal sphere (PsmEnv._sample_goal_callback puts it at the goal, the goal peg's
+    mid-height): visual only, no collision."""
+    vis = p.createVisualShape(
+        p.GEOM_SPHERE, radius=GOAL_MARKER_RADIUS, rgbaColor=GOAL_MARKER_RGBA, physicsClientId=client
+    )
+    return p.createMultiBody(0, -1, vis, basePosition=MARKER_PARK, physicsClientId=client)

@@ -47,6 +47,23 @@ class Oracle:
     def reset(self) -> None:
         self._failed_closes = 0
         self._lowering = False
+        self._last = None  # (action, tip z) of the previous call
+        self._wall_penalty = np.zeros(3)
+
+    def act(self) -> int:
+        a = self._act()
+        self._last = (a, float(self.env.tip_pos[2]))
+        return a
+
+    def _stalled(self, action: int) -> bool:
+        """The previous step was `action` (z- or z+) and the tip did not move: a jaw rests on
+        a peg top (or the block is stuck)."""
+        e = self.env
+        return (
+            self._last is not None
+            and self._last[0] == action
+            and abs(e.tip_pos[2] - self._last[1]) < 0.003
+        )
 
     def grasp_plan(self) -> tuple[np.ndarray, float]:
         """Grasp point (world) and tool yaw for the best wall of the target block."""
@@ -54,24 +71,25 @@ class Oracle:
         points, normals = scene.grasp_points(e.block_pos, e.block_orn)
         others = [e.body_position(b)[:2] for b in e.blocks if b != e.target]
         best, best_cost = None, math.inf
-        for pt, n in zip(points, normals):
+        for k, (pt, n) in enumerate(zip(points, normals)):
             yaw = _wrap_half_turn(math.atan2(n[1], n[0]) - math.pi / 2)
             if abs(yaw) > YAW_LIMIT:
                 continue
             outer = e.block_pos[:2] + OUTER_JAW_R * n[:2] / max(np.linalg.norm(n[:2]), 1e-9)
             near = min((np.linalg.norm(outer - o) for o in others), default=1.0)
             outside = np.any(pt < WORKSPACE_LOW - 0.002) or np.any(pt > WORKSPACE_HIGH + 0.002)
-            cost = abs(yaw - e.tool.yaw) + (10.0 if near < CLEARANCE else 0.0) + 2 * abs(n[2])
+            cost = abs(yaw - e.tip_yaw) + (10.0 if near < CLEARANCE else 0.0) + 2 * abs(n[2])
+            cost += self._wall_penalty[k]
             cost += 100.0 if outside else 0.0
             if cost < best_cost:
-                best, best_cost = (pt, yaw), cost
+                best, best_cost, self._best_wall = (pt, yaw), cost, k
         return best
 
-    def act(self) -> int:
+    def _act(self) -> int:
         e = self.env
         tip = e.tip_pos
         if e.held:
-            if not e.welded and tip[2] - e.block_pos[2] > SLIP_DZ:
+            if not e.welded and (tip[2] - e.block_pos[2] > SLIP_DZ or self._stalled(5)):
                 # Friction alone did not lift the block (it slipped out of the jaws before the
                 # weld): open and grasp again.
                 self._failed_closes += 1
@@ -107,16 +125,20 @@ class Oracle:
         if np.max(np.abs(err[:2])) > POS_TOL:
             if tip[2] < SAFE_Z and np.max(np.abs(err[:2])) > 0.03:
                 return 5
-            dyaw = yaw - e.tool.yaw
+            dyaw = yaw - e.tip_yaw
             if abs(dyaw) > YAW_TOL and tip[2] >= SAFE_Z:
                 return 7 if dyaw > 0 else 6
             axis = int(np.argmax(np.abs(err[:2])))
             return _move(axis, err[axis])
-        dyaw = yaw - e.tool.yaw
+        dyaw = yaw - e.tip_yaw
         if abs(dyaw) > YAW_TOL:
             return 7 if dyaw > 0 else 6
         depth = 0.005 * min(self._failed_closes, 2)
         if err[2] < -POS_TOL - depth:
+            if self._stalled(4) and err[2] < -0.02:
+                # A jaw landed on the peg top: try another wall (or this one again, realigned).
+                self._wall_penalty[self._best_wall] += 1.0
+                return 5
             return 4
         return TOGGLE
 

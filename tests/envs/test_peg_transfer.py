@@ -12,7 +12,7 @@ import pytest
 from s2hwm.envs import scene
 from s2hwm.envs.oracle import Oracle
 from s2hwm.envs.peg_transfer import SETTINGS, PegTransferEnv
-from s2hwm.envs.tool import INITIAL_TIP, WORKSPACE_HIGH, WORKSPACE_LOW
+from s2hwm.envs.tool import CLIP_HIGH, CLIP_LOW, INITIAL_TIP, PIVOT_OFFSET, WORKSPACE_HIGH
 
 
 def test_settings_table():
@@ -21,8 +21,8 @@ def test_settings_table():
     assert SETTINGS["perturb"].drop and not SETTINGS["repeat"].drop
 
 
-def test_scene_layout(state_env):
-    env = state_env
+def test_scene_layout():
+    env = PegTransferEnv(obs="state", random_start=False)
     _, info = env.reset(seed=4)
     assert len(env.pegs) == 12 and len(env.blocks) == 4
     assert 0 <= info["goal_peg"] <= 5
@@ -36,6 +36,7 @@ def test_scene_layout(state_env):
         assert abs(yaw) <= math.radians(30) + 1e-3
     np.testing.assert_allclose(env.tip_pos, INITIAL_TIP, atol=1e-3)
     assert env.jaw_open
+    env.close()
 
 
 def test_block_geometry_has_a_hole():
@@ -65,9 +66,9 @@ def test_discrete_moves_one_axis_by_0p01(action, axis, sign):
     env.reset(seed=0)
     env.tool.reset(np.array([2.75, 0.0, 3.65]), 0.0, jaw_open=True)
     env._read_state()
-    before = env.tool.target.copy()
+    before = env.tip_pos.copy()
     env.step(action)
-    delta = env.tool.target - before
+    delta = env.tool.target - before  # the command is the measured pose plus the step
     expected = np.zeros(3)
     expected[axis] = 0.01 * sign
     np.testing.assert_allclose(delta, expected, atol=1e-12)
@@ -75,15 +76,16 @@ def test_discrete_moves_one_axis_by_0p01(action, axis, sign):
     env.close()
 
 
-def test_yaw_and_toggle(state_env):
-    env = state_env
+def test_yaw_and_toggle():
+    env = PegTransferEnv(obs="state", random_start=False)
     env.reset(seed=0)
+    yaw0 = env.tip_yaw
     env.step(7)
-    assert env.tool.yaw == pytest.approx(math.radians(4))
-    assert env.tip_yaw == pytest.approx(math.radians(4), abs=1e-3)
+    assert env.tool.yaw == pytest.approx(yaw0 + math.radians(4))
+    assert env.tip_yaw == pytest.approx(yaw0 + math.radians(4), abs=1e-3)
     env.step(6)
     env.step(6)
-    assert env.tool.yaw == pytest.approx(math.radians(-4))
+    assert env.tip_yaw == pytest.approx(yaw0 - math.radians(4), abs=2e-3)
     assert env.jaw_open
     env.step(8)
     assert not env.jaw_open and env.tool.jaw_angle() < math.radians(2)
@@ -93,25 +95,28 @@ def test_yaw_and_toggle(state_env):
     assert env.jaw_open and env.tool.jaw_angle() > math.radians(18)
 
 
-def test_workspace_clipping(state_env):
-    env = state_env
-    env.reset(seed=0)  # the tip starts at (x_min, y_max, z_max)
-    for a in (0, 3, 5):
-        env.step(a)
-    np.testing.assert_allclose(env.tool.target, INITIAL_TIP)
-    for _ in range(40):
-        env.step(4)
-    assert env.tool.target[2] == pytest.approx(WORKSPACE_LOW[2])
-    assert np.all(env.tool.target >= WORKSPACE_LOW) and np.all(env.tool.target <= WORKSPACE_HIGH)
+def test_workspace_clipping():
+    env = PegTransferEnv(obs="state", random_start=False)
+    env.reset(seed=0)  # the pivot starts at (x_min, y_max, z_max)
+    for _ in range(3):  # SurRoL's margins: 0.02 beyond x_min and y_max, 0.08 above z_max
+        for a in (0, 3, 5):
+            env.step(a)
+    pivot = env.tool.target + PIVOT_OFFSET
+    np.testing.assert_allclose(pivot[:2], [CLIP_LOW[0], CLIP_HIGH[1]], atol=1e-9)
+    assert pivot[2] == pytest.approx(WORKSPACE_HIGH[2] + 0.03)
+    for _ in range(10):
+        env.step(5)
+    assert env.tool.target[2] + PIVOT_OFFSET[2] == pytest.approx(CLIP_HIGH[2])
+    env.close()
 
 
 def test_continuous_action_scale():
     env = PegTransferEnv(obs="state", action_mode="continuous")
     env.reset(seed=0)
-    before = env.tool.target.copy()
+    before, yaw0 = env.tip_pos.copy(), env.tip_yaw
     env.step(np.array([1.0, -1.0, -1.0, 0.5, 1.0], np.float32))
     np.testing.assert_allclose(env.tool.target - before, [0.05, -0.05, -0.05])
-    assert env.tool.yaw == pytest.approx(math.radians(10))
+    assert env.tool.yaw == pytest.approx(yaw0 + math.radians(10))
     env.step(np.array([0, 0, 0, 0, -0.1], np.float32))
     assert not env.jaw_open
     env.close()
@@ -139,13 +144,13 @@ def test_grasp_rule_lift_and_release():
     env.reset(seed=1)
     _oracle_until(env, oracle, lambda info: info["grasped"])
     # Activated by closing with both jaws on the block; the fixed constraint appears only
-    # once the block has been lifted by friction.
+    # once friction has lifted the block above SurRoL's height.
     assert all(env._jaw_contacts())
     assert env._grasp_cid is None
     z0 = env.block_pos[2]
-    for _ in range(6):
+    for _ in range(10):
         env.step(5)
-    assert env._grasp_cid is not None and env.block_pos[2] > z0 + 0.04
+    assert env._grasp_cid is not None and env.block_pos[2] > z0 + 0.06
     # Opening releases: the block falls back onto its peg.
     env.step(8)
     assert not env.held and env._grasp_cid is None
@@ -235,12 +240,13 @@ def test_gas_options_are_off_by_default_and_work():
         assert params[name].default == off
     assert params["action_noise"].default == 0.0
     env.reset(seed=0)
-    start = env.tool.target.copy()
+    start = env.tip_pos.copy()
     for _ in range(3):  # clutched: motion and toggle ignored
         _, r, *_ = env.step(8)
         assert env.jaw_open
-    np.testing.assert_allclose(env.tool.target, start)
-    assert r < 0  # shaping: step cost (and the workspace-limit term)
+    np.testing.assert_allclose(env.tip_pos, start, atol=1e-3)
+    start = env.tip_pos.copy()
+    assert r < 0  # shaping: step cost
     env.step(1)
     dx = env.tool.target[0] - start[0]
     assert dx != pytest.approx(0.01, abs=1e-9) and abs(dx - 0.01) <= 0.04 * 0.05 + 1e-9

@@ -7,7 +7,6 @@ import math
 
 import numpy as np
 import pybullet as p
-import pytest
 
 from s2hwm.envs import dsa, scene
 from s2hwm.envs.oracle import Oracle
@@ -53,12 +52,16 @@ def test_tilted_block_is_not_welded(monkeypatch):
     env.activated = True
     tilt = p.getQuaternionFromEuler((math.radians(23), 0, 0))
     x, y = scene.PEG_XY[env.block_pegs[0]]
-    p.resetBasePositionAndOrientation(env.target, (x, y, WELD_Z + 0.02), tilt)
+    p.resetBasePositionAndOrientation(
+        env.target, (x, y, WELD_Z + 0.02), tilt, physicsClientId=env.client
+    )
     env._read_state()
     env._update_grasp()
     assert not env.welded
     # Upright at the same height it is welded.
-    p.resetBasePositionAndOrientation(env.target, (x, y, WELD_Z + 0.02), (0, 0, 0, 1))
+    p.resetBasePositionAndOrientation(
+        env.target, (x, y, WELD_Z + 0.02), (0, 0, 0, 1), physicsClientId=env.client
+    )
     env._read_state()
     env._update_grasp()
     assert env.welded

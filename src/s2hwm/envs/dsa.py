@@ -231,9 +231,10 @@ class ImageNoise:
             cut |= (np.abs(rows - cr) <= rh / 2) & (np.abs(cols - cc) <= rw / 2)
         return cut
 
-    def cutouts(self, masks: dict[str, np.ndarray], rng: np.random.Generator) -> np.ndarray:
+    def cutouts(
+        self, masks: dict[str, np.ndarray], rng: np.random.Generator, shape: tuple[int, int]
+    ) -> np.ndarray:
         """A cut-out pattern that keeps enough of every mask (all False if none does)."""
-        shape = next(iter(masks.values())).shape
         for _ in range(self.tries):
             cut = self.cutout_mask(shape, rng)
             if all(

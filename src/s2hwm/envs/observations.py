@@ -165,12 +165,12 @@ class Observer:
         zlo, zhi = center - self.zoom_width / 2, center + self.zoom_width / 2
         zfull = dsa.zoom_depth_channel(zdepth, np.ones_like(masks["tip"]), zlo, zhi)
         zfull = self.noise.depth(zfull, rng)
-        cut = self.noise.cutouts(masks, rng)
+        cut = self.noise.cutouts(masks, rng, zfull.shape)
         masks = {name: m & ~cut for name, m in masks.items()}
         gripper_block = masks["tip"] | masks["base"] | masks["block"]
         ch1 = np.where(gripper_block, zfull, 0).astype(np.uint8)
         ch2 = dsa.mask_id_channel(masks)
         gfull = self.noise.depth(dsa.depth_to_uint8(gdepth, *self.global_range), rng)
-        gfull[self.noise.cutouts({}, rng)] = 0
+        gfull[self.noise.cutouts({}, rng, gfull.shape)] = 0
         out = [dsa.area_downsample(c, k) for c in (ch1, ch2, gfull)]
         return np.stack([ch0, *(np.clip(np.round(c), 0, 255).astype(np.uint8) for c in out)])

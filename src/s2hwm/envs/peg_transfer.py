@@ -115,7 +115,9 @@ class PegTransferEnv(gym.Env):
             raise ValueError("virtual_clutch and action_noise must be >= 0")
         self.setting_name = setting
         self.setting = SETTINGS[setting]
-        if max_steps is not None and (isinstance(max_steps, bool) or int(max_steps) != max_steps or max_steps < 1):
+        if max_steps is not None and (
+            isinstance(max_steps, bool) or int(max_steps) != max_steps or max_steps < 1
+        ):
             raise ValueError(
                 f"max_steps {max_steps!r} is not a positive integer; allowed: an int >= 1, or "
                 f"None for the setting's limit ({self.setting.max_steps})"
@@ -400,7 +402,9 @@ class PegTransferEnv(gym.Env):
 
     def _cleared_pegs(self) -> bool:
         """The block's bottom face is above the peg tops and its centre over the board."""
-        over_board = np.all(np.abs(self.block_pos[:2] - scene.BOARD_CENTER[:2]) < scene.BOARD_HALF[:2])
+        over_board = np.all(
+            np.abs(self.block_pos[:2] - scene.BOARD_CENTER[:2]) < scene.BOARD_HALF[:2]
+        )
         return bool(over_board and self.block_pos[2] - scene.BLOCK_HALF_H > scene.PEG_TOP)
 
     def _placed(self) -> bool:

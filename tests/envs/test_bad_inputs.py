@@ -70,6 +70,10 @@ def test_bad_continuous_actions(box_env, action, match):
         ({"obs": "depth"}, r"unknown obs 'depth'; allowed: dsa4, rgb, state"),
         ({"action_mode": "joint"}, r"unknown action_mode 'joint'; allowed: discrete, continuous"),
         ({"render_mode": "human"}, r"unknown render_mode 'human'"),
+        ({"max_steps": 0}, r"max_steps 0 is not a positive integer; allowed: an int >= 1"),
+        ({"max_steps": -3}, r"max_steps -3 is not a positive integer"),
+        ({"max_steps": 2.5}, r"max_steps 2.5 is not a positive integer"),
+        ({"image_noise": "yes"}, r"image_noise 'yes' is not a bool"),
     ],
 )
 def test_bad_constructor_arguments(kwargs, match):

@@ -40,6 +40,14 @@ def test_render_command(tmp_path, capsys):
         assert f"000_approach-source_{suffix}.png" in names
 
 
+def test_render_command_negative_seed(tmp_path, capsys):
+    out = tmp_path / "imgs"
+    assert main(["render", "--seed", "-1", "--out", str(out)]) == 2
+    err = capsys.readouterr().err
+    assert "s2hwm render: error: --seed -1 is negative; allowed: an integer >= 0" in err
+    assert "Traceback" not in err and not out.exists()
+
+
 @pytest.mark.parametrize("obs", ["state", "dsa4"])
 def test_bench_env_command(obs, capsys):
     assert main(["bench", "env", "--obs", obs, "--steps", "30", "--resets", "2"]) == 0

@@ -5,6 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
+from s2hwm.envs import scene
 from s2hwm.envs.oracle import Oracle, run_episode
 from s2hwm.envs.peg_transfer import PegTransferEnv
 from s2hwm.envs.phases import PHASES
@@ -74,24 +75,35 @@ def test_oracle_50_episodes(setting):
 
 
 def test_perturb_really_drops_the_block():
+    """The drop comes during the transfer: in the second transfer, while the welded block is
+    carried with its bottom above the peg tops, over the board and with no peg under it (so
+    it falls onto the board, not back down its source peg); then the oracle recovers."""
     env = PegTransferEnv(setting="perturb", obs="state")
     oracle = Oracle(env)
     env.reset(seed=3)
-    heights, dropped_at = [], None
+    heights, dropped_at, welded_before = [], None, False
     for t in range(800):
+        welded_before = env.welded
         _, _, term, trunc, info = env.step(oracle.act())
         heights.append(env.block_pos[2])
         if info["dropped"] and dropped_at is None:
             dropped_at = t
             assert info["transfers_done"] == 1  # only in the second transfer
+            assert welded_before  # it was being carried
             assert not info["grasped"] and env.jaw_open
-            z_drop = env.block_pos[2]
+            z_drop, xy_drop = env.block_pos[2], env.block_pos[:2].copy()
         if term or trunc:
             break
     assert dropped_at is not None and env.drop_step == dropped_at + 1
-    # The block fell: within a few steps it is below where the grasp broke, back on the peg.
-    assert min(heights[dropped_at : dropped_at + 3]) < z_drop - 0.005
-    assert min(heights[dropped_at : dropped_at + 3]) < 3.52
+    assert z_drop - scene.BLOCK_HALF_H > scene.PEG_TOP  # cleared the pegs
+    assert np.all(np.abs(xy_drop - np.array(scene.BOARD_CENTER[:2])) < scene.BOARD_HALF[:2])
+    # No peg under the block (a peg this close would be under it at any yaw): not back onto
+    # its source peg, not onto a peg top.
+    assert np.min(np.linalg.norm(scene.PEG_XY - xy_drop, axis=1)) > (
+        scene.BLOCK_R_IN + scene.PEG_RADIUS
+    )
+    # The block fell to the board within a few steps, and landed upright.
+    assert min(heights[dropped_at : dropped_at + 5]) < scene.BLOCK_REST_Z + 0.005
     assert info["is_success"]  # and the oracle re-grasped it and finished
     env.close()
 

@@ -172,3 +172,22 @@ def test_image_noise_at_render_resolution():
     assert (obs[3] == 255).sum() <= (ref[3] == 255).sum() + 5
     assert dsa.NOISE_RENDER_SCALE * 64 >= 192
     noisy.close()
+
+
+def test_image_noise_can_stay_on_in_evaluation():
+    """GAS keeps its image noise in evaluation: image_noise=True without the randomisation."""
+    plain = PegTransferEnv(obs="dsa4")
+    kept = PegTransferEnv(obs="dsa4", image_noise=True)
+    off = PegTransferEnv(obs="dsa4", randomize=True, image_noise=False)
+    assert not plain.image_noise and kept.image_noise and not off.image_noise
+    assert PegTransferEnv(obs="state", randomize=True).image_noise  # follows randomize
+    a, _ = plain.reset(seed=2)
+    b, _ = kept.reset(seed=2)
+    # Same camera (no jitter): the spotlight channel is equal, the noisy channels differ.
+    np.testing.assert_array_equal(a[0], b[0])
+    assert not np.array_equal(a[3], b[3])
+    np.testing.assert_array_equal(kept.dsa4()[3], a[3])  # without noise it is the plain view
+    c, _ = off.reset(seed=2)
+    np.testing.assert_array_equal(off.dsa4(), c)  # randomised camera, no noise
+    for env in (plain, kept, off):
+        env.close()

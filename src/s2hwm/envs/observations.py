@@ -1,7 +1,7 @@
 """PegTransfer observations: the `state` vector, the `rgb` view and DSA4-depth (see dsa.py).
 
-`Observer` owns the camera, the per-episode depth windows and the training-time randomisation;
-it reads the simulator state through the env's attributes.
+`Observer` owns the camera, the per-episode depth windows, the domain randomisation and the
+image noise; it reads the simulator state through the env's attributes.
 """
 
 from __future__ import annotations
@@ -62,8 +62,9 @@ def state_vector(env) -> np.ndarray:
 
 
 class Observer:
-    def __init__(self, client: int, mode: str, randomize: bool):
+    def __init__(self, client: int, mode: str, randomize: bool, image_noise: bool | None = None):
         self.mode, self.randomize = mode, randomize
+        self.image_noise = randomize if image_noise is None else image_noise
         self.camera = dsa.Camera(client)
         self.noise = dsa.ImageNoise()
         self.zoom_width, self.zoom_shift = dsa.ZOOM_DEPTH_WIDTH, 0.0
@@ -95,7 +96,7 @@ class Observer:
             return state_vector(env)
         if self.mode == "rgb":
             return np.ascontiguousarray(env.render_rgb().transpose(2, 0, 1))
-        return self.dsa4(env, rng=rng if self.randomize else None)
+        return self.dsa4(env, rng=rng if self.image_noise else None)
 
     def dsa4(
         self, env, debug: dict | None = None, rng: np.random.Generator | None = None

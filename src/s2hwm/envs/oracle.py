@@ -23,7 +23,7 @@ SAFE_Z = scene.PEG_TOP + 0.03  # tip height whose open jaws clear the pegs and b
 CARRY_Z = scene.BLOCK_REST_Z + 0.16  # carried block centre height that clears the pegs
 RELEASE_DZ = 0.004
 LOWERING_TOL = 0.01  # open the jaws this high above the resting height
-SLIP_DZ = scene.BLOCK_HALF_H - scene.GRASP_DEPTH + 0.015  # tip this far above the block: slipped
+SLIP_DZ = scene.BLOCK_HALF_H - scene.GRASP_DEPTH + 0.013  # tip this far above the block: slipped
 OUTER_JAW_R = 0.045  # distance of the outer jaw from the block centre
 CLEARANCE = 0.065  # keep the outer jaw this far from other blocks' centres
 
@@ -47,23 +47,24 @@ class Oracle:
     def reset(self) -> None:
         self._failed_closes = 0
         self._lowering = False
-        self._last = None  # (action, tip z) of the previous call
+        self._last = None  # (action, tip position) of the previous call
+        self._climb = False
         self._wall_penalty = np.zeros(3)
 
     def act(self) -> int:
         a = self._act()
-        self._last = (a, float(self.env.tip_pos[2]))
+        self._last = (a, self.env.tip_pos.copy())
         return a
 
     def _stalled(self, action: int) -> bool:
-        """The previous step was `action` (z- or z+) and the tip did not move: a jaw rests on
-        a peg top (or the block is stuck)."""
+        """The previous step was `action` (a move along one axis) and the tip did not move
+        along that axis: a jaw rests on a peg top or presses against a peg (or the block is
+        stuck)."""
         e = self.env
-        return (
-            self._last is not None
-            and self._last[0] == action
-            and abs(e.tip_pos[2] - self._last[1]) < 0.003
-        )
+        if self._last is None or self._last[0] != action or action >= 6:
+            return False
+        axis = action // 2
+        return abs(e.tip_pos[axis] - self._last[1][axis]) < 0.003
 
     def grasp_plan(self) -> tuple[np.ndarray, float]:
         """Grasp point (world) and tool yaw for the best wall of the target block."""
@@ -91,8 +92,9 @@ class Oracle:
         if e.held:
             if not e.welded and (tip[2] - e.block_pos[2] > SLIP_DZ or self._stalled(5)):
                 # Friction alone did not lift the block (it slipped out of the jaws before the
-                # weld): open and grasp again.
+                # weld): open and grasp again, from another wall if there is one.
                 self._failed_closes += 1
+                self._wall_penalty[self._best_wall] += 1.0
                 return TOGGLE
             self._failed_closes = 0
             err = np.max(np.abs(e.goal_position[:2] - e.block_pos[:2]))
@@ -110,6 +112,17 @@ class Oracle:
                 return 4
             return TOGGLE
         self._lowering = False
+        if e.block_pos[2] > scene.BLOCK_REST_Z + 0.02 and e.jaw_open:
+            # The block is falling (a drop) or has not settled: back off upwards and wait for
+            # it to land instead of snatching it in the air.
+            return 5
+        if self._last is not None and self._last[0] < 4 and self._stalled(self._last[0]):
+            # A sideways move did not move the tip: an open jaw presses against a peg or a
+            # block wall. Climb clear of the pegs before aligning again.
+            self._climb = True
+        if self._climb and tip[2] < SAFE_Z:
+            return 5
+        self._climb = False
         if not e.jaw_open:
             if all(e._jaw_contacts()):
                 # Both jaws on the block: the grasp activates before the next physics step;
@@ -134,7 +147,7 @@ class Oracle:
         if abs(dyaw) > YAW_TOL:
             return 7 if dyaw > 0 else 6
         depth = 0.005 * min(self._failed_closes, 2)
-        if err[2] < -POS_TOL - depth:
+        if err[2] < -POS_TOL + depth:
             if self._stalled(4) and err[2] < -0.02:
                 # A jaw landed on the peg top: try another wall (or this one again, realigned).
                 self._wall_penalty[self._best_wall] += 1.0

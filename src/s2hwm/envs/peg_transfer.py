@@ -25,7 +25,7 @@ from s2hwm.envs.actions import (
     discrete_to_continuous,
 )
 from s2hwm.envs.observations import OBS_MODES
-from s2hwm.envs.phases import CLEAR_Z, phase_label
+from s2hwm.envs.phases import CLEAR_Z, NEAR_BLOCK, phase_label
 from s2hwm.envs.tool import (
     INITIAL_TIP,
     PIVOT_OFFSET,
@@ -64,7 +64,8 @@ WELD_Z = scene.PEG_Z + 0.01 * scene.SCALE
 WELD_MIN_UP = math.cos(math.radians(10.0))  # ours: no weld while the block tilts > 10 deg
 GRASP_FORCE = 20.0  # SurRoL's grasp constraint max force
 START_MIN_Z = scene.PEG_TOP + 0.02  # random start: the open jaws' ends clear the pegs
-DROP_WINDOW = (1, 10)  # perturb: the grasp breaks at this (uniform) carried step over the board
+DROP_WINDOW = (1, 10)  # perturb: the grasp breaks at this (uniform) carried step, or later
+DROP_PEG_CLEARANCE = scene.PEG_RADIUS + 0.005  # ... once no peg stands under the block's footprint
 
 
 class PegTransferEnv(gym.Env):
@@ -75,8 +76,12 @@ class PegTransferEnv(gym.Env):
       obs: "dsa4" (uint8 [4, 64, 64]) | "rgb" (uint8 [3, 64, 64]) | "state" (float32 [20]).
       action_mode: "discrete" (Discrete(9), GAS) | "continuous" (Box(-1, 1, (5,)), SurRoL).
       seed: used by the first reset() that is not given a seed.
-      randomize: training-time camera jitter (dsa4, rgb), depth-window jitter and GAS image
-        noise (dsa4).
+      randomize: per-episode domain randomisation: GAS's camera jitter (dsa4, rgb) and depth-
+        window jitter (dsa4); with image_noise=None also GAS's image noise.
+      image_noise: GAS's per-step image noise on the dsa4 channels (blur, grey-level noise, salt
+        and pepper, cut-outs at render resolution). None (default): on exactly when randomize
+        is; True keeps it without the domain randomisation, e.g. in evaluation as GAS does
+        (its dr_scale_eval 1); False turns it off.
       shaping: add GAS's dense terms (step, workspace-limit, slide, out-of-window penalties).
       virtual_clutch: ignore the agent's actions for this many first steps (GAS: 6).
       action_noise: uniform noise of this amplitude on the continuous action (GAS: 0.04).
@@ -100,6 +105,7 @@ class PegTransferEnv(gym.Env):
         max_steps: int | None = None,
         render_mode: str | None = None,
         random_start: bool = True,
+        image_noise: bool | None = None,
     ):
         if setting not in SETTINGS:
             raise ValueError(f"unknown setting {setting!r}; allowed: {', '.join(SETTINGS)}")
@@ -128,6 +134,11 @@ class PegTransferEnv(gym.Env):
         self.virtual_clutch, self.action_noise = int(virtual_clutch), float(action_noise)
         self.render_mode = render_mode
         self.random_start = bool(random_start)
+        if image_noise is not None and not isinstance(image_noise, bool | np.bool_):
+            raise ValueError(
+                f"image_noise {image_noise!r} is not a bool; allowed: None, True, False"
+            )
+        self.image_noise = self.randomize if image_noise is None else bool(image_noise)
         self._init_seed = seed
         self.action_space = action_space(action_mode)
         self.observation_space = observations.observation_space(obs)
@@ -155,7 +166,7 @@ class PegTransferEnv(gym.Env):
         self.target = self.blocks[0]
         self.tool = Tool(c)  # collides with the board, the pegs and the blocks (SurRoL)
         self.goal_marker = scene.create_goal_marker(c)
-        self.observer = observations.Observer(c, self.obs_mode, self.randomize)
+        self.observer = observations.Observer(c, self.obs_mode, self.randomize, self.image_noise)
         self.camera = self.observer.camera
         self._grasp_cid: int | None = None
 
@@ -215,6 +226,8 @@ class PegTransferEnv(gym.Env):
         self._drop_after = int(rng.integers(DROP_WINDOW[0], DROP_WINDOW[1] + 1))
         self._needs_reset = False
         self._read_state()
+        self.reached_block = False
+        self._note_reached()
         return self._observation(), self._info()
 
     def _start_pose(self, rng: np.random.Generator) -> tuple[np.ndarray, float]:
@@ -283,6 +296,7 @@ class PegTransferEnv(gym.Env):
                 terminated = True
             else:
                 self._new_goal()
+        self._note_reached()
         if self.shaping:
             reward += self._shaping(hit_limit)
         truncated = not terminated and self.steps >= self.max_steps
@@ -383,22 +397,24 @@ class PegTransferEnv(gym.Env):
         return self._grasp_cid is not None
 
     def _maybe_drop(self) -> None:
-        """Perturb setting: once per episode, in the second transfer, break the grasp at a
-        random step (DROP_WINDOW) of the carry after the welded block has cleared the pegs,
-        over the board: the jaws spring open and the block falls (see docs/envs.md for how
-        it lands)."""
+        """Perturb setting: once per episode, in the second transfer, break the grasp during
+        the carry: from a random step (DROP_WINDOW) after the welded block has cleared the
+        pegs, at the first step at which it is over the open board (no peg under its
+        footprint), so that it lands flat on the board. The jaws spring open and the block
+        falls (docs/envs.md: how often it lands upright)."""
         if not (self.setting.drop and self.transfers_done == 1 and not self.dropped):
             return
         if self._grasp_cid is None or not self._cleared_pegs():
             return
         self.carried_steps += 1
-        if self.carried_steps >= self._drop_after:
+        if self.carried_steps >= self._drop_after and self._over_open_board():
             self._release_grasp()
             # The jaws spring open (and the held jaw flag with them), so the block falls.
             self.jaw_open = True
             self.tool.spring_open()
             self.dropped = True
             self.drop_step = self.steps
+            self.reached_block = False
 
     def _cleared_pegs(self) -> bool:
         """The block's bottom face is above the peg tops and its centre over the board."""
@@ -406,6 +422,11 @@ class PegTransferEnv(gym.Env):
             np.abs(self.block_pos[:2] - scene.BOARD_CENTER[:2]) < scene.BOARD_HALF[:2]
         )
         return bool(over_board and self.block_pos[2] - scene.BLOCK_HALF_H > scene.PEG_TOP)
+
+    def _over_open_board(self) -> bool:
+        """No peg stands under the block: every peg is DROP_PEG_CLEARANCE outside the block's
+        triangular outline (corners not chamfered, so slightly conservative)."""
+        return scene.footprint_peg_distance(self.block_pos, self.block_orn) > DROP_PEG_CLEARANCE
 
     def _placed(self) -> bool:
         if self.activated or not self.jaw_open:
@@ -418,7 +439,14 @@ class PegTransferEnv(gym.Env):
             and np.linalg.norm(self.block_vel) < STILL_SPEED
         )
 
+    def _note_reached(self) -> None:
+        """Phase bookkeeping: the tool has come within NEAR_BLOCK of the block's grasp point
+        in this transfer (since its start or since the drop)."""
+        if np.linalg.norm(self.tip_pos - self.grasp_target()) < NEAR_BLOCK:
+            self.reached_block = True
+
     def _new_goal(self) -> None:
+        self.reached_block = False
         choices = [k for k in range(6) if k != self.goal_peg]
         self.goal_peg = int(choices[int(self.np_random.integers(len(choices)))])
 
@@ -439,8 +467,9 @@ class PegTransferEnv(gym.Env):
             self.grasp_target(),
             self.block_pos,
             self.goal_position,
-            self.held,
+            self.welded,
             self.lifted_clear,
+            self.reached_block,
         )
 
     def _shaping(self, hit_limit: bool) -> float:

@@ -1,9 +1,10 @@
 """PegTransfer scene geometry: peg board, pegs and triangular blocks, built in code.
 
 All lengths are world units, i.e. SurRoL's metres x S (S = 5). Facts taken from SurRoL (peg
-positions, block size, masses, friction) are in `shared/reference/surrol.md`; the shapes are our
-own: the block is a triangular prism with a hexagonal through-hole, made of six convex pieces
-(one per side of the hole) so that a peg really passes through it.
+positions, board pose, block size, masses, friction) come from its `tasks/peg_transfer.py` and
+`assets/` (peg_board, block); the shapes are our own: the block is a triangular prism with a
+hexagonal through-hole, made of six convex pieces (one per side of the hole) so that a peg
+really passes through it.
 """
 
 from __future__ import annotations
@@ -50,7 +51,10 @@ EDGE_ANGLES = np.radians([-90.0, 30.0, 150.0])
 # SurRoL's grasp waypoints sit at the edge midpoints (R/2 from the centre, the wall's outer
 # face); there the open inner jaw falls midway between the peg and the hole wall.
 WALL_MID_R = BLOCK_R_IN
-GRASP_DEPTH = 0.012
+# The tip goes this far below the top face: with the 0.03 jaws the closed jaws hold the top
+# 0.02 of the wall. Measured with the oracle (single, seeds 0-29): 0.010 solved 30/30, 0.012
+# 28/30 and 0.014 10/30 (deeper, the open jaws catch the wall and tip the block).
+GRASP_DEPTH = 0.010
 
 TARGET_RGBA = (0.85, 0.15, 0.12, 1.0)
 DISTRACTOR_RGBA = (0.15, 0.35, 0.85, 1.0)
@@ -256,3 +260,25 @@ def create_goal_marker(client: int) -> int:
         p.GEOM_SPHERE, radius=GOAL_MARKER_RADIUS, rgbaColor=GOAL_MARKER_RGBA, physicsClientId=client
     )
     return p.createMultiBody(0, -1, vis, basePosition=MARKER_PARK, physicsClientId=client)
+
+
+def footprint_peg_distance(pos: np.ndarray, orn: tuple[float, ...]) -> float:
+    """Smallest xy distance from a peg axis to the block's triangular outline (0 when a peg
+    axis is inside the triangle, hole included)."""
+    rot = np.array(p.getMatrixFromQuaternion(orn)).reshape(3, 3)
+    angles = [math.pi / 2 + k * 2 * math.pi / 3 for k in range(3)]
+    corners = np.array([[BLOCK_R * math.cos(a), BLOCK_R * math.sin(a), 0.0] for a in angles])
+    tri = (pos + corners @ rot.T)[:, :2]
+    best = math.inf
+    for q in PEG_XY:
+        inside = True
+        for i in range(3):
+            a, b = tri[i], tri[(i + 1) % 3]
+            ab, aq = b - a, q - a
+            if ab[0] * aq[1] - ab[1] * aq[0] < 0:
+                inside = False
+            t = min(max(float(np.dot(aq, ab) / np.dot(ab, ab)), 0.0), 1.0)
+            best = min(best, float(np.linalg.norm(aq - t * ab)))
+        if inside:
+            return 0.0
+    return best

@@ -25,9 +25,10 @@ from s2hwm.envs.actions import (
     discrete_to_continuous,
 )
 from s2hwm.envs.observations import OBS_MODES
-from s2hwm.envs.phases import CLEAR_Z, phase_label
+from s2hwm.envs.phases import CLEAR_Z, NEAR_BLOCK, phase_label
 from s2hwm.envs.tool import (
     INITIAL_TIP,
+    PIVOT_OFFSET,
     WORKSPACE_HIGH,
     WORKSPACE_LOW,
     YAW_LIMIT,
@@ -56,9 +57,15 @@ GOAL_XY_TOL = 0.025  # SurRoL's success tolerances (world units)
 GOAL_Z_TOL = 0.02
 STILL_SPEED = 0.02  # block speed (world units / s) counted as still
 STILL_STEPS = 3  # consecutive still steps for a placement to count
-LIFT_FOR_GRASP = 0.01  # friction lift (above the height at activation) that fixes the grasp
+# SurRoL's PegTransfer._meet_contact_constraint_requirement: the grasp is welded once friction
+# alone has lifted the block centre above goal z + 0.01 x S, the goal z being the pegs'
+# mid-height: 0.069 above a resting block, about 7 discrete z+ steps.
+WELD_Z = scene.PEG_Z + 0.01 * scene.SCALE
+WELD_MIN_UP = math.cos(math.radians(10.0))  # ours: no weld while the block tilts > 10 deg
 GRASP_FORCE = 20.0  # SurRoL's grasp constraint max force
-DROP_WINDOW = (1, 12)  # perturb: the grasp breaks at this (uniform) step of the lift
+START_MIN_Z = scene.PEG_TOP + 0.02  # random start: the open jaws' ends clear the pegs
+DROP_WINDOW = (1, 10)  # perturb: the grasp breaks at this (uniform) carried step, or later
+DROP_PEG_CLEARANCE = scene.PEG_RADIUS + 0.005  # ... once no peg stands under the block's footprint
 
 
 class PegTransferEnv(gym.Env):
@@ -69,13 +76,18 @@ class PegTransferEnv(gym.Env):
       obs: "dsa4" (uint8 [4, 64, 64]) | "rgb" (uint8 [3, 64, 64]) | "state" (float32 [20]).
       action_mode: "discrete" (Discrete(9), GAS) | "continuous" (Box(-1, 1, (5,)), SurRoL).
       seed: used by the first reset() that is not given a seed.
-      randomize: training-time camera jitter (dsa4, rgb), depth-window jitter and GAS image
-        noise (dsa4).
+      randomize: per-episode domain randomisation: GAS's camera jitter (dsa4, rgb) and depth-
+        window jitter (dsa4); with image_noise=None also GAS's image noise.
+      image_noise: GAS's per-step image noise on the dsa4 channels (blur, grey-level noise, salt
+        and pepper, cut-outs at render resolution). None (default): on exactly when randomize
+        is; True keeps it without the domain randomisation, e.g. in evaluation as GAS does
+        (its dr_scale_eval 1); False turns it off.
       shaping: add GAS's dense terms (step, workspace-limit, slide, out-of-window penalties).
       virtual_clutch: ignore the agent's actions for this many first steps (GAS: 6).
       action_noise: uniform noise of this amplitude on the continuous action (GAS: 0.04).
       max_steps: override the setting's step limit.
       render_mode: None or "rgb_array" (render() returns a 256 x 256 view).
+      random_start: GAS's random tool start pose (else SurRoL's fixed one).
     """
 
     metadata = {"render_modes": ["rgb_array"], "render_fps": 5}
@@ -92,6 +104,8 @@ class PegTransferEnv(gym.Env):
         action_noise: float = 0.0,
         max_steps: int | None = None,
         render_mode: str | None = None,
+        random_start: bool = True,
+        image_noise: bool | None = None,
     ):
         if setting not in SETTINGS:
             raise ValueError(f"unknown setting {setting!r}; allowed: {', '.join(SETTINGS)}")
@@ -107,11 +121,24 @@ class PegTransferEnv(gym.Env):
             raise ValueError("virtual_clutch and action_noise must be >= 0")
         self.setting_name = setting
         self.setting = SETTINGS[setting]
-        self.max_steps = int(max_steps or self.setting.max_steps)
+        if max_steps is not None and (
+            isinstance(max_steps, bool) or int(max_steps) != max_steps or max_steps < 1
+        ):
+            raise ValueError(
+                f"max_steps {max_steps!r} is not a positive integer; allowed: an int >= 1, or "
+                f"None for the setting's limit ({self.setting.max_steps})"
+            )
+        self.max_steps = int(self.setting.max_steps if max_steps is None else max_steps)
         self.obs_mode, self.action_mode = obs, action_mode
         self.randomize, self.shaping = bool(randomize), bool(shaping)
         self.virtual_clutch, self.action_noise = int(virtual_clutch), float(action_noise)
         self.render_mode = render_mode
+        self.random_start = bool(random_start)
+        if image_noise is not None and not isinstance(image_noise, bool | np.bool_):
+            raise ValueError(
+                f"image_noise {image_noise!r} is not a bool; allowed: None, True, False"
+            )
+        self.image_noise = self.randomize if image_noise is None else bool(image_noise)
         self._init_seed = seed
         self.action_space = action_space(action_mode)
         self.observation_space = observations.observation_space(obs)
@@ -137,10 +164,9 @@ class PegTransferEnv(gym.Env):
         self.blocks = [scene.create_block(c, scene.TARGET_RGBA)]
         self.blocks += [scene.create_block(c, scene.DISTRACTOR_RGBA) for _ in range(3)]
         self.target = self.blocks[0]
-        self.tool = Tool(c)
-        for body in [self.board, *self.pegs]:
-            self.tool.ignore_collisions_with(body)
-        self.observer = observations.Observer(c, self.obs_mode, self.randomize)
+        self.tool = Tool(c)  # collides with the board, the pegs and the blocks (SurRoL)
+        self.goal_marker = scene.create_goal_marker(c)
+        self.observer = observations.Observer(c, self.obs_mode, self.randomize, self.image_noise)
         self.camera = self.observer.camera
         self._grasp_cid: int | None = None
 
@@ -182,7 +208,7 @@ class PegTransferEnv(gym.Env):
             p.changeDynamics(
                 block, -1, activationState=p.ACTIVATION_STATE_WAKE_UP, physicsClientId=c
             )
-        self.tool.reset(INITIAL_TIP, 0.0, jaw_open=True)
+        self.tool.reset(*self._start_pose(rng), jaw_open=True)
         self._simulate(int(round(SETTLE_SECONDS / SUBSTEP_SECONDS)))
         for block in self.blocks:  # resting blocks sleep until the tool touches them
             p.changeDynamics(block, -1, activationState=p.ACTIVATION_STATE_SLEEP, physicsClientId=c)
@@ -193,7 +219,6 @@ class PegTransferEnv(gym.Env):
         self.transfers_done = 0
         self.still_steps = 0
         self.activated = False
-        self.activation_z = 0.0
         self.lifted_clear = False
         self.carried_steps = 0
         self.dropped = False
@@ -201,7 +226,21 @@ class PegTransferEnv(gym.Env):
         self._drop_after = int(rng.integers(DROP_WINDOW[0], DROP_WINDOW[1] + 1))
         self._needs_reset = False
         self._read_state()
+        self.reached_block = False
+        self._note_reached()
         return self._observation(), self._info()
+
+    def _start_pose(self, rng: np.random.Generator) -> tuple[np.ndarray, float]:
+        """SurRoL's start (pivot at (x_min, y_max, z_max), yaw 0) or, with random_start, GAS's
+        (PegTransferMod._env_setup): the pivot uniform in the middle half of the workspace on
+        each axis and yaw uniform in +-162 deg, which with symmetric jaws is +-90 deg. Ours:
+        the tip starts no lower than START_MIN_Z, so that the open jaws clear the pegs."""
+        if not self.random_start:
+            return INITIAL_TIP.copy(), 0.0
+        mid, half = (WORKSPACE_LOW + WORKSPACE_HIGH) / 2, (WORKSPACE_HIGH - WORKSPACE_LOW) / 2
+        tip = mid + rng.uniform(-0.5, 0.5, 3) * half - PIVOT_OFFSET
+        tip[2] = max(tip[2], START_MIN_Z)
+        return tip, float(rng.uniform(-YAW_LIMIT, YAW_LIMIT))
 
     # ----------------------------------------------------------------- step
     def step(self, action):
@@ -226,12 +265,16 @@ class PegTransferEnv(gym.Env):
             vec[:4] = np.clip(vec[:4], -1, 1)
         self.steps += 1
 
-        raw = self.tool.target + vec[:3] * POS_STEP
-        tip = np.clip(raw, WORKSPACE_LOW, WORKSPACE_HIGH)
+        # SurRoL's _set_action: the command is the *measured* pose plus the action (no
+        # wind-up), the pivot clipped to the workspace with SurRoL's margins.
+        raw = self.tip_pos + vec[:3] * POS_STEP
+        tip = self.tool.clip_tip(raw)
         hit_limit = bool(np.any(tip != raw))
-        yaw = float(np.clip(self.tool.yaw + vec[3] * YAW_STEP, -YAW_LIMIT, YAW_LIMIT))
+        yaw = float(np.clip(self.tip_yaw + vec[3] * YAW_STEP, -YAW_LIMIT, YAW_LIMIT))
         if self.jaw_open:
             self._release_grasp()
+        else:
+            self._activate()
         self.tool.command(tip, yaw, self.jaw_open)
         self._simulate(SUBSTEPS)
         self._read_state()
@@ -253,6 +296,7 @@ class PegTransferEnv(gym.Env):
                 terminated = True
             else:
                 self._new_goal()
+        self._note_reached()
         if self.shaping:
             reward += self._shaping(hit_limit)
         truncated = not terminated and self.steps >= self.max_steps
@@ -286,26 +330,33 @@ class PegTransferEnv(gym.Env):
             for link in self.tool.jaw_links
         )
 
+    def _activate(self) -> None:
+        """SurRoL's PsmEnv._activate (before the physics step, jaw commanded closed): the grasp
+        activates when both jaw links touch the target block."""
+        if not self.activated and all(self._jaw_contacts()):
+            self.activated = True
+            self.lifted_clear = False
+
     def _update_grasp(self) -> None:
-        """SurRoL's rule: closing with both jaws on the block activates the grasp; once the
-        block has been lifted by friction a fixed constraint holds it; losing contact (or
-        opening, see step) releases it."""
-        if self.jaw_open:
-            return
-        left, right = self._jaw_contacts()
+        """SurRoL's PsmEnv._step_callback (after the physics step): an activated grasp is
+        welded (a fixed constraint keeping the current relative pose) once friction alone has
+        lifted the block above WELD_Z (ours: and the block is upright within 10 deg); a welded
+        grasp is released when neither jaw touches the block. Opening the jaw releases it
+        (see step)."""
         if not self.activated:
-            if left and right:
-                self.activated = True
-                self.activation_z = float(self.block_pos[2])
-                self.lifted_clear = False
             return
-        if not (left or right):
+        if self._grasp_cid is None:
+            if self.block_pos[2] > WELD_Z and self.block_up_z() > WELD_MIN_UP:
+                self._attach()
+        elif not any(self._jaw_contacts()):
             self._release_grasp()
             return
-        if self._grasp_cid is None and self.block_pos[2] > self.activation_z + LIFT_FOR_GRASP:
-            self._attach()
         if self.block_pos[2] > scene.BLOCK_REST_Z + CLEAR_Z:
             self.lifted_clear = True
+
+    def block_up_z(self) -> float:
+        """z component of the target block's up axis (1 when upright)."""
+        return float(p.getMatrixFromQuaternion(self.block_orn)[8])
 
     def _attach(self) -> None:
         c = self.client
@@ -338,32 +389,44 @@ class PegTransferEnv(gym.Env):
 
     @property
     def held(self) -> bool:
+        """The grasp is active (both jaws closed on the block; welded or not yet)."""
         return self.activated
 
+    @property
+    def welded(self) -> bool:
+        return self._grasp_cid is not None
+
     def _maybe_drop(self) -> None:
-        """Perturb setting: once per episode, in the second transfer, break the grasp at a
-        random step of the lift (DROP_WINDOW) while the block still rides up its source
-        peg, so that it falls back down the peg and must be grasped again. (Dropped higher,
-        over the board, the light block tumbles onto its side and cannot be re-grasped from
-        above.)"""
+        """Perturb setting: once per episode, in the second transfer, break the grasp during
+        the carry: from a random step (DROP_WINDOW) after the welded block has cleared the
+        pegs, at the first step at which it is over the open board (no peg under its
+        footprint), so that it lands flat on the board. The jaws spring open and the block
+        falls (docs/envs.md: how often it lands upright)."""
         if not (self.setting.drop and self.transfers_done == 1 and not self.dropped):
             return
-        if self._grasp_cid is None or not self._threaded_on_source():
+        if self._grasp_cid is None or not self._cleared_pegs():
             return
         self.carried_steps += 1
-        if self.carried_steps >= self._drop_after:
+        if self.carried_steps >= self._drop_after and self._over_open_board():
             self._release_grasp()
             # The jaws spring open (and the held jaw flag with them), so the block falls.
             self.jaw_open = True
             self.tool.spring_open()
             self.dropped = True
             self.drop_step = self.steps
+            self.reached_block = False
 
-    def _threaded_on_source(self) -> bool:
-        d = np.linalg.norm(scene.PEG_XY - self.block_pos[:2], axis=1)
-        d[self.goal_peg] = np.inf
-        peg_top = scene.PEG_Z + scene.PEG_LENGTH / 2
-        return bool(d.min() < 0.012 and self.block_pos[2] - scene.BLOCK_HALF_H < peg_top)
+    def _cleared_pegs(self) -> bool:
+        """The block's bottom face is above the peg tops and its centre over the board."""
+        over_board = np.all(
+            np.abs(self.block_pos[:2] - scene.BOARD_CENTER[:2]) < scene.BOARD_HALF[:2]
+        )
+        return bool(over_board and self.block_pos[2] - scene.BLOCK_HALF_H > scene.PEG_TOP)
+
+    def _over_open_board(self) -> bool:
+        """No peg stands under the block: every peg is DROP_PEG_CLEARANCE outside the block's
+        triangular outline (corners not chamfered, so slightly conservative)."""
+        return scene.footprint_peg_distance(self.block_pos, self.block_orn) > DROP_PEG_CLEARANCE
 
     def _placed(self) -> bool:
         if self.activated or not self.jaw_open:
@@ -376,7 +439,14 @@ class PegTransferEnv(gym.Env):
             and np.linalg.norm(self.block_vel) < STILL_SPEED
         )
 
+    def _note_reached(self) -> None:
+        """Phase bookkeeping: the tool has come within NEAR_BLOCK of the block's grasp point
+        in this transfer (since its start or since the drop)."""
+        if np.linalg.norm(self.tip_pos - self.grasp_target()) < NEAR_BLOCK:
+            self.reached_block = True
+
     def _new_goal(self) -> None:
+        self.reached_block = False
         choices = [k for k in range(6) if k != self.goal_peg]
         self.goal_peg = int(choices[int(self.np_random.integers(len(choices)))])
 
@@ -397,8 +467,9 @@ class PegTransferEnv(gym.Env):
             self.grasp_target(),
             self.block_pos,
             self.goal_position,
-            self.held,
+            self.welded,
             self.lifted_clear,
+            self.reached_block,
         )
 
     def _shaping(self, hit_limit: bool) -> float:
@@ -436,7 +507,24 @@ class PegTransferEnv(gym.Env):
     def _observation(self) -> np.ndarray:
         return self.observer.observe(self, self.np_random)
 
+    def show_goal_marker(self, show: bool) -> None:
+        """Put SurRoL's red goal sphere at the goal (the goal peg's mid-height) or park it out of
+        view. It is drawn in RGB views only; DSA4 renders park it (GAS's DSA has no goal
+        marker; DSA4 shows the goal peg through its own mask and spotlight)."""
+        goal = (*scene.PEG_XY[self.goal_peg], scene.PEG_Z) if show else scene.MARKER_PARK
+        p.resetBasePositionAndOrientation(
+            self.goal_marker, goal, (0, 0, 0, 1), physicsClientId=self.client
+        )
+
+    def render_rgb(self, size: int | None = None) -> np.ndarray:
+        """The global RGB view with the goal marker, uint8 [size, size, 3]."""
+        self.show_goal_marker(True)
+        try:
+            return self.camera.render(size=size)[0]
+        finally:
+            self.show_goal_marker(False)
+
     def render(self):
         if self.render_mode != "rgb_array":
             return None
-        return self.camera.render(size=256)[0]
+        return self.render_rgb(256)

@@ -1,10 +1,10 @@
 """PegTransfer scene geometry: peg board, pegs and triangular blocks, built in code.
 
 All lengths are world units, i.e. SurRoL's metres x S (S = 5). Facts taken from SurRoL (peg
-positions, block size, masses, friction) are listed in docs/envs.md with their SurRoL
-source; the shapes are our own: the block is a triangular prism with a hexagonal
-through-hole, made of six convex pieces (one per side of the hole) so that a peg really
-passes through it.
+positions, board pose, block size, masses, friction) come from its `tasks/peg_transfer.py` and
+`assets/` (peg_board, block); the shapes are our own: the block is a triangular prism with a
+hexagonal through-hole, made of six convex pieces (one per side of the hole) so that a peg
+really passes through it.
 """
 
 from __future__ import annotations
@@ -22,8 +22,11 @@ SCALE = 5.0
 PEG_Z = 3.5405  # peg mid-height (world)
 PEG_RADIUS = 0.001 * SCALE
 PEG_LENGTH = 0.028 * SCALE
-BOARD_TOP = PEG_Z - PEG_LENGTH / 2
 BOARD_HALF = (0.103 * SCALE / 2, 0.154 * SCALE / 2, 0.022 * SCALE / 2)
+# SurRoL's PegTransfer.POSE_BOARD z (0.6861 x S) is the centre of the board's collision box, so
+# its top face is 0.6861 x S + 0.011 x S; the pegs (mid-height PEG_Z) stand 0.125 proud of it.
+BOARD_TOP = 0.6861 * SCALE + BOARD_HALF[2]
+PEG_TOP = PEG_Z + PEG_LENGTH / 2
 BOARD_CENTER = (2.70, 0.0, BOARD_TOP - BOARD_HALF[2])
 
 _HEX = [(2.585, -0.135), (2.815, -0.135), (2.6425, -0.0354), (2.7575, -0.0354)]
@@ -39,14 +42,19 @@ BLOCK_R = 0.010 * SCALE  # triangle circumradius
 BLOCK_R_IN = BLOCK_R / 2  # triangle inradius (edge midpoints)
 BLOCK_HEIGHT = 0.0145 * SCALE
 BLOCK_HALF_H = BLOCK_HEIGHT / 2
-HOLE_R = 0.0044 * SCALE  # hexagon circumradius (inradius = HOLE_R * cos 30)
+HOLE_R = 0.0048 * SCALE  # hexagon circumradius, as SurRoL's block mesh (inradius HOLE_R cos 30)
 CHAMFER = 0.0016 * SCALE  # corner cut along each edge
 BLOCK_MASS = 0.01
 BLOCK_REST_Z = BOARD_TOP + BLOCK_HALF_H  # centre height of a block resting on the board
 # Edge outward normals in the block frame; grasp points sit on the wall centre line.
 EDGE_ANGLES = np.radians([-90.0, 30.0, 150.0])
-WALL_MID_R = (BLOCK_R_IN + HOLE_R * math.cos(math.pi / 6)) / 2
-GRASP_DEPTH = 0.012
+# SurRoL's grasp waypoints sit at the edge midpoints (R/2 from the centre, the wall's outer
+# face); there the open inner jaw falls midway between the peg and the hole wall.
+WALL_MID_R = BLOCK_R_IN
+# The tip goes this far below the top face: with the 0.03 jaws the closed jaws hold the top
+# 0.02 of the wall. Measured with the oracle (single, seeds 0-29): 0.010 solved 30/30, 0.012
+# 28/30 and 0.014 10/30 (deeper, the open jaws catch the wall and tip the block).
+GRASP_DEPTH = 0.010
 
 TARGET_RGBA = (0.85, 0.15, 0.12, 1.0)
 DISTRACTOR_RGBA = (0.15, 0.35, 0.85, 1.0)
@@ -238,3 +246,39 @@ def grasp_points(pos: np.ndarray, orn: tuple[float, ...]) -> tuple[np.ndarray, n
     )
     normals = np.stack([[math.cos(a), math.sin(a), 0.0] for a in EDGE_ANGLES])
     return pos + local @ rot.T, normals @ rot.T
+
+
+GOAL_MARKER_RADIUS = 0.003 * SCALE  # SurRoL's sphere.urdf (radius 3 mm, red)
+GOAL_MARKER_RGBA = (1.0, 0.0, 0.0, 1.0)
+MARKER_PARK = (0.0, 0.0, -10.0)  # out of every view
+
+
+def create_goal_marker(client: int) -> int:
+    """SurRoL's goal sphere (PsmEnv._sample_goal_callback puts it at the goal, the goal peg's
+    mid-height): visual only, no collision."""
+    vis = p.createVisualShape(
+        p.GEOM_SPHERE, radius=GOAL_MARKER_RADIUS, rgbaColor=GOAL_MARKER_RGBA, physicsClientId=client
+    )
+    return p.createMultiBody(0, -1, vis, basePosition=MARKER_PARK, physicsClientId=client)
+
+
+def footprint_peg_distance(pos: np.ndarray, orn: tuple[float, ...]) -> float:
+    """Smallest xy distance from a peg axis to the block's triangular outline (0 when a peg
+    axis is inside the triangle, hole included)."""
+    rot = np.array(p.getMatrixFromQuaternion(orn)).reshape(3, 3)
+    angles = [math.pi / 2 + k * 2 * math.pi / 3 for k in range(3)]
+    corners = np.array([[BLOCK_R * math.cos(a), BLOCK_R * math.sin(a), 0.0] for a in angles])
+    tri = (pos + corners @ rot.T)[:, :2]
+    best = math.inf
+    for q in PEG_XY:
+        inside = True
+        for i in range(3):
+            a, b = tri[i], tri[(i + 1) % 3]
+            ab, aq = b - a, q - a
+            if ab[0] * aq[1] - ab[1] * aq[0] < 0:
+                inside = False
+            t = min(max(float(np.dot(aq, ab) / np.dot(ab, ab)), 0.0), 1.0)
+            best = min(best, float(np.linalg.norm(aq - t * ab)))
+        if inside:
+            return 0.0
+    return best

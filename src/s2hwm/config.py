@@ -75,6 +75,14 @@ class WorldModelConfig:
     # Context changes per replayed sequence that the sparsity loss does not charge (one change of
     # every context dim at one step counts 1; 0: every change is charged).
     sparse_free: float = 0.0
+    # > 0: lambda_sparse is adapted by dual ascent so that the context-change rate (fraction of
+    # replayed steps, episode starts excluded, with any open gate) stays near this target;
+    # lambda_sparse is then only its initial value (as Director adapts its goal KL weight).
+    # 0: a fixed lambda_sparse (THICK).
+    target_change_rate: float = 0.0
+    # Step of the dual ascent on log(lambda_sparse) per update, scaled by the relative error
+    # (rate - target) / target and clipped to +-1 per update.
+    sparse_dual_lr: float = 0.05
     coarse_scale: float = 1.0  # weight of coarse prior KL and coarse heads
     # THICK has a coarse image decoder; off by default: the image decoder is the costliest head
     # on CPU (vector observations always get a coarse decoder).
@@ -435,7 +443,12 @@ def _validate(cfg: Config) -> None:
             f"config key 'world_model.deter' = {cfg.world_model.deter} must be divisible by "
             f"world_model.gru_blocks = {cfg.world_model.gru_blocks}"
         )
-    for key in ("sparse_warmup", "sparse_free", "gate_grad_after"):
+    if not 0.0 <= cfg.world_model.target_change_rate < 1.0:
+        rate = cfg.world_model.target_change_rate
+        raise ConfigError(
+            f"config key 'world_model.target_change_rate' must be in [0, 1), got {rate}"
+        )
+    for key in ("sparse_warmup", "sparse_free", "gate_grad_after", "sparse_dual_lr"):
         value = getattr(cfg.world_model, key)
         if value < 0:
             raise ConfigError(f"config key 'world_model.{key}' must be >= 0, got {value}")

@@ -70,3 +70,15 @@ def test_sparsity_free_changes_per_sequence():
     gg = g.clone().requires_grad_(True)
     sparsity_loss(gg, free=1.0).backward()
     assert gg.grad[:, 0].abs().sum() == 0 and (gg.grad[:, 1] > 0).all()
+
+
+def test_dual_ascent_step_direction_size_and_clip():
+    from s2hwm.world_model.losses import dual_ascent_log_weight
+
+    def step(rate: float) -> float:
+        return float(dual_ascent_log_weight(torch.tensor(0.0), torch.tensor(rate), 0.1, 0.05))
+
+    assert step(0.2) == pytest.approx(0.05) and step(0.15) == pytest.approx(0.025)
+    assert step(0.05) == pytest.approx(-0.025) and step(0.0) == pytest.approx(-0.05)
+    assert step(0.9) == pytest.approx(0.05)  # clipped at +-1 relative error
+    assert step(0.1) == 0.0

@@ -191,3 +191,21 @@ def test_image_nll_is_the_squared_error_summed_over_pixels():
     target = obs.float() / 255 - 0.5
     want = ((head.net(feat).float() - target) ** 2).sum((1, 2, 3))
     torch.testing.assert_close(head.nll(feat, pixels(obs)), want)
+
+
+def test_world_model_dual_ascent_moves_lambda_towards_the_target():
+    """target_change_rate: a rate above the target makes lambda_sparse grow (a buffer, so a
+    resumed run continues); eval calls leave it alone."""
+    wm = make("s2hwm_flat", VEC, target_change_rate=0.05, lambda_sparse=1.0)
+    assert "log_lambda_sparse" in wm.state_dict()
+    b = batch(VEC)
+    rates = [float(wm.loss(b)[2]["wm/change_rate"]) for _ in range(3)]
+    assert min(rates) > 0.05  # gates open on most steps at initialisation
+    lam = float(wm.log_lambda_sparse.exp())
+    assert lam > 1.0, (rates, lam)
+    wm.eval()
+    wm.loss(b)
+    assert float(wm.log_lambda_sparse.exp()) == lam
+    assert "log_lambda_sparse" not in make("s2hwm_flat", VEC).state_dict()
+    with pytest.raises(ConfigError, match="target_change_rate"):
+        make_config("s2hwm", "debug", {"world_model": {"target_change_rate": 1.5}})

@@ -68,3 +68,14 @@ def sparsity_loss(gate: Tensor, free: float = 0.0) -> Tensor:
         return gate.mean()
     per_seq = gate.mean(-1).sum(0).clamp(min=free)  # [B]
     return per_seq.mean() / gate.shape[0]
+
+
+def dual_ascent_log_weight(log_weight: Tensor, rate: Tensor, target: float, lr: float) -> Tensor:
+    """One dual-ascent step on log(lambda) towards a constraint rate ~ target:
+    log lambda + lr * clip((rate - target) / target, -1, 1). Scalars [] -> []
+
+    Above the target the weight grows (fewer gates open), below it shrinks; multiplicative, so
+    lambda stays positive and a step is the same relative change at any scale.
+    """
+    error = ((rate - target) / target).clamp(-1.0, 1.0)
+    return log_weight + lr * error

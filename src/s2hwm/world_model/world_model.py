@@ -23,7 +23,7 @@ from torch import Tensor, nn
 from s2hwm.config import WorldModelConfig
 from s2hwm.nets.layers import pixels
 from s2hwm.world_model.heads import ContHead, ImageHead, ScalarHead, VectorHead, make_encoder
-from s2hwm.world_model.losses import kl_loss, sparsity_loss
+from s2hwm.world_model.losses import dual_ascent_log_weight, kl_loss, sparsity_loss
 from s2hwm.world_model.rssm import RSSM, Policy, State
 
 
@@ -72,6 +72,10 @@ class WorldModel(nn.Module):
             if not self.image or cfg.coarse_image:
                 heads["coarse_decoder"] = self._decoder(cs)
         self.heads = nn.ModuleDict(heads)
+        if cfg.context and cfg.target_change_rate > 0:
+            # log(lambda_sparse) under dual ascent; a buffer: checkpointed, so resume is exact.
+            start = torch.tensor(float(cfg.lambda_sparse)).clamp(min=1e-6).log()
+            self.register_buffer("log_lambda_sparse", start)
         if cfg.context and (cfg.sparse_warmup > 0 or cfg.gate_grad_after > 0):
             # Training calls of `loss` so far; a buffer: checkpointed, so resume is exact.
             self.register_buffer("train_calls", torch.zeros((), dtype=torch.long))
@@ -134,9 +138,13 @@ class WorldModel(nn.Module):
             self.train_calls += 1
         return done
 
-    def sparse_weight(self, calls: int) -> float:
-        """lambda_sparse after `calls` training calls: ramped linearly over `sparse_warmup`."""
+    def sparse_weight(self, calls: int) -> float | Tensor:
+        """lambda_sparse after `calls` training calls: ramped linearly over `sparse_warmup`,
+        times the dual-ascent factor where `target_change_rate` > 0."""
         cfg = self.cfg
+        if cfg.target_change_rate > 0:
+            base = self.log_lambda_sparse.exp()
+            return base * (min(1.0, calls / cfg.sparse_warmup) if cfg.sparse_warmup > 0 else 1.0)
         if cfg.sparse_warmup <= 0:
             return cfg.lambda_sparse
         return cfg.lambda_sparse * min(1.0, calls / cfg.sparse_warmup)
@@ -203,12 +211,23 @@ class WorldModel(nn.Module):
             metrics["wm/sparsity_loss"] = sparsity_loss(gate, cfg.sparse_free)
             metrics["wm/gate_open"] = (gate > 0).float().mean()
             metrics["wm/gate_any"] = (gate > 0).any(-1).float().mean()  # steps with an event
+            changes = (gate.detach() > 0).any(-1)[~is_first]  # steps >= 1 of an episode
+            rate = changes.float().mean() if changes.numel() else gate.new_zeros(())
+            metrics["wm/change_rate"] = rate
             metrics["wm/rho_mean"] = post["rho"].mean()
             metrics["wm/coarse_kl_value"] = cdyn.mean()
 
         total = sum(scale * value for value, scale in terms.values()).mean()
         if cfg.context:
-            total = total + self.sparse_weight(calls) * metrics["wm/sparsity_loss"]
+            weight = self.sparse_weight(calls)
+            total = total + weight * metrics["wm/sparsity_loss"]
+            metrics["wm/lambda_sparse"] = torch.as_tensor(weight, dtype=torch.float32)
+            if cfg.target_change_rate > 0 and self.training:
+                self.log_lambda_sparse.copy_(
+                    dual_ascent_log_weight(
+                        self.log_lambda_sparse, rate, cfg.target_change_rate, cfg.sparse_dual_lr
+                    )
+                )
         for name, (value, _) in terms.items():
             metrics[f"wm/{name}_loss"] = value.mean()
         metrics["wm/kl"] = dyn.mean()

@@ -96,3 +96,22 @@ def test_corridor_oracle_reaches_the_end():
     env.reset(seed=0)
     rewards = [env.step(env.oracle_action())[1] for _ in range(4)]
     assert rewards == [0.0, 0.0, 0.0, 1.0]
+
+
+def test_keydoor_hide_key_blanks_the_flag_only():
+    layout = {"length": 6, "start": 0, "door": 1, "key": 5}
+    shown, hidden = KeyDoor(**layout), KeyDoor(**layout, hide_key=True)
+    shown.reset(seed=0)
+    obs, info = hidden.reset(seed=0)
+    phases = [info["phase"]]
+    for _ in range(12):
+        a = hidden.oracle_action()
+        assert a == shown.oracle_action()
+        o_shown, r_shown, *_ = shown.step(a)
+        obs, r, term, _, info = hidden.step(a)
+        assert obs[-1] == 0.0 and r == r_shown
+        np.testing.assert_array_equal(obs[:-1], o_shown[:-1])
+        phases.append(info["phase"])
+        if term:
+            break
+    assert term and r == 1.0 and "door" in phases and phases[0] == "key"

@@ -84,6 +84,8 @@ class KeyDoor(gym.Env):
     start at cell 2, so the agent must first walk away from the door. With the key beyond the
     door (e.g. start 0, door 2, key 7) the way to the key passes the door without it, so what
     happens at the door depends on the stage even in the agent's own successful episodes.
+    With `hide_key=True` the key flag is always 0: the stage is held only in memory (the
+    learning test's and the event study's hidden-key variant, `s2hwm events`).
     """
 
     metadata = {"render_modes": []}
@@ -95,6 +97,7 @@ class KeyDoor(gym.Env):
         start: int = 2,
         max_steps: int | None = None,
         door: int | None = None,
+        hide_key: bool = False,
     ):
         door = length - 1 if door is None else door
         if (
@@ -110,6 +113,7 @@ class KeyDoor(gym.Env):
                 "the key nor the start"
             )
         self.length, self.key, self.start, self.door = int(length), int(key), int(start), door
+        self.hide_key = bool(hide_key)
         self.max_steps = int(max_steps or 4 * length)
         self.observation_space = spaces.Box(0.0, 1.0, (self.length + 1,), np.float32)
         self.action_space = spaces.Discrete(2)
@@ -118,7 +122,7 @@ class KeyDoor(gym.Env):
     def _obs(self) -> np.ndarray:
         o = np.zeros(self.length + 1, np.float32)
         o[self.pos] = 1.0
-        o[-1] = float(self.has_key)
+        o[-1] = 0.0 if self.hide_key else float(self.has_key)
         return o
 
     def _info(self, success: bool = False) -> dict:

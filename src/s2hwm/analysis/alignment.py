@@ -9,6 +9,16 @@ event evidence. Chance: the episode's n boundaries at steps >= 1 placed uniforml
 among its L - 1 steps >= 1, of which w fall in the window; at least one lands there with
 probability 1 - C(L - 1 - w, n) / C(L - 1, n) (hypergeometric). Hits and chances are averaged
 over the phase changes of all episodes. On KeyDoor the only phase change is the key pickup.
+
+Precision (`boundary_precision`): the fraction of an episode's boundaries at steps >= 1 that lie
+within +/-window of one of its phase changes, pooled over all boundaries of all episodes. Chance:
+a boundary placed uniformly at random among the L - 1 steps >= 1 is near a phase change with
+probability |near| / (L - 1), |near| being the steps >= 1 within +/-window of a change; pooled
+with each episode weighted by its boundary count, this is the expected precision of random
+boundaries at the same counts. Undefined (nan) without boundaries.
+
+Per transition (`transition_alignment`): the recall measure above restricted to the phase
+changes from one label to another ("a -> b"), or into one label ("-> b").
 """
 
 from __future__ import annotations
@@ -82,6 +92,75 @@ def boundary_alignment(
     if not hits:
         return Alignment(0.0, 0.0, 0)
     return Alignment(float(np.mean(hits)), float(np.mean(chances)), len(hits))
+
+
+@dataclass(frozen=True)
+class Precision:
+    precision: float  # fraction of boundaries (steps >= 1) within the window of a phase change
+    chance: float  # the same for boundaries placed at random at each episode's count
+    boundaries: int  # boundaries counted (nan precision and chance when 0)
+
+    def as_dict(self) -> dict[str, float | int]:
+        return {"precision": self.precision, "chance": self.chance, "boundaries": self.boundaries}
+
+
+def near_changes(phases: Sequence, window: int = 2) -> np.ndarray:
+    """Steps within +/-window of a phase change, step 0 excluded. phases [L] -> bool [L]"""
+    if window < 0:
+        raise ValueError(f"window {window} < 0; allowed: >= 0")
+    near = np.zeros(len(phases), bool)
+    for c in phase_changes(phases):
+        near[max(1, c - window) : c + window + 1] = True
+    return near
+
+
+def episode_precision(
+    phases: Sequence, boundary: Sequence[bool], window: int = 2
+) -> tuple[int, int, float]:
+    """(boundaries near a phase change, boundaries, chance per boundary) of one episode, over
+    steps >= 1; chance = |near| / (L - 1) (0 for an episode of one step)."""
+    b = np.asarray(boundary, bool).reshape(-1)
+    if len(b) != len(phases):
+        raise ValueError(f"{len(b)} boundary flags for {len(phases)} phase labels")
+    near = near_changes(phases, window)
+    later = b[1:]
+    steps = len(later)
+    chance = float(near[1:].sum()) / steps if steps else 0.0
+    return int((later & near[1:]).sum()), int(later.sum()), chance
+
+
+def boundary_precision(
+    episodes: Iterable[tuple[Sequence, Sequence[bool]]], window: int = 2
+) -> Precision:
+    """episodes: (phases [L], boundary [L] bool) pairs -> Precision pooled over all boundaries."""
+    hits, count, expected = 0, 0, 0.0
+    for phases, boundary in episodes:
+        h, n, c = episode_precision(phases, boundary, window)
+        hits, count, expected = hits + h, count + n, expected + n * c
+    if count == 0:
+        return Precision(float("nan"), float("nan"), 0)
+    return Precision(hits / count, expected / count, count)
+
+
+def transition_alignment(
+    episodes: Iterable[tuple[Sequence, Sequence[bool]]], window: int = 2
+) -> dict[str, Alignment]:
+    """Recall per kind of phase change: keys "a -> b" (from a to b) and "-> b" (into b, any
+    origin), each an Alignment over those changes only, in order of first appearance."""
+    hits: dict[str, list[float]] = {}
+    chances: dict[str, list[float]] = {}
+    for phases, boundary in episodes:
+        labels = list(phases)
+        h, c = episode_alignment(labels, boundary, window)
+        for change, hit, chance in zip(phase_changes(labels), h, c):
+            into = str(labels[change])
+            for key in (f"{labels[change - 1]} -> {into}", f"-> {into}"):
+                hits.setdefault(key, []).append(hit)
+                chances.setdefault(key, []).append(chance)
+    return {
+        k: Alignment(float(np.mean(hits[k])), float(np.mean(chances[k])), len(hits[k]))
+        for k in hits
+    }
 
 
 @dataclass(frozen=True)

@@ -11,7 +11,7 @@ import importlib
 import sys
 
 # Module names under s2hwm.cli, in the order they appear in `s2hwm --help`.
-SUBCOMMANDS = ("train", "eval", "oracle", "render", "bench", "sweep", "report", "demo")
+SUBCOMMANDS = ("train", "eval", "oracle", "render", "bench", "sweep", "report", "demo", "events")
 
 
 def build_parser() -> argparse.ArgumentParser:

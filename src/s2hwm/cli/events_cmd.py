@@ -63,7 +63,7 @@ def register(subparsers) -> None:
     p.add_argument("--setting", default=None, choices=("single", "repeat", "perturb"))
     p.add_argument("--seeds", default=None, help="comma-separated seeds (default 0,1,2,3,4)")
     p.add_argument("--out", required=True, help="output directory")
-    p.add_argument("--method", default="s2hwm", help="config method (needs the context)")
+    p.add_argument("--method", default=None, help="config method with the context (default s2hwm)")
     p.add_argument(
         "--preset",
         default=None,
@@ -119,6 +119,27 @@ def _threads(args, cfg) -> int:
     return torch.get_num_threads()
 
 
+def _command(args: argparse.Namespace) -> str:
+    """The command line as given (explicit options only), for the table's heading."""
+    parts = ["s2hwm", "events"]
+    for run_dir in args.run or []:
+        parts += ["--run", run_dir]
+    for flag in ("env", "obs", "setting", "seeds", "method", "preset", "episodes"):
+        if getattr(args, flag) is not None:
+            parts += [f"--{flag}", str(getattr(args, flag))]
+    if args.updates is not None:
+        parts += ["--updates", str(args.updates)]
+    defaults = {"eval_episodes": 20, "eps": 0.2, "window": 2, "batch_size": None}
+    defaults.update({"batch_length": None, "threads": None})
+    for key, default in defaults.items():
+        if getattr(args, key) != default:
+            parts += [f"--{key.replace('_', '-')}", str(getattr(args, key))]
+    for item in args.set:
+        parts += ["--set", item]
+    parts += ["--out", str(args.out)]
+    return shlex.join(parts)
+
+
 def run(args: argparse.Namespace) -> int:
     import dataclasses
 
@@ -127,7 +148,7 @@ def run(args: argparse.Namespace) -> int:
     from s2hwm.analysis import events_study as study
     from s2hwm.config import make_config, merge_overrides, parse_set, to_dict
 
-    command = "s2hwm events " + shlex.join(sys.argv[2:] if sys.argv[1:2] == ["events"] else [])
+    command = _command(args)
     overrides = parse_set(args.set)
     rows, plots = [], []
     t0 = time.perf_counter()
@@ -135,6 +156,8 @@ def run(args: argparse.Namespace) -> int:
     if args.run:
         if args.seeds is not None:
             raise ValueError("--seeds with --run: a run is evaluated with its own seed")
+        if args.method or args.preset or args.obs or args.setting:
+            raise ValueError("--method/--preset/--obs/--setting with --run: the run's own apply")
         bad = [k for k in overrides if k != "events"]
         if bad:
             raise ValueError(f"--set {bad[0]}.*: with --run only events.* can be set")
@@ -155,9 +178,10 @@ def run(args: argparse.Namespace) -> int:
         if args.setting:
             flags["env"]["setting"] = args.setting
         over = merge_overrides(flags, overrides)
-        cfg = make_config(args.method, preset, over)
+        method = args.method or "s2hwm"
+        cfg = make_config(method, preset, over)
         if not cfg.world_model.context:
-            raise ValueError(f"method {args.method!r} has no sparse context (world_model.context)")
+            raise ValueError(f"method {method!r} has no sparse context (world_model.context)")
         settings = _settings(args, cfg)
         info["threads"] = _threads(args, cfg)
         bar = tqdm(
@@ -170,7 +194,7 @@ def run(args: argparse.Namespace) -> int:
         try:
             for seed in seeds:
                 bar.set_postfix_str(f"seed {seed}")
-                cfg = make_config(args.method, preset, merge_overrides(over, {"seed": seed}))
+                cfg = make_config(method, preset, merge_overrides(over, {"seed": seed}))
                 row, eps = study.study_seed(cfg, seed, settings, progress=bar.update)
                 rows.append(row)
                 plots.append(eps)
@@ -179,9 +203,9 @@ def run(args: argparse.Namespace) -> int:
         name = args.env + (f" {cfg.env.obs}" if cfg.env.name == "peg_transfer" else "")
         info.update(
             {
-                "title": f"Event study: {name}, {args.method} ({preset})",
+                "title": f"Event study: {name}, {method} ({preset})",
                 "env": to_dict(cfg)["env"],
-                "method": args.method,
+                "method": method,
                 "preset": preset,
                 "overrides": over,
                 "config": {
@@ -191,6 +215,9 @@ def run(args: argparse.Namespace) -> int:
             }
         )
     info["settings"] = dataclasses.asdict(settings)
+    if args.run:  # no training: the runs' own world models
+        for key in ("episodes", "updates", "batch_size", "batch_length"):
+            info["settings"].pop(key)
     info["wall_s"] = time.perf_counter() - t0
     summary = study.write_outputs(args.out, rows, plots, info, settings.window, args.plots)
     print(json.dumps({**summary["headline"], "seeds": len(rows), "out": str(args.out)}))

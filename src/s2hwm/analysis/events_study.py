@@ -354,7 +354,7 @@ def to_markdown(rows: Sequence[dict[str, Any]], mean: dict[str, Any], window: in
 
     for r in rows:
         lines.append(row(str(r["seed"]), r, str(r["phase_changes"])))
-    lines.append(row("**mean**", mean, "-"))
+    lines.append(row("**mean**", mean, f"{sum(r['phase_changes'] for r in rows)} (total)"))
     keys = [k for k in mean["manager"]["transitions"] if k.startswith("-> ")]
     keys += [k for k in mean["manager"]["transitions"] if not k.startswith("-> ")]
     if keys:

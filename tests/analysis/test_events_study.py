@@ -181,3 +181,16 @@ def test_the_command_on_a_run_directory(tmp_path, capsys):
     assert (out / "episodes_run0.png").exists()
     assert main([*args, "--out", str(out), "--set", "world_model.lambda_sparse=1"]) == 2
     assert "only events.*" in capsys.readouterr().err
+
+
+def test_a_seed_reproduces():
+    from s2hwm.analysis.events_study import StudySettings, study_seed
+    from s2hwm.config import make_config
+
+    cfg = make_config("s2hwm", "debug", {"env": {"name": "key_door"}})
+    settings = StudySettings(episodes=6, eval_episodes=3, updates=4)
+    a, plots_a = study_seed(cfg, 1, settings)
+    b, plots_b = study_seed(cfg, 1, settings)
+    assert a["final"] == b["final"] and a["manager"] == b["manager"]
+    for x, y in zip(plots_a, plots_b):
+        np.testing.assert_array_equal(x["gate"], y["gate"])

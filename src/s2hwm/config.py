@@ -65,9 +65,10 @@ class WorldModelConfig:
     context: bool = False
     context_size: int = 16
     gate_noise: float = 0.1  # std of gate pre-activation noise, training only
-    # Weight of mean(g) (L0 sparsity). THICK uses 1, 10 or 25 by task; 3 from bench/gate_probe.py:
-    # sparse events on KeyDoor (10 closes every gate), 4.5% open on PegTransfer. (Its KeyDoor
-    # "above chance" counted episode starts; corrected, no value aligns: bench/README.md.)
+    # Weight of mean(g) (L0 sparsity). THICK uses 1, 10 or 25 by task; 3 from a sweep of the
+    # world model alone on oracle episodes (now `s2hwm events --set world_model.lambda_sparse=X`):
+    # 10 closes every gate on KeyDoor, 3 leaves 4.5% open on PegTransfer; no value made the
+    # events line up with the phase changes (docs/paper_to_code.md).
     lambda_sparse: float = 3.0
     # World-model updates over which the sparsity weight ramps linearly from 0 to lambda_sparse
     # (0: full weight from the first update).

@@ -272,3 +272,45 @@ def test_oracle_prefill_with_box_actions(tmp_path):
     train(cfg, tmp_path, agent_factory=FakeAgent, progress=False)
     lines = read_metrics(tmp_path / "metrics.jsonl")
     assert {x["episode/success"] for x in lines if "episode/success" in x} == {1.0}
+
+
+def test_a_run_directory_takes_one_training_process_at_a_time(tmp_path):
+    """A second process (here: a second lock) on a directory in use gets a clear error naming
+    the holder's pid; once the first releases (or dies: the kernel drops a flock), it works."""
+    import os
+
+    from s2hwm.training.run_dir import RunDirLocked, RunLock
+
+    first = RunLock(tmp_path)
+    first.acquire()
+    assert (tmp_path / ".lock").read_text().strip() == str(os.getpid())
+    with pytest.raises(RunDirLocked, match=f"in use by a live process \\(pid {os.getpid()}\\)"):
+        RunLock(tmp_path).acquire()
+    first.release()
+    again = RunLock(tmp_path)
+    again.acquire()
+    again.release()
+
+
+def test_the_lock_of_a_killed_process_does_not_block_a_resume(tmp_path):
+    import subprocess
+    import sys
+
+    code = (
+        "import sys, time; from s2hwm.training.run_dir import RunLock; "
+        f"lock = RunLock({str(tmp_path)!r}); lock.acquire(); "
+        "print('held', flush=True); time.sleep(60)"
+    )
+    proc = subprocess.Popen([sys.executable, "-c", code], stdout=subprocess.PIPE, text=True)
+    try:
+        assert proc.stdout.readline().strip() == "held"
+        from s2hwm.training.run_dir import RunDirLocked, RunLock
+
+        with pytest.raises(RunDirLocked):
+            RunLock(tmp_path).acquire()
+    finally:
+        proc.kill()
+        proc.wait()
+    lock = RunLock(tmp_path)
+    lock.acquire()  # SIGKILL released it
+    lock.release()

@@ -34,6 +34,7 @@ def overrides_from_args(args: argparse.Namespace) -> dict[str, Any]:
 
 def run(args: argparse.Namespace) -> int:
     from s2hwm.training.loop import TrainingDiverged, TrainingInterrupted, train
+    from s2hwm.training.run_dir import RunDirLocked
 
     cfg = make_config(args.method, args.preset, overrides_from_args(args))
     try:
@@ -41,6 +42,9 @@ def run(args: argparse.Namespace) -> int:
     except TrainingDiverged as err:
         print(f"s2hwm train: {err}", file=sys.stderr)
         return 1
+    except RunDirLocked as err:
+        print(f"s2hwm train: {err}", file=sys.stderr)
+        return 3
     except TrainingInterrupted as err:
         print(f"s2hwm train: {err}; run the same command again to resume", file=sys.stderr)
         return 128 + err.signum

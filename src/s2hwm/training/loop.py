@@ -37,7 +37,7 @@ from s2hwm.training.evaluate import eval_seed, run_episodes, save_records, write
 from s2hwm.training.logging import Mean, MetricsLogger
 from s2hwm.training.prefill import OraclePolicy, RandomPolicy, oracle_available
 from s2hwm.training.replay import Replay, rng_state, set_rng_state
-from s2hwm.training.run_dir import RunPaths, default_run_dir
+from s2hwm.training.run_dir import RunLock, RunPaths, default_run_dir
 
 AgentFactory = Callable[[Config, Any, Any], Any]
 CKPT_FORMAT = 1
@@ -145,6 +145,7 @@ class Trainer:
         self.last_ckpt_step = -1
         self.logger: MetricsLogger | None = None
         self.envs = None
+        self.lock = RunLock(self.paths.root)
 
     # ---- setup / resume -------------------------------------------------------------------
     def _load_or_init(self) -> None:
@@ -320,7 +321,7 @@ class Trainer:
         succ = np.mean(self.recent_success) if self.recent_success else float("nan")
         bar.set_postfix(
             fps=f"{rates['fps']:.0f}",
-            upd_s=f"{rates['updates_per_s']:.1f}",
+            upd_s=f"{rates['updates_per_s']:.2f}",
             success=f"{succ:.2f}",
             refresh=False,
         )
@@ -337,6 +338,7 @@ class Trainer:
             self.logger.write(step, item)
 
     def run(self) -> dict[str, Any]:
+        self.lock.acquire()  # before reading or writing anything in the run directory
         try:
             self._load_or_init()
             self._loop()
@@ -345,6 +347,7 @@ class Trainer:
                 self.logger.close()
             if getattr(self, "envs", None) is not None:
                 self.envs.close()
+            self.lock.release()
         return {"run_dir": str(self.paths.root), **self.counters}
 
     def _loop(self) -> None:
@@ -359,6 +362,7 @@ class Trainer:
             unit="step",
             dynamic_ncols=True,
             mininterval=1.0,
+            smoothing=0.05,  # the rate (and ETA) of recent steps: prefill steps are far faster
             disable=not self.progress,
             file=sys.stderr,
         )

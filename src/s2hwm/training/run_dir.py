@@ -41,3 +41,45 @@ class RunPaths:
     @property
     def tb(self) -> Path:
         return self.root / "tb"
+
+
+class RunDirLocked(RuntimeError):
+    """Another live process is training in this run directory."""
+
+
+class RunLock:
+    """An exclusive lock on RUN_DIR/.lock (fcntl.flock) held while a process trains there, so
+    two processes never write one run directory. The kernel drops the lock when its holder
+    dies (SIGKILL included), so a stale lock file never blocks a resume. The file holds the
+    holder's PID, for the error message."""
+
+    def __init__(self, root: Path):
+        self.path = Path(root) / ".lock"
+        self._file = None
+
+    def acquire(self) -> None:
+        import fcntl
+        import os
+
+        self.path.parent.mkdir(parents=True, exist_ok=True)
+        f = open(self.path, "a+")  # noqa: SIM115 (held open for the lock's lifetime)
+        try:
+            fcntl.flock(f, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except BlockingIOError:
+            f.seek(0)
+            pid = f.read().strip() or "?"
+            f.close()
+            raise RunDirLocked(
+                f"{self.path.parent} is in use by a live process (pid {pid}); stop it "
+                "(SIGTERM writes a checkpoint) before resuming, or choose another run directory"
+            ) from None
+        f.seek(0)
+        f.truncate()
+        f.write(f"{os.getpid()}\n")
+        f.flush()
+        self._file = f
+
+    def release(self) -> None:
+        if self._file is not None:
+            self._file.close()  # closing the descriptor releases the flock
+            self._file = None

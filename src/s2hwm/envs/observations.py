@@ -105,26 +105,7 @@ class Observer:
         image noise is applied at render resolution (3 x 64) before area downsampling."""
         if rng is not None:
             return self._noisy_dsa4(env, rng)
-        cam = self.camera
-        goal_top = env.goal_position.copy()
-        goal_top[2] = scene.PEG_Z + scene.PEG_LENGTH / 2
-        ndc, depth = cam.project(np.stack([env.tip_pos, env.block_pos, goal_top]))
-        window = cam.zoom_window(ndc[0])
-        _, gdepth, _ = cam.render()
-        _, zdepth, zseg = cam.render_zoom(ndc[0])
-        ids = {
-            "tool": env.tool.body,
-            "shaft": env.tool.shaft,
-            "block": env.target,
-            "goal": env.pegs[env.goal_peg],
-        }
-        masks = dsa.mask_classes(zseg, ids)
-        px = cam.ndc_to_pixel(ndc)
-        ch0 = dsa.spotlight_channel(
-            cam.size, window, {"tip": px[0], "block": px[1], "goal": px[2]}, env.jaw_open
-        )
-        center = depth[0] + self.zoom_shift
-        zlo, zhi = center - self.zoom_width / 2, center + self.zoom_width / 2
+        ndc, window, gdepth, zdepth, masks, px, ch0, zlo, zhi = self._views(env, None)
         gripper_block = masks["tip"] | masks["base"] | masks["block"]
         ch1 = dsa.zoom_depth_channel(zdepth, gripper_block, zlo, zhi)
         ch2 = dsa.mask_id_channel(masks)
@@ -142,15 +123,18 @@ class Observer:
             )
         return np.stack([ch0, ch1, ch2, ch3])
 
-    def _noisy_dsa4(self, env, rng: np.random.Generator) -> np.ndarray:
-        cam, k = self.camera, dsa.NOISE_RENDER_SCALE
-        size = cam.size * k
+    def _views(self, env, size: int | None):
+        """What both DSA4 paths render and derive: projections of tip, block and goal peg top,
+        the zoom window, the global and zoom depth, the zoom's class masks, the spotlight
+        channel and the zoom depth range. size: render size (None: the camera's own)."""
+        cam = self.camera
         goal_top = env.goal_position.copy()
         goal_top[2] = scene.PEG_TOP
         ndc, depth = cam.project(np.stack([env.tip_pos, env.block_pos, goal_top]))
         window = cam.zoom_window(ndc[0])
-        _, gdepth, _ = cam.render(size=size)
-        _, zdepth, zseg = cam.render_zoom(ndc[0], size=size)
+        render = {} if size is None else {"size": size}
+        _, gdepth, _ = cam.render(**render)
+        _, zdepth, zseg = cam.render_zoom(ndc[0], **render)
         ids = {
             "tool": env.tool.body,
             "shaft": env.tool.shaft,
@@ -164,6 +148,11 @@ class Observer:
         )
         center = depth[0] + self.zoom_shift
         zlo, zhi = center - self.zoom_width / 2, center + self.zoom_width / 2
+        return ndc, window, gdepth, zdepth, masks, px, ch0, zlo, zhi
+
+    def _noisy_dsa4(self, env, rng: np.random.Generator) -> np.ndarray:
+        k = dsa.NOISE_RENDER_SCALE
+        _, _, gdepth, zdepth, masks, _, ch0, zlo, zhi = self._views(env, self.camera.size * k)
         zfull = dsa.zoom_depth_channel(zdepth, np.ones_like(masks["tip"]), zlo, zhi)
         zfull = self.noise.depth(zfull, rng)
         cut = self.noise.cutouts(masks, rng, zfull.shape)

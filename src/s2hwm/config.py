@@ -93,6 +93,16 @@ class WorldModelConfig:
     # does not show (a held key) must come from m (docs/paper_to_code.md: with "stoch" the
     # posterior z copies the stage from h and the context is never needed on KeyDoor).
     coarse_input: str = "stoch"
+    # What the posterior q(z_t | ...) reads besides e_t: "full" = [h_t, m_t] (DreamerV3, THICK)
+    # or "context" = m_t only, so z_t holds what the observation shows plus the context and
+    # cannot copy a stage that only the GRU h remembers; the coarse prior, the coarse heads and
+    # the context cell, which all read z, then learn the stage only from m (docs/design.md §2).
+    posterior_input: str = "full"
+    # Target of the coarse reward head: 0 = the reward r_t (THICK); in (0, 1) = the discounted
+    # return sum_k coarse_return^k r_{t+k} within the replayed sequence, so that the coarse
+    # model needs the stage on every step between an event and the reward it leads to, not only
+    # at the reward (docs/design.md §2).
+    coarse_return: float = 0.0
     # Gradient of the gate rho = ReLU(tanh(pre)): "relu" (THICK/GateL0RD: none while closed) or
     # "through" (tanh's gradient also where closed; same forward values) or "through_candidate"
     # ("through", and the candidate m~ gets the gradient of an open gate, d m / d m~ = 1).
@@ -411,6 +421,7 @@ def _validate(cfg: Config) -> None:
         "world_model.act": (cfg.world_model.act, ("silu", "elu")),
         "world_model.norm": (cfg.world_model.norm, ("layer", "none")),
         "world_model.coarse_input": (cfg.world_model.coarse_input, ("stoch", "embed")),
+        "world_model.posterior_input": (cfg.world_model.posterior_input, ("full", "context")),
         "world_model.gate_grad": (
             cfg.world_model.gate_grad,
             ("relu", "through", "through_candidate"),
@@ -444,6 +455,9 @@ def _validate(cfg: Config) -> None:
             f"config key 'world_model.deter' = {cfg.world_model.deter} must be divisible by "
             f"world_model.gru_blocks = {cfg.world_model.gru_blocks}"
         )
+    if not 0.0 <= cfg.world_model.coarse_return < 1.0:
+        value = cfg.world_model.coarse_return
+        raise ConfigError(f"config key 'world_model.coarse_return' must be in [0, 1), got {value}")
     if not 0.0 <= cfg.world_model.target_change_rate < 1.0:
         rate = cfg.world_model.target_change_rate
         raise ConfigError(

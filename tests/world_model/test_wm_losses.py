@@ -82,3 +82,20 @@ def test_dual_ascent_step_direction_size_and_clip():
     assert step(0.05) == pytest.approx(-0.025) and step(0.0) == pytest.approx(-0.05)
     assert step(0.9) == pytest.approx(0.05)  # clipped at +-1 relative error
     assert step(0.1) == 0.0
+
+
+def test_discounted_returns_stop_at_terminals_new_episodes_and_the_sequence_end():
+    from s2hwm.world_model.losses import discounted_returns
+
+    # one column, T = 6: episode A = steps 0-2 (terminal at 2), episode B = steps 3-5 (cut)
+    reward = torch.tensor([[0.0], [0.0], [1.0], [0.0], [2.0], [0.0]])
+    cont = torch.tensor([[1.0], [1.0], [0.0], [1.0], [1.0], [1.0]])
+    first = torch.tensor([[True], [False], [False], [True], [False], [False]])
+    g = discounted_returns(reward, cont, first, 0.5)[:, 0]
+    assert g.tolist() == pytest.approx([0.25, 0.5, 1.0, 1.0, 2.0, 0.0])
+    # a new episode without a terminal before it (a truncation) also stops the sum
+    cont_trunc = torch.ones(6, 1)
+    g = discounted_returns(reward, cont_trunc, first, 0.5)[:, 0]
+    assert g[2].item() == 1.0 and g[0].item() == pytest.approx(0.25)
+    # discount 0 is the reward itself
+    assert torch.equal(discounted_returns(reward, cont, first, 0.0), reward)

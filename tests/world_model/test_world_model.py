@@ -93,6 +93,60 @@ def test_coarse_heads_can_read_the_observation_embedding():
         make_config("s2hwm", "debug", {"world_model": {"coarse_input": "h"}})
 
 
+def test_context_posterior_reads_no_deterministic_state():
+    """posterior_input="context": q(z_t | m_t, e_t); h_t changes nothing in the posterior."""
+    wm = make("s2hwm_flat", VEC, posterior_input="context")
+    assert wm.rssm.post_in.in_features == wm.rssm.msize
+    assert make("s2hwm_flat", VEC).rssm.post_in.in_features == wm.rssm.deter + wm.rssm.msize
+    wm.eval()
+    state = wm.rssm._core(wm.initial(2), torch.zeros(2, 4))
+    proj = wm.rssm.post_embed(torch.randn(2, wm.encoder.out_size))
+    a = wm.rssm._posterior(dict(state), proj, sample=False)["logits"]
+    state["deter"] = torch.randn_like(state["deter"]) * 5
+    b = wm.rssm._posterior(dict(state), proj, sample=False)["logits"]
+    assert torch.equal(a, b)
+    full = make("s2hwm_flat", VEC).eval()
+    s2 = full.rssm._core(full.initial(2), torch.zeros(2, 4))
+    c = full.rssm._posterior(dict(s2), proj, sample=False)["logits"]
+    s2["deter"] = torch.randn_like(s2["deter"]) * 5
+    assert not torch.equal(c, full.rssm._posterior(dict(s2), proj, sample=False)["logits"])
+    _, _, _, loss = wm.loss(batch(VEC))
+    loss.backward()
+    with pytest.raises(ConfigError, match="posterior_input"):
+        make_config("s2hwm", "debug", {"world_model": {"posterior_input": "h"}})
+
+
+def test_coarse_return_is_the_coarse_reward_target():
+    """coarse_return=d: the coarse reward head is trained on the discounted return; 0: reward."""
+    b = batch(VEC)
+    b["reward"] = torch.zeros_like(b["reward"])
+    b["reward"][:, -1] = 1.0
+    losses = {}
+    for d in (0.0, 0.9):
+        wm = make("s2hwm_flat", VEC, coarse_return=d)
+        head = wm.heads["coarse_reward"]
+        seen = []
+        orig = head.forward
+        head.forward = lambda f, orig=orig: _Record(orig(f), seen)
+        wm.loss(b)
+        losses[d] = seen[0]
+    assert losses[0.0][0].tolist() == [0.0, 0.0, 0.0, 0.0, 1.0]
+    assert losses[0.9][0].tolist() == pytest.approx([0.9**4, 0.9**3, 0.81, 0.9, 1.0])
+    with pytest.raises(ConfigError, match="coarse_return"):
+        make_config("s2hwm", "debug", {"world_model": {"coarse_return": 1.0}})
+
+
+class _Record:
+    """Wraps a head's distribution and records the targets passed to log_prob."""
+
+    def __init__(self, dist, seen):
+        self.dist, self.seen = dist, seen
+
+    def log_prob(self, target):
+        self.seen.append(target.detach().transpose(0, 1))  # [T, B] -> [B, T]
+        return self.dist.log_prob(target)
+
+
 def test_sparse_warmup_ramps_the_sparsity_weight_over_training_calls():
     """sparse_warmup=N: lambda_sparse * min(1, n / N) after n training calls of loss; eval
     calls do not count; the count is a buffer, so a resumed run continues."""

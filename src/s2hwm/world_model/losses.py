@@ -6,6 +6,7 @@ S latents *before* free bits are applied (DreamerV3).
 
 from __future__ import annotations
 
+import torch
 from torch import Tensor
 
 from s2hwm.nets.distributions import categorical_kl
@@ -68,6 +69,24 @@ def sparsity_loss(gate: Tensor, free: float = 0.0) -> Tensor:
         return gate.mean()
     per_seq = gate.mean(-1).sum(0).clamp(min=free)  # [B]
     return per_seq.mean() / gate.shape[0]
+
+
+def discounted_returns(reward: Tensor, cont: Tensor, is_first: Tensor, discount: float) -> Tensor:
+    """G_t = r_t + discount * cont_t * [not is_first_{t+1}] * G_{t+1}, G at the last step = r.
+
+    reward [T, B] (row t: the reward of arriving at t), cont [T, B] (1 - is_terminal),
+    is_first [T, B] -> G [T, B]. Returns stop at a terminal step, at the step before a new
+    episode starts inside the sequence, and at the sequence's end (a truncated sum there).
+    """
+    keep = cont.float().clone()
+    keep[:-1] = keep[:-1] * (~is_first[1:].bool()).float()
+    out = torch.empty_like(reward, dtype=torch.float32)
+    acc = reward[-1].float()
+    out[-1] = acc
+    for t in range(reward.shape[0] - 2, -1, -1):
+        acc = reward[t].float() + discount * keep[t] * acc
+        out[t] = acc
+    return out
 
 
 def dual_ascent_log_weight(log_weight: Tensor, rate: Tensor, target: float, lr: float) -> Tensor:

@@ -7,6 +7,7 @@ One step t from prev = (h_{t-1}, z_{t-1}, m_{t-1}) and action a_{t-1}:
     m_t = rho_t * m~_t + (1 - rho_t) * m_{t-1};  g_t = ST(rho_t)   Eq. (sparse-context-update)
     h_t = BlockGRU([x_t, m_t], h_{t-1})
     prior p(z_t | h_t, m_t), posterior q(z_t | h_t, m_t, e_t)             categoricals with unimix
+        (posterior_input "context": q(z_t | m_t, e_t), no h)
     coarse prior p_c(z_t | m_t, z_{t-1}, a_{t-1})                        (THICK; no h)
 With `context: false` every m-part has size 0 and this is the plain DreamerV3 RSSM.
 
@@ -84,7 +85,9 @@ class RSSM(nn.Module):
         self.prior = MLP(D + M, H, 1, out=Z, act=cfg.act, norm_kind=cfg.norm)
         # The posterior's hidden layer W [h, m, e] as W_hm [h, m] + W_e e: `observe` projects
         # the embeddings of all steps in one product before its time loop.
-        self.post_in = linear(D + M, H, bias=cfg.norm == "none")
+        self.post_full = cfg.posterior_input == "full"
+        post_size = D + M if self.post_full else M
+        self.post_in = linear(post_size, H, bias=cfg.norm == "none") if post_size else None
         self.post_embed = linear(embed_size, H, bias=False)
         self.post_out = nn.Sequential(norm(H, cfg.norm), activation(cfg.act), linear(H, Z))
 
@@ -131,7 +134,10 @@ class RSSM(nn.Module):
 
     def _posterior(self, state: State, embed_proj: Tensor, sample: bool) -> State:
         """q(z_t | h_t, m_t, e_t) from the step's deterministic part; embed_proj = W_e e_t."""
-        pre = self.post_in(self._cat(state["deter"], state.get("context"))) + embed_proj
+        pre = embed_proj
+        if self.post_in is not None:
+            h = state["deter"] if self.post_full else None
+            pre = pre + self.post_in(self._cat(h, state.get("context")))
         state["stoch"], state["logits"] = self._dist(self.post_out(pre), sample)
         return state
 

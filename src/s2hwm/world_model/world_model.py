@@ -23,7 +23,12 @@ from torch import Tensor, nn
 from s2hwm.config import WorldModelConfig
 from s2hwm.nets.layers import pixels
 from s2hwm.world_model.heads import ContHead, ImageHead, ScalarHead, VectorHead, make_encoder
-from s2hwm.world_model.losses import dual_ascent_log_weight, kl_loss, sparsity_loss
+from s2hwm.world_model.losses import (
+    discounted_returns,
+    dual_ascent_log_weight,
+    kl_loss,
+    sparsity_loss,
+)
 from s2hwm.world_model.rssm import RSSM, Policy, State
 
 
@@ -201,7 +206,13 @@ class WorldModel(nn.Module):
             coarse_feat = torch.cat([first, post["context"]], -1)
             ckl, cdyn, _ = kl_loss(post["logits"], prior["coarse_logits"], cfg)
             terms["coarse_kl"] = (ckl, c)
-            terms["coarse_reward"] = (-self.heads["coarse_reward"](coarse_feat).log_prob(reward), c)
+            target_r = reward
+            if cfg.coarse_return > 0:
+                target_r = discounted_returns(reward, cont, is_first, cfg.coarse_return)
+            terms["coarse_reward"] = (
+                -self.heads["coarse_reward"](coarse_feat).log_prob(target_r),
+                c,
+            )
             terms["coarse_cont"] = (-self.heads["coarse_cont"](coarse_feat).log_prob(cont), c)
             if "coarse_decoder" in self.heads:
                 cflat = coarse_feat.reshape(T * B, -1)

@@ -127,7 +127,7 @@ def test_coarse_return_is_the_coarse_reward_target():
         head = wm.heads["coarse_reward"]
         seen = []
         orig = head.forward
-        head.forward = lambda f, orig=orig: _Record(orig(f), seen)
+        head.forward = lambda f, orig=orig, seen=seen: _Record(orig(f), seen)
         wm.loss(b)
         losses[d] = seen[0]
     assert losses[0.0][0].tolist() == [0.0, 0.0, 0.0, 0.0, 1.0]

@@ -98,6 +98,11 @@ class WorldModelConfig:
     # cannot copy a stage that only the GRU h remembers; the coarse prior, the coarse heads and
     # the context cell, which all read z, then learn the stage only from m (docs/design.md §2).
     posterior_input: str = "full"
+    # True: the coarse path (context cell, coarse prior, coarse heads) has its own latent z^c,
+    # inferred by q_c(z^c_t | m_t, e_t) without h and rolled by the coarse prior in
+    # imagination, so it holds only what the observation shows plus m, while the fine model
+    # keeps DreamerV3's posterior (docs/design.md §2). False: the coarse path reads z (THICK).
+    coarse_latent: bool = False
     # Target of the coarse reward head: 0 = the reward r_t (THICK); in (0, 1) = the discounted
     # return sum_k coarse_return^k r_{t+k} within the replayed sequence, so that the coarse
     # model needs the stage on every step between an event and the reward it leads to, not only

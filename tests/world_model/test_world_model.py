@@ -116,6 +116,33 @@ def test_context_posterior_reads_no_deterministic_state():
         make_config("s2hwm", "debug", {"world_model": {"posterior_input": "h"}})
 
 
+def test_coarse_latent_keeps_h_out_of_the_coarse_path():
+    """coarse_latent: z^c = q_c(m, e) when observing, p_c(m, z^c, a) when imagining; the
+    context cell reads z^c, so h changes neither the gates nor z^c; the fine posterior still
+    reads h."""
+    wm = make("s2hwm_flat", VEC, coarse_latent=True).eval()
+    rssm = wm.rssm
+    prev = wm.initial(2)
+    prev["coarse_stoch"] = torch.eye(rssm.zsize)[:2]
+    embed = torch.randn(2, wm.encoder.out_size)
+    act = torch.zeros(2, 4)
+    first = torch.zeros(2, dtype=torch.bool)
+    a = rssm.obs_step(dict(prev), act, embed, first, sample=False)
+    prev["deter"] = torch.randn_like(prev["deter"]) * 5
+    b = rssm.obs_step(dict(prev), act, embed, first, sample=False)
+    for key in ("context", "gate", "coarse_logits"):
+        assert torch.equal(a[key], b[key]), key
+    assert not torch.equal(a["logits"], b["logits"])
+    traj = wm.imagine(a, lambda f, t, s: torch.zeros(f.shape[0], 4), horizon=3)
+    assert traj["coarse_stoch"].shape == (4, 2, rssm.zsize)
+    wm.train()
+    _, prior, metrics, loss = wm.loss(batch(VEC))
+    assert torch.isfinite(loss) and "wm/coarse_kl_loss" in metrics
+    loss.backward()
+    assert rssm.cpost_embed.weight.grad.abs().sum() > 0
+    assert not hasattr(make("s2hwm_flat", VEC).rssm, "cpost_in")
+
+
 def test_coarse_return_is_the_coarse_reward_target():
     """coarse_return=d: the coarse reward head is trained on the discounted return; 0: reward."""
     b = batch(VEC)

@@ -8,6 +8,8 @@ One step t from prev = (h_{t-1}, z_{t-1}, m_{t-1}) and action a_{t-1}:
     h_t = BlockGRU([x_t, m_t], h_{t-1})
     prior p(z_t | h_t, m_t), posterior q(z_t | h_t, m_t, e_t)             categoricals with unimix
         (posterior_input "context": q(z_t | m_t, e_t), no h)
+    with coarse_latent, a separate coarse latent z^c: q_c(z^c_t | m_t, e_t) when observing,
+        p_c(z^c_t | m_t, z^c_{t-1}, a_{t-1}) when imagining; Phi_ctx reads [z^c_{t-1}, a_{t-1}]
     coarse prior p_c(z_t | m_t, z_{t-1}, a_{t-1})                        (THICK; no h)
 With `context: false` every m-part has size 0 and this is the plain DreamerV3 RSSM.
 
@@ -78,9 +80,19 @@ class RSSM(nn.Module):
         self.img_in = nn.Sequential(
             linear(Z + A, H, bias=cfg.norm == "none"), norm(H, cfg.norm), activation(cfg.act)
         )
+        self.coarse_latent = self.context and cfg.coarse_latent
         if self.context:
             self.ctx = linear(H + M, 2 * M)  # [..., :M] -> m~, [..., M:] -> rho
             self.coarse = MLP(M + Z + A, H, 1, out=Z, act=cfg.act, norm_kind=cfg.norm)
+        if self.coarse_latent:
+            # The coarse path's own latent z^c: posterior q_c(z^c_t | m_t, e_t) (no h), prior
+            # p_c (self.coarse) in imagination; the context cell reads [z^c_{t-1}, a_{t-1}].
+            self.ctx_in = nn.Sequential(
+                linear(Z + A, H, bias=cfg.norm == "none"), norm(H, cfg.norm), activation(cfg.act)
+            )
+            self.cpost_in = linear(M, H, bias=cfg.norm == "none")
+            self.cpost_embed = linear(embed_size, H, bias=False)
+            self.cpost_out = nn.Sequential(norm(H, cfg.norm), activation(cfg.act), linear(H, Z))
         self.gru = BlockGRU(H + M, D, cfg.gru_blocks, cfg.norm)
         self.prior = MLP(D + M, H, 1, out=Z, act=cfg.act, norm_kind=cfg.norm)
         # The posterior's hidden layer W [h, m, e] as W_hm [h, m] + W_e e: `observe` projects
@@ -107,6 +119,9 @@ class RSSM(nn.Module):
         }
         for key in ("context", "rho", "gate") if self.context else ():
             state[key] = torch.zeros(batch, self.msize, device=dev)
+        if self.coarse_latent:
+            state["coarse_stoch"] = torch.zeros(batch, self.zsize, device=dev)
+            state["coarse_logits"] = torch.zeros(batch, self.stoch, self.classes, device=dev)
         return state
 
     def feat(self, state: State) -> Tensor:
@@ -147,7 +162,10 @@ class RSSM(nn.Module):
         out: State = {}
         m = None
         if self.context:
-            y = self.ctx(torch.cat([x, prev["context"]], -1)).float()
+            xc = x
+            if self.coarse_latent:
+                xc = self.ctx_in(torch.cat([prev["coarse_stoch"], action], -1))
+            y = self.ctx(torch.cat([xc, prev["context"]], -1)).float()
             cand_pre, gate_pre = y.chunk(2, -1)
             if self.training and self.gate_noise > 0:
                 gate_pre = gate_pre + self.gate_noise * torch.randn_like(gate_pre)
@@ -165,6 +183,9 @@ class RSSM(nn.Module):
         state = self._core(prev, prev_action)
         raw = self.prior(self._cat(state["deter"], state.get("context")))
         state["stoch"], state["logits"] = self._dist(raw, sample)
+        if self.coarse_latent:
+            craw = self.coarse(torch.cat([state["context"], prev["coarse_stoch"], prev_action], -1))
+            state["coarse_stoch"], state["coarse_logits"] = self._dist(craw, sample)
         return state
 
     def obs_step(
@@ -179,7 +200,13 @@ class RSSM(nn.Module):
 
         prev: state [N]; prev_action [N, A]; embed [N, E]; is_first [N] bool -> state [N]
         """
-        return self._obs_step(prev, prev_action, self.post_embed(embed), is_first, sample)
+        return self._obs_step(prev, prev_action, self._project(embed), is_first, sample)
+
+    def _project(self, embed: Tensor) -> Tensor:
+        """Embedding projections of the posterior(s): [..., E] -> [..., H] (or [..., 2H])."""
+        if self.coarse_latent:
+            return torch.cat([self.post_embed(embed), self.cpost_embed(embed)], -1)
+        return self.post_embed(embed)
 
     def _obs_step(self, prev, prev_action, embed_proj, is_first, sample) -> State:
         """obs_step on a projected embedding; is_first None: no reset at this step."""
@@ -187,7 +214,14 @@ class RSSM(nn.Module):
             keep = (~is_first.bool()).float().unsqueeze(-1)
             prev = {k: v * keep if v.dim() == 2 else v for k, v in prev.items()}
             prev_action = prev_action * keep
-        return self._posterior(self._core(prev, prev_action), embed_proj, sample)
+        state = self._core(prev, prev_action)
+        if not self.coarse_latent:
+            return self._posterior(state, embed_proj, sample)
+        fine, coarse = embed_proj.chunk(2, -1)
+        state = self._posterior(state, fine, sample)
+        pre = self.cpost_in(state["context"]) + coarse
+        state["coarse_stoch"], state["coarse_logits"] = self._dist(self.cpost_out(pre), sample)
+        return state
 
     def observe(
         self,
@@ -204,8 +238,8 @@ class RSSM(nn.Module):
         """
         T, B = embed.shape[:2]
         state = start if start is not None else self.initial(B, embed.device)
-        z0 = state["stoch"]
-        embed_proj = self.post_embed(embed)  # [T, B, H]: all steps in one product
+        z0 = state["coarse_stoch"] if self.coarse_latent else state["stoch"]
+        embed_proj = self._project(embed)  # [T, B, H]: all steps in one product
         resets = is_first.any(1).tolist()  # one host read; steps without a reset skip the masks
         steps = []
         for t in range(T):
@@ -218,7 +252,8 @@ class RSSM(nn.Module):
         prior = {"logits": self._dist(self.prior(self._cat(post["deter"], m)), False)[1]}
         if self.context:
             keep = (~is_first.bool()).float().unsqueeze(-1)
-            z_prev = torch.cat([z0.unsqueeze(0), post["stoch"][:-1]], 0) * keep
+            z = post["coarse_stoch"] if self.coarse_latent else post["stoch"]
+            z_prev = torch.cat([z0.unsqueeze(0), z[:-1]], 0) * keep
             coarse = self.coarse(torch.cat([m, z_prev, prev_action], -1))
             prior["coarse_logits"] = self._dist(coarse, False)[1]
         return post, prior
@@ -234,7 +269,17 @@ class RSSM(nn.Module):
         grad=False: no autograd (REINFORCE recomputes the policy on the trajectory);
         grad=True: gradients flow through dynamics and policy (dynamics backprop).
         """
-        keys = [k for k in start if k in ("deter", "stoch", "logits", "context", "rho", "gate")]
+        names = (
+            "deter",
+            "stoch",
+            "logits",
+            "context",
+            "rho",
+            "gate",
+            "coarse_stoch",
+            "coarse_logits",
+        )
+        keys = [k for k in start if k in names]
         with torch.set_grad_enabled(grad and torch.is_grad_enabled()):
             state = {k: start[k].detach() for k in keys}
             states, actions = [state], []

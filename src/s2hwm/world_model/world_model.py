@@ -202,9 +202,11 @@ class WorldModel(nn.Module):
         metrics: dict[str, Tensor] = {}
         if cfg.context:
             c = cfg.coarse_scale
-            first = post["stoch"] if cfg.coarse_input == "stoch" else embed.float()
+            z = post["coarse_stoch"] if cfg.coarse_latent else post["stoch"]
+            first = z if cfg.coarse_input == "stoch" else embed.float()
             coarse_feat = torch.cat([first, post["context"]], -1)
-            ckl, cdyn, _ = kl_loss(post["logits"], prior["coarse_logits"], cfg)
+            coarse_post = post["coarse_logits"] if cfg.coarse_latent else post["logits"]
+            ckl, cdyn, _ = kl_loss(coarse_post, prior["coarse_logits"], cfg)
             terms["coarse_kl"] = (ckl, c)
             target_r = reward
             if cfg.coarse_return > 0:

@@ -294,28 +294,40 @@ PRESETS: dict[str, dict[str, Any]] = {
     },
 }
 
+# The sparse-context world model of every S²-HWM method (docs/design.md §2; evidence:
+# docs/results/events/README.md): the coarse path has its own h-free latent, the coarse reward
+# head predicts the discounted return, a closed gate passes tanh's gradient, and the sparsity
+# weight ramps in over the first 1000 world-model updates.
+CONTEXT_MODEL: dict[str, Any] = {
+    "context": True,
+    "coarse_latent": True,
+    "coarse_return": 0.8,
+    "gate_grad": "through",
+    "sparse_warmup": 1000,
+}
+
 METHODS: dict[str, dict[str, Any]] = {
     "gas_dreamerv3": {"env": {"obs": "dsa4"}},
     "s2hwm": {
         "env": {"obs": "dsa4"},
-        "world_model": {"context": True},
+        "world_model": CONTEXT_MODEL,
         "etm": {"enabled": True},
         "hierarchy": {"enabled": True},
     },
     "s2hwm_fixed_k": {
         "env": {"obs": "dsa4"},
-        "world_model": {"context": True},
+        "world_model": CONTEXT_MODEL,
         "etm": {"enabled": True},
         "hierarchy": {"enabled": True},
         "events": {"fixed_k": 15},
     },
     "s2hwm_no_etm": {
         "env": {"obs": "dsa4"},
-        "world_model": {"context": True},
+        "world_model": CONTEXT_MODEL,
         "etm": {"enabled": False, "omega": 0.0},
         "hierarchy": {"enabled": True},
     },
-    "s2hwm_flat": {"env": {"obs": "dsa4"}, "world_model": {"context": True}},
+    "s2hwm_flat": {"env": {"obs": "dsa4"}, "world_model": CONTEXT_MODEL},
     "dreamerv2": {
         "env": {"obs": "rgb"},
         "world_model": {

@@ -8,18 +8,16 @@ the default suite (CI), claim 2 runs with `-m slow` (its docstring says why):
 
 Task: KeyDoor with the key beyond the door (length 6, start 0, door 1, key 5) and the key flag
 hidden, so the way to the key passes the door without it and the stage is held only in memory.
-Settings beyond the debug preset are in OVERRIDES, each with its reason. Two are not the
-defaults of the method (docs/paper_to_code.md, "Learning test settings"):
-`world_model.gate_grad: through_candidate` (the same forward values as THICK's gate; the
-candidate context and a closed gate also get gradients) and `events.manager_min_gap` 4. With the
-default `relu` gate gradient the context is written at the episode start only and claim 2 fails
-(0.00-0.06 hit vs ~0.5 chance, four seeds). With these settings, on the previous core (the
-same maths with hand-written CPU kernels), seeds 0-7: both claims on seeds 0, 2, 4, 5; seeds
-6 and 7 succeeded with their event on the way back to the door or at it (below chance at the
-pickup); seed 1 succeeded but opened no gate after the start; seed 3 did not solve the task in
-2000 env steps. On the plain-PyTorch core, seed 0 (this test's): success 1.00, manager
-boundaries 0.94 vs chance 0.61 (48 episodes), ETM 0.94 vs 0.62; the other seeds are not yet
-re-run on it. A result that holds for some seeds only is a finding (docs/paper_to_code.md).
+Settings beyond the debug preset are in OVERRIDES, each with its reason; the context model is
+the method's default (config.CONTEXT_MODEL: the coarse path's own h-free latent, the coarse
+return target, the `through` gate gradient, the sparsity warmup; docs/design.md §2). Measured
+on this test's settings, one run per line (docs/paper_to_code.md, "Learning test settings"):
+- default context model, seed 0: success 1.00, manager boundaries at the pickup 1.00 vs
+  chance 0.61 (48 episodes); seed 1: see the closing note of this change (run in progress);
+- THICK's model with `gate_grad: through_candidate` (this test's previous setting), seed 0:
+  success 1.00, boundaries 0.02 vs chance 0.46; on the previous core, seeds 0-7, both claims
+  held on 4 of 8 seeds.
+A result that holds for some seeds only is a finding (docs/paper_to_code.md).
 
 Alignment measure (`s2hwm.analysis.alignment`, shared with `s2hwm report`): for an episode whose
 key pickup happens at step k (first step whose phase is "door", KeyDoor's only phase change), a
@@ -136,11 +134,8 @@ OVERRIDES = {
     # lr 1e-3 / 3e-4 as the flat agent's Corridor tuning: DreamerV3's 1e-4 / 3e-5 need far
     # more updates than 10 minutes allow on a toy task.
     "actor_critic": {"actor_lr": 3e-4, "critic_lr": 3e-4},
-    # lambda_sparse: the default 3 (at 10 every gate closes, at 1 they open on most steps).
-    # gate_grad through_candidate: with THICK's relu gradient a closed gate and the candidate
-    # behind it get none, and on this task the context is never written after the episode
-    # start (module docstring).
-    "world_model": {"lr": 1e-3, "gate_grad": "through_candidate"},
+    # The context model is the method's default (config.CONTEXT_MODEL).
+    "world_model": {"lr": 1e-3},
     # Episodes are 9-24 steps: the default max gap (32) and ETM max length (32) are sized for
     # 300-step PegTransfer episodes. The min gap is the default 4: with a live context, events
     # every 2 steps made the manager drop its goals before the key was found.

@@ -140,7 +140,7 @@ def test_coarse_latent_keeps_h_out_of_the_coarse_path():
     assert torch.isfinite(loss) and "wm/coarse_kl_loss" in metrics
     loss.backward()
     assert rssm.cpost_embed.weight.grad.abs().sum() > 0
-    assert not hasattr(make("s2hwm_flat", VEC).rssm, "cpost_in")
+    assert not hasattr(make("s2hwm_flat", VEC, coarse_latent=False).rssm, "cpost_in")
 
 
 def test_coarse_return_is_the_coarse_reward_target():
@@ -189,8 +189,8 @@ def test_sparse_warmup_ramps_the_sparsity_weight_over_training_calls():
     resumed = make("s2hwm_flat", VEC, sparse_warmup=4, lambda_sparse=2.0)
     resumed.load_state_dict(wm.state_dict())
     assert int(resumed.train_calls) == 3
-    assert make("s2hwm_flat", VEC, lambda_sparse=2.0).sparse_weight(0) == 2.0
-    assert "train_calls" not in make("s2hwm_flat", VEC).state_dict()
+    assert make("s2hwm_flat", VEC, sparse_warmup=0, lambda_sparse=2.0).sparse_weight(0) == 2.0
+    assert "train_calls" not in make("s2hwm_flat", VEC, sparse_warmup=0).state_dict()
     # The first training call's loss carries no sparsity term: it equals lambda_sparse = 0's.
     b = batch(VEC)
     torch.manual_seed(5)
@@ -229,7 +229,7 @@ def test_sparse_free_changes_are_not_charged_in_the_loss():
     """sparse_free above every sequence's changes: the sparsity term is lambda * free / T."""
     b = batch(VEC)  # T = 5
     torch.manual_seed(5)
-    free = make("s2hwm_flat", VEC, sparse_free=50.0, lambda_sparse=2.0).loss(b)[3]
+    free = make("s2hwm_flat", VEC, sparse_warmup=0, sparse_free=50.0, lambda_sparse=2.0).loss(b)[3]
     torch.manual_seed(5)
     zero = make("s2hwm_flat", VEC, lambda_sparse=0.0).loss(b)[3]
     assert free.item() - zero.item() == pytest.approx(2.0 * 50.0 / 5, rel=1e-5)
@@ -277,7 +277,7 @@ def test_image_nll_is_the_squared_error_summed_over_pixels():
 def test_world_model_dual_ascent_moves_lambda_towards_the_target():
     """target_change_rate: a rate above the target makes lambda_sparse grow (a buffer, so a
     resumed run continues); eval calls leave it alone."""
-    wm = make("s2hwm_flat", VEC, target_change_rate=0.05, lambda_sparse=1.0)
+    wm = make("s2hwm_flat", VEC, target_change_rate=0.05, lambda_sparse=1.0, sparse_warmup=0)
     assert "log_lambda_sparse" in wm.state_dict()
     b = batch(VEC)
     rates = [float(wm.loss(b)[2]["wm/change_rate"]) for _ in range(3)]

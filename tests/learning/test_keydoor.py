@@ -12,8 +12,10 @@ Settings beyond the debug preset are in OVERRIDES, each with its reason; the con
 the method's default (config.CONTEXT_MODEL: the coarse path's own h-free latent, the coarse
 return target, the `through` gate gradient, the sparsity warmup; docs/design.md §2). Measured
 on this test's settings, one run per line (docs/paper_to_code.md, "Learning test settings"):
-- default context model, seed 0: success 1.00, manager boundaries at the pickup 1.00 vs
-  chance 0.61 (48 episodes); seed 1: see the closing note of this change (run in progress);
+- default context model: seed 0 success 1.00, manager boundaries at the pickup 1.00 vs
+  chance 0.61 (48 episodes); seed 1 success 0.00 (its train-mode episodes succeeded and then
+  fell back to 0.33), boundaries 1.00 vs 0.50 (46 episodes); seed 2 success 1.00, boundaries
+  1.00 vs 0.62 (48 episodes). Both claims on 2 of 3 seeds, the alignment on 3 of 3;
 - THICK's model with `gate_grad: through_candidate` (this test's previous setting), seed 0:
   success 1.00, boundaries 0.02 vs chance 0.46; on the previous core, seeds 0-7, both claims
   held on 4 of 8 seeds.
@@ -174,12 +176,11 @@ def etm_boundaries(gates, ev) -> np.ndarray:
 
 @pytest.mark.slow
 def test_s2hwm_event_boundaries_align_with_the_stage_change(trained):
-    """Claim 2. Not in the default suite: at this configuration it depends on the float
-    rounding of one seed's run. On the plain-PyTorch core, seed 0 gave 0.94 hit vs 0.61 chance
-    in one run and 0.02 vs 0.46 in the next, after a change that computes the same values in
-    another order (the worker critics' bootstrap reusing the critic pass). Making the event
-    evidence robust over seeds is docs/paper_to_code.md's open problem; this test asserts it
-    as it is (`python -m pytest -m slow tests/learning/test_keydoor.py`)."""
+    """Claim 2, with `-m slow` (`python -m pytest -m slow tests/learning/test_keydoor.py`).
+    At the default context model it held on seeds 0-2 (1.00 vs chance 0.50-0.62, module
+    docstring); with THICK's model it held on about half of the seeds and flipped with float
+    rounding on one (0.94 vs 0.61, then 0.02 vs 0.46). It stays out of the default suite
+    until it is measured on more seeds."""
     cfg, agent, train_s = trained
     rollouts = _rollouts(agent, ENV_ID, 48, 2_000_000, mode="train")
     manager = boundary_alignment([(p, b) for p, b, _, _ in rollouts], WINDOW)

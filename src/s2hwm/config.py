@@ -66,9 +66,10 @@ class WorldModelConfig:
     context_size: int = 16
     gate_noise: float = 0.1  # std of gate pre-activation noise, training only
     # Weight of mean(g) (L0 sparsity). THICK uses 1, 10 or 25 by task; 3 from a sweep of the
-    # world model alone on oracle episodes (now `s2hwm events --set world_model.lambda_sparse=X`):
-    # 10 closes every gate on KeyDoor, 3 leaves 4.5% open on PegTransfer; no value made the
-    # events line up with the phase changes (docs/paper_to_code.md).
+    # world model alone on oracle episodes with THICK's model (`s2hwm events --set
+    # world_model.lambda_sparse=X`): 10 closed every gate on KeyDoor, 3 left 4.5% open on
+    # PegTransfer. With S²-HWM's context model (CONTEXT_MODEL) 6 left 2 of 5 KeyDoor seeds
+    # marking the pickup, against 4 of 5 at 3 (docs/results/events/README.md).
     lambda_sparse: float = 3.0
     # World-model updates over which the sparsity weight ramps linearly from 0 to lambda_sparse
     # (0: full weight from the first update).

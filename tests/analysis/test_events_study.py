@@ -194,3 +194,116 @@ def test_a_seed_reproduces():
     assert a["final"] == b["final"] and a["manager"] == b["manager"]
     for x, y in zip(plots_a, plots_b):
         np.testing.assert_array_equal(x["gate"], y["gate"])
+
+
+# ---- k-event prediction (ETM vs the open-loop prior) ---------------------------------------------
+def _tiny_models():
+    import gymnasium as gym
+    import torch
+
+    from s2hwm.analysis.events_study import make_etm
+    from s2hwm.config import make_config
+    from s2hwm.world_model.world_model import WorldModel
+
+    cfg = make_config("s2hwm", "debug", {"env": {"name": "key_door"}})
+    torch.manual_seed(0)
+    obs = gym.spaces.Box(-1, 1, (4,), np.float32)
+    wm = WorldModel(cfg.world_model, obs, gym.spaces.Discrete(3)).eval()
+    return cfg, wm, make_etm(cfg).eval()
+
+
+def _posterior(wm, length, open_steps):
+    """A random posterior-like state sequence [L, ...] whose gates open at `open_steps`."""
+    import torch
+
+    state = wm.rssm.initial(length)
+    post = {k: torch.randn_like(v) for k, v in state.items()}
+    z = torch.zeros(length, wm.rssm.stoch, wm.rssm.classes)
+    z.scatter_(-1, torch.randint(0, wm.rssm.classes, (length, wm.rssm.stoch, 1)), 1.0)
+    post["stoch"] = z.flatten(-2)
+    post["gate"] = torch.zeros(length, wm.rssm.msize)
+    post["gate"][list(open_steps), 0] = 1.0
+    return post
+
+
+def test_k_event_errors_chain_the_etm_and_roll_the_prior_under_the_recorded_actions():
+    import torch
+
+    from s2hwm.analysis.event_prediction import errors_from_episodes
+
+    cfg, wm, etm = _tiny_models()
+    cfg.events.etm_max_len = 100
+    L = 20
+    post = _posterior(wm, L, [4, 9, 15])  # boundaries 0 (episode start), 4, 9, 15
+    actions = torch.nn.functional.one_hot(torch.randint(0, 3, (L,)), 3).float()
+    etm_err, rssm_err = errors_from_episodes(wm, etm, [post], [actions], cfg.events, 5)
+    assert etm_err.shape == rssm_err.shape == (3, 5)  # 3 starts (0, 4, 9) with a next boundary
+    # Start 0 has 3 boundaries ahead, start 9 one; the rest is nan.
+    assert np.isfinite(etm_err).sum(1).tolist() == [3, 2, 1]
+    assert np.isfinite(rssm_err).sum(1).tolist() == [3, 2, 1]
+    # The prior from step 4 under actions 4..8 reaches step 9: the first RSSM error of start 4.
+    with torch.no_grad():
+        state = {k: v[4:5] for k, v in post.items() if k in wm.rssm.initial(1)}
+        for t in range(4, 9):
+            state = wm.img_step(state, actions[t : t + 1], sample=False)
+        expected = ((state["stoch"][0] - post["stoch"][9]) ** 2).mean().item()
+        chain = etm.chain(post["stoch"][4:5], post["context"][4:5], 2)["z"][:, 0]
+        etm_expected = ((chain - post["stoch"][[9, 15]]) ** 2).mean(-1).numpy()
+    assert rssm_err[1, 0] == pytest.approx(expected, rel=1e-5)
+    np.testing.assert_allclose(etm_err[1, :2], etm_expected, rtol=1e-5)
+
+
+def test_k_event_errors_need_two_boundaries():
+    import torch
+
+    from s2hwm.analysis.event_prediction import NotAvailable, errors_from_episodes
+
+    cfg, wm, etm = _tiny_models()
+    cfg.events.etm_max_len = 100
+    post = _posterior(wm, 10, [])  # the episode start only
+    with pytest.raises(NotAvailable, match="fewer than two ETM boundaries"):
+        errors_from_episodes(wm, etm, [post], [torch.zeros(10, 3)], cfg.events, 5)
+
+
+def test_compare_normalises_each_model_by_its_own_one_event_error():
+    from s2hwm.analysis.event_prediction import compare, quantiles
+
+    etm = np.array([[1.0, 1.0, 1.0], [3.0, 1.0, np.nan]])  # one-event mean 2: flat
+    rssm = np.array([[1.0, 2.0, 4.0], [1.0, 2.0, np.nan]])  # one-event mean 1: grows
+    c = compare(etm, rssm)
+    np.testing.assert_allclose(c["etm_norm"], [1.0, 0.5, 0.5])
+    np.testing.assert_allclose(c["rssm_norm"], [1.0, 2.0, 4.0])
+    np.testing.assert_allclose(c["ratio_norm"], [1.0, 0.25, 0.125])
+    assert c["ratio_k2plus"] == pytest.approx((3 / 3 / 2) / (8 / 3))
+    assert c["ratio_mse_k2plus"] == pytest.approx((3 / 3) / (8 / 3))
+    assert c["count"] == [2, 2, 1]
+    q = quantiles(np.array([[0.0, 1.0], [2.0, np.nan], [4.0, 3.0]]))
+    np.testing.assert_allclose(q[:, 0], [1.0, 2.0, 3.0])
+    assert (q >= 0).all()
+
+
+def test_the_study_trains_an_etm_and_writes_its_errors(tmp_path):
+    from s2hwm.analysis.events_study import StudySettings, study_seed, write_outputs
+    from s2hwm.config import make_config
+
+    cfg = make_config("s2hwm", "debug", {"env": {"name": "key_door"}})
+    cfg.events.manager_max_gap = cfg.events.etm_max_len = 3  # boundaries every 3 steps at least
+    settings = StudySettings(episodes=6, eval_episodes=3, updates=3, etm_updates=2)
+    row, plots = study_seed(cfg, 0, settings)
+    assert row["etm_updates"] == 2 and "etm/loss" in row["final"]
+    pred = row["event_prediction"]
+    assert len(pred["etm_norm"]) == 5 and pred["etm_norm"][0] == pytest.approx(1.0)
+    summary = write_outputs(tmp_path, [row], [plots], {"title": "t"})
+    assert "event_prediction_errors" not in summary["seeds"][0]
+    with np.load(tmp_path / "event_prediction.npz") as data:
+        assert data["etm_error"].shape == data["rssm_error"].shape
+        assert data["seed"].tolist() == [0] * len(data["etm_error"])
+    assert (tmp_path / "event_prediction.png").stat().st_size > 1000
+    assert "k>=2 ratio" in (tmp_path / "events.md").read_text()
+    assert summary["headline"]["etm_rssm_ratio_k2plus"] is not None
+    no_etm = study_seed(
+        cfg, 0, StudySettings(episodes=6, eval_episodes=3, updates=3, etm_updates=0)
+    )
+    assert "event_prediction" not in no_etm[0]
+    with pytest.raises(ValueError, match="etm_updates -1 < 0"):
+        StudySettings(etm_updates=-1).check()

@@ -50,19 +50,30 @@ def summarise(err: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     return mean, std, count
 
 
+def quantiles(err: np.ndarray, q=(0.25, 0.5, 0.75)) -> np.ndarray:
+    """Normalised [N, K] errors -> quantiles over trajectories [len(q), K] (nan-aware; an error
+    is non-negative, so a band of quantiles, unlike mean +/- std, never dips below zero)."""
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", RuntimeWarning)  # all-nan columns
+        return np.nanquantile(np.asarray(err, dtype=np.float64), q, axis=0)
+
+
 def plot_event_prediction(
     etm_err: np.ndarray, rssm_err: np.ndarray, path: str | Path, subtitle: str = ""
 ) -> Path:
-    """Both models' normalised error vs number of future events, mean line and std band."""
+    """Both models' normalised error vs number of future events: median line, 25-75% band."""
     fig, ax = plt.subplots(figsize=(5.5, 3.8))
     for name, err, color in (("ETM", etm_err, "tab:red"), ("RSSM rollout", rssm_err, "tab:blue")):
-        mean, std, count = summarise(normalise(err))
-        k = np.arange(1, len(mean) + 1)
-        ax.plot(k, mean, marker="o", color=color, label=f"{name} ({int(count[0])} trajectories)")
-        ax.fill_between(k, mean - std, mean + std, color=color, alpha=0.2, lw=0)
+        norm = normalise(err)
+        low, median, high = quantiles(norm)
+        count = np.sum(np.isfinite(norm), axis=0)
+        k = np.arange(1, len(median) + 1)
+        label = f"{name} ({int(count[0])} trajectories)"
+        ax.plot(k, median, marker="o", color=color, label=label)
+        ax.fill_between(k, low, high, color=color, alpha=0.2, lw=0)
     ax.axhline(1.0, color="0.5", lw=0.8, ls=":")
     ax.set_xlabel("number of future events k")
-    ax.set_ylabel("MSE / own one-event MSE")
+    ax.set_ylabel("MSE / own one-event MSE\n(median, 25-75%)")
     title = "Multi-event stochastic-state prediction error (lower is better)"
     ax.set_title(title + (f"\n{subtitle}" if subtitle else ""), fontsize=10)
     ax.xaxis.get_major_locator().set_params(integer=True)
@@ -107,6 +118,90 @@ def stack_rows(rows: list[np.ndarray]) -> np.ndarray:
         for r in rows
     ]
     return np.concatenate(padded)
+
+
+# ---- extraction from recorded episodes (the event study) -------------------------------------
+@torch.no_grad()
+def errors_from_episodes(
+    wm,
+    etm,
+    posts: list[dict[str, torch.Tensor]],
+    actions: list[torch.Tensor],
+    events_cfg,
+    max_events: int = 5,
+) -> tuple[np.ndarray, np.ndarray]:
+    """ETM and open-loop RSSM errors [N, K] on recorded episodes (the event study).
+
+    posts: per episode, posterior states [L, ...] (stoch, context, gate, ...; the mode, not a
+    sample); actions: per episode [L, A] network inputs, row t the action taken at step t. From
+    each accepted ETM boundary tau_i, the ETM chains k event steps from [z_{tau_i}, m_{tau_i}],
+    and the world model's prior is rolled (mode, no sampling) from the posterior state at
+    tau_i under the recorded actions to tau_{i+k}; both are compared with the posterior z at
+    tau_{i+k} (`multi_event_mse`). Rows: starting boundaries, nan where fewer than k follow.
+    """
+    from s2hwm.events.acceptance import accept_etm
+
+    device = next(wm.parameters()).device
+    etm_rows, rssm_rows = [], []
+    for post, act in zip(posts, actions):
+        post = {k: v.to(device) for k, v in post.items()}
+        act = act.to(device)
+        L = post["stoch"].shape[0]
+        is_first = torch.zeros(1, L, dtype=torch.bool, device=device)
+        is_first[0, 0] = True
+        bounds = accept_etm(
+            post["gate"][None], is_first, events_cfg.etm_threshold, events_cfg.etm_max_len
+        )[0]
+        b = torch.nonzero(bounds).flatten()
+        if len(b) < 2:
+            continue
+        starts = b[:-1]  # [N]
+        i = torch.arange(len(starts), device=device)[:, None]
+        k = torch.arange(1, max_events + 1, device=device)[None]
+        ends = b[torch.clamp(i + k, max=len(b) - 1)]  # [N, K] tau_{i+k}, clamped past the last
+        valid = (i + k < len(b)).cpu().numpy()
+        targets = post["stoch"][ends]  # [N, K, Z]
+        m = post.get("context")
+        chain = etm.chain(post["stoch"][starts], None if m is None else m[starts], max_events)
+        etm_err = multi_event_mse(chain["z"].transpose(0, 1).cpu().numpy(), targets.cpu().numpy())
+        # The prior rolled from every start at once under its own recorded actions.
+        span = int((ends[:, -1] - starts).max())
+        state = {k: v[starts] for k, v in post.items() if k in wm.rssm.initial(1)}
+        stoch = [state["stoch"]]
+        for j in range(span):
+            a = act[torch.clamp(starts + j, max=L - 1)]
+            state = wm.img_step(state, a, sample=False)
+            stoch.append(state["stoch"])
+        rolled = torch.stack(stoch, 1)  # [N, span + 1, Z]
+        offsets = ends - starts[:, None]  # [N, K]
+        pred = torch.gather(rolled, 1, offsets[..., None].expand(-1, -1, rolled.shape[-1]))
+        rssm_err = multi_event_mse(pred.cpu().numpy(), targets.cpu().numpy())
+        etm_rows.append(np.where(valid, etm_err, np.nan))
+        rssm_rows.append(np.where(valid, rssm_err, np.nan))
+    if not etm_rows:
+        raise NotAvailable("fewer than two ETM boundaries in every held-out episode")
+    return np.concatenate(etm_rows), np.concatenate(rssm_rows)
+
+
+def compare(etm_err: np.ndarray, rssm_err: np.ndarray) -> dict[str, Any]:
+    """Per k: mean raw MSE of each model, each model's error over its own one-event MSE
+    (`normalise`, as the report draws it), and the ETM/RSSM ratio of both; the ratio of the
+    normalised means pooled over k >= 2 ("ratio_k2plus"), and counts. Lists are length K."""
+    etm_n, rssm_n = normalise(etm_err), normalise(rssm_err)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", RuntimeWarning)
+        out = {
+            "etm_mse": np.nanmean(etm_err, 0).tolist(),
+            "rssm_mse": np.nanmean(rssm_err, 0).tolist(),
+            "etm_norm": np.nanmean(etm_n, 0).tolist(),
+            "rssm_norm": np.nanmean(rssm_n, 0).tolist(),
+            "count": np.sum(np.isfinite(etm_err), 0).tolist(),
+        }
+        out["ratio_norm"] = (np.array(out["etm_norm"]) / np.array(out["rssm_norm"])).tolist()
+        out["ratio_mse"] = (np.array(out["etm_mse"]) / np.array(out["rssm_mse"])).tolist()
+        out["ratio_k2plus"] = float(np.nanmean(etm_n[:, 1:]) / np.nanmean(rssm_n[:, 1:]))
+        out["ratio_mse_k2plus"] = float(np.nanmean(etm_err[:, 1:]) / np.nanmean(rssm_err[:, 1:]))
+    return out
 
 
 # ---- extraction from a trained agent ---------------------------------------------------------

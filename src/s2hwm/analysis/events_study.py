@@ -16,6 +16,10 @@ Steps, each a function that the command (s2hwm/cli/events_cmd.py) and tests reus
    (`s2hwm.analysis.alignment`) for three kinds of boundary at steps >= 1: accepted manager
    boundaries and ETM boundaries (`s2hwm.events.acceptance` with the config's events section)
    and raw gate events (steps with any open gate).
+5. `train_etm` and `analysis.event_prediction.errors_from_episodes`: an ETM (the method's
+   `etm` config) trained on the frozen world model's posteriors of the training episodes, then
+   the k-event prediction error (k = 1..K) of chained ETM steps against the world model's prior
+   rolled open-loop under the recorded actions over the same steps, on the held-out episodes.
 
 Seeds: seed s builds the env with seed s, resets training episode i with seed 10_000 s + i and
 held-out episode i with 10_000 s + 5_000 + i, and draws the random actions and training
@@ -53,6 +57,8 @@ class StudySettings:
     batch_size: int = 8
     batch_length: int = 16
     window: int = 2  # +/- steps around a phase change
+    etm_updates: int | None = None  # ETM updates on the trained world model (None: `updates`)
+    events_ahead: int = 5  # K of the k-event prediction errors
 
     def check(self) -> None:
         for name in ("episodes", "eval_episodes", "batch_size", "batch_length"):
@@ -64,6 +70,10 @@ class StudySettings:
             raise ValueError(f"eps {self.eps} outside [0, 1]")
         if self.window < 0:
             raise ValueError(f"window {self.window} < 0; allowed: >= 0")
+        if self.etm_updates is not None and self.etm_updates < 0:
+            raise ValueError(f"etm_updates {self.etm_updates} < 0; allowed: >= 0")
+        if self.events_ahead < 2:
+            raise ValueError(f"events_ahead {self.events_ahead} < 2; allowed: >= 2")
 
 
 # ---- 1. data ----------------------------------------------------------------------------------
@@ -123,9 +133,13 @@ def collect_episodes(
 
 
 def sample_batch(
-    stream: dict[str, np.ndarray], batch_size: int, length: int, rng: np.random.Generator
+    stream: dict[str, np.ndarray],
+    batch_size: int,
+    length: int,
+    rng: np.random.Generator,
+    keys: Sequence[str] = KEYS,
 ) -> dict[str, torch.Tensor]:
-    """Windows [B, T] drawn uniformly from concatenated episodes (`concat_episodes`)."""
+    """Windows [B, T] of `keys` drawn uniformly from concatenated episodes (`concat_episodes`)."""
     n = len(stream["action"])
     if n < length:
         raise ValueError(
@@ -134,7 +148,7 @@ def sample_batch(
         )
     start = rng.integers(0, n - length + 1, size=batch_size)
     idx = start[:, None] + np.arange(length)[None]
-    return {k: torch.as_tensor(stream[k][idx]) for k in KEYS}
+    return {k: torch.as_tensor(stream[k][idx]) for k in keys}
 
 
 def concat_episodes(episodes: Sequence[dict[str, np.ndarray]]) -> dict[str, np.ndarray]:
@@ -190,6 +204,26 @@ def episode_gates(wm: torch.nn.Module, episodes: Sequence[dict[str, np.ndarray]]
             if "gate" not in post:
                 raise ValueError("the world model has no sparse context (world_model.context)")
             out.append(post["gate"][0].float().cpu().numpy())
+    finally:
+        wm.train(was_training)
+    return out
+
+
+@torch.no_grad()
+def episode_posteriors(wm: torch.nn.Module, episodes: Sequence[dict[str, np.ndarray]]) -> list:
+    """Posterior states of each episode, the mode of every latent (no sampling), eval mode,
+    one sequence from its start -> dicts of CPU tensors [L, ...] (the RSSM state keys)."""
+    was_training = wm.training
+    wm.eval()
+    device = next(wm.parameters()).device
+    out = []
+    try:
+        for ep in episodes:
+            obs = torch.as_tensor(ep["obs"])[:, None].to(device)  # time-major [L, 1, ...]
+            is_first = torch.as_tensor(ep["is_first"])[:, None].to(device)
+            prev = wm.prev_actions(torch.as_tensor(ep["action"])[:, None].to(device), is_first)
+            post, _ = wm.rssm.observe(wm.embed(obs), prev, is_first, sample=False)
+            out.append({k: v[:, 0].float().cpu() for k, v in post.items()})
     finally:
         wm.train(was_training)
     return out
@@ -284,6 +318,12 @@ def mean_over_seeds(rows: Sequence[dict[str, Any]]) -> dict[str, Any]:
             }
             for k in keys
         }
+    preds = [r["event_prediction"] for r in rows if "ratio_k2plus" in r.get("event_prediction", {})]
+    if preds:
+        mean["event_prediction"] = {
+            k: _nanmean([p[k] for p in preds]) for k in ("ratio_k2plus", "ratio_mse_k2plus")
+        }
+        mean["event_prediction"]["seeds"] = len(preds)
     return mean
 
 
@@ -302,6 +342,7 @@ def headline(mean: dict[str, Any]) -> dict[str, float]:
         "gate_recall_chance": mean["gate"]["recall_chance"],
         "gate_precision": mean["gate"]["precision"],
         "gate_precision_chance": mean["gate"]["precision_chance"],
+        "etm_rssm_ratio_k2plus": mean.get("event_prediction", {}).get("ratio_k2plus", math.nan),
     }
 
 
@@ -376,7 +417,40 @@ def to_markdown(rows: Sequence[dict[str, Any]], mean: dict[str, Any], window: in
                     n = f", n={t['changes']}" if "changes" in t else ""
                     cells.append(f"{_f(t['recall'])} ({_f(t['chance'])}{n})")
             lines.append(f"| {r['seed']} | " + " | ".join(cells) + " |")
+    lines += event_prediction_markdown(rows, mean)
     return "\n".join(lines) + "\n"
+
+
+def event_prediction_markdown(rows: Sequence[dict[str, Any]], mean: dict[str, Any]) -> list[str]:
+    """The k-event prediction table (rows with an "event_prediction" summary), else []."""
+    preds = [(r["seed"], r["event_prediction"]) for r in rows if "event_prediction" in r]
+    if not preds:
+        return []
+    K = max(len(p.get("etm_norm", [])) for _, p in preds) or 1
+    ks = range(2, K + 1)
+    lines = [
+        "",
+        "k-event prediction from accepted ETM boundaries: chained ETM steps vs the world "
+        "model's prior rolled open-loop under the recorded actions to the same boundary; each "
+        "model's MSE over its own one-event MSE (as `s2hwm report` draws it), ETM/RSSM ratio "
+        "per k; 'k>=2': ratio of the normalised errors pooled over k >= 2 (raw-MSE ratio in "
+        "brackets); n: starting boundaries.",
+        "",
+        "| seed | " + " | ".join(f"k={k} ETM / RSSM" for k in ks) + " | k>=2 ratio | n |",
+        "|---|" + "---|" * (len(ks) + 2),
+    ]
+    for seed, p in preds:
+        if "error" in p:
+            lines.append(f"| {seed} | {p['error']} |")
+            continue
+        cells = [f"{_f(p['etm_norm'][k - 1])} / {_f(p['rssm_norm'][k - 1])}" for k in ks]
+        ratio = f"{_f(p['ratio_k2plus'])} ({_f(p['ratio_mse_k2plus'])})"
+        lines.append(f"| {seed} | " + " | ".join(cells) + f" | {ratio} | {p['count'][0]} |")
+    m = mean.get("event_prediction")
+    if m:
+        ratio = f"{_f(m['ratio_k2plus'])} ({_f(m['ratio_mse_k2plus'])})"
+        lines.append("| **mean** | " + " | ".join("" for _ in ks) + f" | {ratio} | |")
+    return lines
 
 
 def plot_episodes(
@@ -443,6 +517,77 @@ def plot_episodes(
     return path
 
 
+# ---- 5. event prediction ----------------------------------------------------------------------
+def make_etm(cfg) -> torch.nn.Module:
+    """A fresh ETM for the config's world model and events section (as the hierarchy builds it)."""
+    from s2hwm.events.etm import ETM
+
+    w = cfg.world_model
+    return ETM(
+        cfg.etm,
+        stoch=w.stoch,
+        classes=w.classes,
+        context_size=w.context_size,
+        max_len=cfg.events.etm_max_len,
+        reward_bins=w.bins,
+        unimix=w.unimix,
+    ).to(cfg.train.device)
+
+
+def train_etm(
+    etm: torch.nn.Module,
+    posts: Sequence[dict[str, torch.Tensor]],
+    episodes: Sequence[dict[str, np.ndarray]],
+    events_cfg,
+    updates: int,
+    batch_size: int,
+    length: int,
+    rng: np.random.Generator,
+    progress: Callable[[int], Any] | None = None,
+) -> dict[str, float]:
+    """`updates` steps of `ETM.train_step` on windows [B, length] of the training episodes'
+    posteriors (`episode_posteriors`, frozen world model) -> the last step's metrics."""
+    keys = ("stoch", "logits", "context", "gate")
+    stream = concat_episodes(episodes)
+    for k in keys:
+        stream[k] = torch.cat([p[k] for p in posts]).numpy()
+    device = next(etm.parameters()).device
+    etm.train()
+    last: dict[str, float] = {}
+    for _ in range(updates):
+        win = sample_batch(stream, batch_size, length, rng, keys=KEYS + keys)
+        win = {k: v.to(device) for k, v in win.items()}
+        last = etm.train_step({k: win[k] for k in keys}, win, events_cfg)
+        if progress is not None:
+            progress(1)
+    return last
+
+
+def event_prediction(
+    wm: torch.nn.Module,
+    etm: torch.nn.Module,
+    held: Sequence[dict[str, np.ndarray]],
+    cfg,
+    events_ahead: int,
+) -> tuple[dict[str, Any], tuple[np.ndarray, np.ndarray]]:
+    """k-event errors of the ETM and the open-loop prior on held-out episodes -> (the
+    `event_prediction.compare` summary, the raw ETM and RSSM errors [N, K])."""
+    from s2hwm.analysis.event_prediction import NotAvailable, compare, errors_from_episodes
+
+    posts = episode_posteriors(wm, held)
+    actions = [wm.action_input(torch.as_tensor(ep["action"])) for ep in held]
+    was_training = wm.training
+    wm.eval()
+    etm.eval()
+    try:
+        errs = errors_from_episodes(wm, etm, posts, actions, cfg.events, events_ahead)
+    except NotAvailable as exc:
+        return {"error": str(exc)}, (np.zeros((0, events_ahead)), np.zeros((0, events_ahead)))
+    finally:
+        wm.train(was_training)
+    return compare(*errs), errs
+
+
 # ---- one seed ---------------------------------------------------------------------------------
 def study_seed(
     cfg,
@@ -450,10 +595,15 @@ def study_seed(
     settings: StudySettings,
     wm: torch.nn.Module | None = None,
     progress: Callable[[int], Any] | None = None,
+    etm: torch.nn.Module | None = None,
 ) -> tuple[dict[str, Any], list[dict[str, Any]]]:
     """One seed: collect, train a fresh context world model (or use `wm`, e.g. an agent's, and
-    skip collecting training episodes and training), evaluate on held-out episodes.
-    -> (measures, held-out episodes with "phase", "gate", "manager", "etm" for plots)."""
+    skip collecting training episodes and training), evaluate on held-out episodes; then, where
+    the method has an ETM, train one on the frozen world model (or use `etm`, the agent's) and
+    measure its k-event error against the open-loop prior.
+    -> (measures, held-out episodes with "phase", "gate", "manager", "etm" for plots). The
+    measures hold the raw errors [N, K] under "event_prediction_errors" (`write_outputs` saves
+    them); "event_prediction" is their `event_prediction.compare` summary."""
     from s2hwm import config as config_lib
     from s2hwm.training.envs import make_env
     from s2hwm.world_model.world_model import WorldModel
@@ -504,6 +654,33 @@ def study_seed(
             "train_s": train_s,
         }
     )
+    etm_updates = settings.updates if settings.etm_updates is None else settings.etm_updates
+    if etm is None and train_eps and etm_updates > 0 and cfg.etm.enabled:
+        t2 = time.perf_counter()
+        torch.manual_seed(seed)
+        etm = make_etm(cfg)
+        steps = sum(len(ep["action"]) for ep in train_eps)
+        # Windows long enough for two ETM segments of the longest length, as the data allows.
+        length = min(max(settings.batch_length, 2 * cfg.events.etm_max_len), steps)
+        posts = episode_posteriors(wm, train_eps)
+        row["final"].update(
+            train_etm(
+                etm,
+                posts,
+                train_eps,
+                cfg.events,
+                etm_updates,
+                settings.batch_size,
+                length,
+                rng,
+                progress,
+            )
+        )
+        row["etm_updates"], row["etm_train_s"] = etm_updates, time.perf_counter() - t2
+    if etm is not None:
+        row["event_prediction"], row["event_prediction_errors"] = event_prediction(
+            wm, etm, held, cfg, settings.events_ahead
+        )
     plots = []
     for g, p in zip(gates, phases):
         masks = boundary_masks(g, cfg.events)
@@ -513,11 +690,13 @@ def study_seed(
 
 def load_run_model(
     run_dir: str | Path, events_overrides: dict[str, Any] | None = None
-) -> tuple[Any, torch.nn.Module, dict[str, Any]]:
-    """A trained run's config, the agent's own world model and where it came from (`run`,
+) -> tuple[Any, torch.nn.Module, torch.nn.Module | None, dict[str, Any]]:
+    """A trained run's config, the agent's own world model and ETM (None without) and where it
+    came from (`run`,
     `method`, `checkpoint`, `env_steps`), from its latest checkpoint
     (`training.eval_run.load_agent`). `events_overrides` replace entries of the run's events
-    section (the acceptance rules). Judge it with `study_seed(cfg, cfg.seed, settings, wm=wm)`:
+    section (the acceptance rules). Judge it with
+    `study_seed(cfg, cfg.seed, settings, wm=wm, etm=etm)`:
     fresh oracle episodes of the run's env (randomize off) are the held-out set; its replay is
     not used, since replay rows carry no phase labels."""
     from s2hwm import config as config_lib
@@ -529,13 +708,31 @@ def load_run_model(
     wm = getattr(agent, "wm", None)
     if wm is None or not cfg.world_model.context:
         raise ValueError(f"run {str(run_dir)!r} ({cfg.method}) has no sparse-context world model")
+    etm = getattr(agent, "etm", None) if getattr(agent, "use_etm", False) else None
     meta = {
         "run": str(run_dir),
         "method": cfg.method,
         "checkpoint": str(path),
         "env_steps": int(data["counters"]["env_steps"]),
     }
-    return cfg, wm, meta
+    return cfg, wm, etm, meta
+
+
+def save_event_prediction(out: Path, errors: Sequence[tuple[int, tuple]], title: str) -> None:
+    """DIR/event_prediction.npz (etm_error, rssm_error [N, K] and seed [N], all seeds) and
+    DIR/event_prediction.png (`plot_event_prediction` of the pooled rows)."""
+    import io
+
+    from s2hwm.analysis.event_prediction import plot_event_prediction
+    from s2hwm.training.checkpoint import atomic_write_bytes
+
+    etm = np.concatenate([e[0] for _, e in errors])
+    rssm = np.concatenate([e[1] for _, e in errors])
+    seed = np.concatenate([np.full(len(e[0]), s) for s, e in errors])
+    buf = io.BytesIO()
+    np.savez(buf, etm_error=etm, rssm_error=rssm, seed=seed)
+    atomic_write_bytes(out / "event_prediction.npz", buf.getvalue())
+    plot_event_prediction(etm, rssm, out / "event_prediction.png", f"{title}, all seeds")
 
 
 def write_outputs(
@@ -553,6 +750,11 @@ def write_outputs(
 
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
+    errors = [(r["seed"], r.get("event_prediction_errors")) for r in rows]
+    rows = [{k: v for k, v in r.items() if k != "event_prediction_errors"} for r in rows]
+    errors = [(seed, e) for seed, e in errors if e is not None and len(e[0])]
+    if errors:
+        save_event_prediction(out, errors, info.get("title", "Event study"))
     mean = mean_over_seeds(rows)
     summary = jsonable({**info, "seeds": list(rows), "mean": mean, "headline": headline(mean)})
     (out / "summary.json").write_text(json.dumps(summary, indent=1) + "\n")

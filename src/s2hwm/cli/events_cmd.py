@@ -76,6 +76,13 @@ def register(subparsers) -> None:
     p.add_argument(
         "--updates", type=int, default=None, help="world-model updates (debug 2000, cpu 1000)"
     )
+    p.add_argument(
+        "--etm-updates",
+        type=int,
+        default=None,
+        help="ETM updates on the trained world model, for the k-event prediction errors "
+        "(default: --updates; 0: none)",
+    )
     p.add_argument("--eps", type=float, default=0.2, help="probability of a random action")
     p.add_argument("--batch-size", type=int, default=None, help="default train.batch_size")
     p.add_argument("--batch-length", type=int, default=None, help="default train.batch_length")
@@ -105,9 +112,16 @@ def _settings(args, cfg):
         batch_size=args.batch_size or cfg.train.batch_size,
         batch_length=args.batch_length or cfg.train.batch_length,
         window=args.window,
+        etm_updates=args.etm_updates,
     )
     settings.check()
     return settings
+
+
+def _etm_updates(settings, cfg) -> int:
+    if not cfg.etm.enabled:
+        return 0
+    return settings.updates if settings.etm_updates is None else settings.etm_updates
 
 
 def _threads(args, cfg) -> int:
@@ -127,8 +141,9 @@ def _command(args: argparse.Namespace) -> str:
     for flag in ("env", "obs", "setting", "seeds", "method", "preset", "episodes"):
         if getattr(args, flag) is not None:
             parts += [f"--{flag}", str(getattr(args, flag))]
-    if args.updates is not None:
-        parts += ["--updates", str(args.updates)]
+    for flag in ("updates", "etm_updates"):
+        if getattr(args, flag) is not None:
+            parts += [f"--{flag.replace('_', '-')}", str(getattr(args, flag))]
     defaults = {"eval_episodes": 20, "eps": 0.2, "window": 2, "batch_size": None}
     defaults.update({"batch_length": None, "threads": None})
     for key, default in defaults.items():
@@ -162,10 +177,10 @@ def run(args: argparse.Namespace) -> int:
         if bad:
             raise ValueError(f"--set {bad[0]}.*: with --run only events.* can be set")
         for run_dir in tqdm(args.run, desc="runs", file=sys.stderr, disable=args.quiet):
-            cfg, wm, meta = study.load_run_model(run_dir, overrides.get("events"))
+            cfg, wm, etm, meta = study.load_run_model(run_dir, overrides.get("events"))
             settings = _settings(args, cfg)
             info["threads"] = _threads(args, cfg)
-            row, eps = study.study_seed(cfg, cfg.seed, settings, wm=wm)
+            row, eps = study.study_seed(cfg, cfg.seed, settings, wm=wm, etm=etm)
             rows.append({**row, **meta})
             plots.append(eps)
         info.update({"title": f"Event study of {len(rows)} run(s)", "runs": args.run})
@@ -185,7 +200,7 @@ def run(args: argparse.Namespace) -> int:
         settings = _settings(args, cfg)
         info["threads"] = _threads(args, cfg)
         bar = tqdm(
-            total=settings.updates * len(seeds),
+            total=(settings.updates + _etm_updates(settings, cfg)) * len(seeds),
             desc="events",
             unit="update",
             file=sys.stderr,
@@ -216,7 +231,7 @@ def run(args: argparse.Namespace) -> int:
         )
     info["settings"] = dataclasses.asdict(settings)
     if args.run:  # no training: the runs' own world models
-        for key in ("episodes", "updates", "batch_size", "batch_length"):
+        for key in ("episodes", "updates", "etm_updates", "batch_size", "batch_length"):
             info["settings"].pop(key)
     info["wall_s"] = time.perf_counter() - t0
     summary = study.write_outputs(args.out, rows, plots, info, settings.window, args.plots)

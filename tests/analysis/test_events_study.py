@@ -179,6 +179,12 @@ def test_the_command_on_a_run_directory(tmp_path, capsys):
     assert row["seed"] == 2 and row["method"] == "s2hwm" and row["updates"] == 0
     assert row["manager_rate"] > 0.15  # the max gap set to 4: a boundary every 4 steps at least
     assert (out / "episodes_run0.png").exists()
+    # The run's own ETM predicts across events, and its bootstraps meet Monte-Carlo returns.
+    assert len(row["event_prediction"]["etm_norm"]) == 5
+    boot = row["bootstrap"]
+    assert boot["episodes"] == 3 and boot["steps"] > 3
+    assert set(boot) >= {"b_short", "b_event", "b_m"} and boot["b_m"]["mae"] >= 0
+    assert "B_event" in (out / "events.md").read_text()
     assert main([*args, "--out", str(out), "--set", "world_model.lambda_sparse=1"]) == 2
     assert "only events.*" in capsys.readouterr().err
 
@@ -307,3 +313,13 @@ def test_the_study_trains_an_etm_and_writes_its_errors(tmp_path):
     assert "event_prediction" not in no_etm[0]
     with pytest.raises(ValueError, match="etm_updates -1 < 0"):
         StudySettings(etm_updates=-1).check()
+
+
+def test_monte_carlo_returns_and_agreement():
+    from s2hwm.analysis.event_prediction import agreement, monte_carlo_returns
+
+    np.testing.assert_allclose(monte_carlo_returns(np.array([0.0, 0.0, 1.0]), 0.5), [0.25, 0.5, 1])
+    a = agreement(np.array([1.0, 2.0, 3.0]), np.array([2.0, 4.0, 6.0]))
+    assert a["corr"] == pytest.approx(1.0) and a["mae"] == pytest.approx(2.0)
+    assert a["bias"] == pytest.approx(-2.0)
+    assert np.isnan(agreement(np.ones(3), np.arange(3.0))["corr"])  # a constant prediction

@@ -292,3 +292,78 @@ def errors_from_checkpoint(
         Path(run_dir) / "eval" / f"event_prediction_{step}.npz", etm_error=etm, rssm_error=rssm
     )
     return etm, rssm
+
+
+# ---- the manager's bootstrap against Monte-Carlo returns ------------------------------------
+def monte_carlo_returns(reward: np.ndarray, gamma: float) -> np.ndarray:
+    """reward [L]: r[t], received on acting at step t -> G [L], G_t = sum_k gamma^k r[t + k]
+    up to the episode's end (the value V(s_t) estimates; truncated where the episode was)."""
+    out = np.zeros(len(reward), dtype=np.float64)
+    running = 0.0
+    for t in range(len(reward) - 1, -1, -1):
+        running = float(reward[t]) + gamma * running
+        out[t] = running
+    return out
+
+
+def agreement(pred: np.ndarray, target: np.ndarray) -> dict[str, float]:
+    """Pearson correlation (nan when either side is constant), mean absolute error and mean
+    error (bias) of predictions [N] against targets [N]."""
+    pred, target = np.asarray(pred, np.float64), np.asarray(target, np.float64)
+    if len(pred) < 2 or pred.std() == 0 or target.std() == 0:
+        corr = float("nan")
+    else:
+        corr = float(np.corrcoef(pred, target)[0, 1])
+    return {
+        "corr": corr,
+        "mae": float(np.abs(pred - target).mean()),
+        "bias": float((pred - target).mean()),
+    }
+
+
+@torch.no_grad()
+def bootstrap_vs_returns(agent, make_env, episodes: int, seed: int, gamma: float) -> dict:
+    """How well the manager's bootstraps predict the return (Eq. manager-bootstrap).
+
+    The agent plays `episodes` episodes in train mode (the policy that fills its replay; env i
+    from `make_env(i)`, reset with seed + i). At every step's posterior state it computes
+    B_short (the manager critic's value), B_event (K chained ETM steps, then the critic) and
+    their mix B_M exactly as its imagination does at the horizon (`agent.bootstrap`), and
+    compares each with the discounted Monte-Carlo return of the extrinsic reward from that
+    step (`monte_carlo_returns`, the manager critic's target). -> {"steps", "episodes",
+    "truncated" (episodes ended by the time limit, whose returns are cut short), and for
+    "b_short", "b_event" (absent without an ETM), "b_m": `agreement`}.
+    """
+    preds: dict[str, list] = {"b_short": [], "b_event": [], "b_m": []}
+    returns, truncated = [], 0
+    for ep in range(episodes):
+        env = make_env(ep)
+        try:
+            obs, _ = env.reset(seed=seed + ep)
+            state, latents, rewards, first, done = None, [], [], True, False
+            while not done:
+                action, state, _ = agent.policy(obs[None], np.array([first]), state, mode="train")
+                latents.append({k: v[0].float() for k, v in state["latent"].items()})
+                obs, r, term, trunc, _ = env.step(action[0])
+                rewards.append(float(r))
+                first, done = False, term or trunc
+            truncated += int(trunc and not term)
+        finally:
+            env.close()
+        post = {k: torch.stack([lat[k] for lat in latents]) for k in latents[0]}
+        traj = {"feat": agent.wm.feat(post)[None], "stoch": post["stoch"][None]}
+        if "context" in post:
+            traj["context"] = post["context"][None]
+        b_m, b_short, b_event = agent.bootstrap(traj)
+        preds["b_short"].append(b_short.float().cpu().numpy())
+        preds["b_m"].append(b_m.float().cpu().numpy())
+        if b_event is not None:
+            preds["b_event"].append(b_event.float().cpu().numpy())
+        returns.append(monte_carlo_returns(np.array(rewards), gamma))
+    target = np.concatenate(returns)
+    out: dict = {"steps": len(target), "episodes": episodes, "truncated": truncated}
+    out["return_mean"] = float(target.mean())
+    for name, values in preds.items():
+        if values:
+            out[name] = agreement(np.concatenate(values), target)
+    return out

@@ -418,7 +418,38 @@ def to_markdown(rows: Sequence[dict[str, Any]], mean: dict[str, Any], window: in
                     cells.append(f"{_f(t['recall'])} ({_f(t['chance'])}{n})")
             lines.append(f"| {r['seed']} | " + " | ".join(cells) + " |")
     lines += event_prediction_markdown(rows, mean)
+    lines += bootstrap_markdown(rows)
     return "\n".join(lines) + "\n"
+
+
+def bootstrap_markdown(rows: Sequence[dict[str, Any]]) -> list[str]:
+    """The bootstrap-vs-return table (rows with a "bootstrap" entry, i.e. `--run`), else []."""
+    rows = [r for r in rows if "bootstrap" in r]
+    if not rows:
+        return []
+    lines = [
+        "",
+        "Manager bootstraps at every step of the agent's own train-mode episodes against the "
+        "discounted Monte-Carlo return of the extrinsic reward from that step: Pearson "
+        "correlation, mean absolute error (bias).",
+        "",
+        "| run (seed) | B_short | B_event | B_M | mean return | steps | episodes (time-limited) |",
+        "|---|---|---|---|---|---|---|",
+    ]
+    for i, r in enumerate(rows):
+        b = r["bootstrap"]
+        cells = []
+        for name in ("b_short", "b_event", "b_m"):
+            a = b.get(name)
+            cells.append(
+                "-" if a is None else f"r={_f(a['corr'])}, {_f(a['mae'])} ({_f(a['bias'])})"
+            )
+        lines.append(
+            f"| {i} ({r['seed']}) | "
+            + " | ".join(cells)
+            + f" | {_f(b['return_mean'])} | {b['steps']} | {b['episodes']} ({b['truncated']}) |"
+        )
+    return lines
 
 
 def event_prediction_markdown(rows: Sequence[dict[str, Any]], mean: dict[str, Any]) -> list[str]:
@@ -596,6 +627,7 @@ def study_seed(
     wm: torch.nn.Module | None = None,
     progress: Callable[[int], Any] | None = None,
     etm: torch.nn.Module | None = None,
+    agent: Any = None,
 ) -> tuple[dict[str, Any], list[dict[str, Any]]]:
     """One seed: collect, train a fresh context world model (or use `wm`, e.g. an agent's, and
     skip collecting training episodes and training), evaluate on held-out episodes; then, where
@@ -603,7 +635,9 @@ def study_seed(
     measure its k-event error against the open-loop prior.
     -> (measures, held-out episodes with "phase", "gate", "manager", "etm" for plots). The
     measures hold the raw errors [N, K] under "event_prediction_errors" (`write_outputs` saves
-    them); "event_prediction" is their `event_prediction.compare` summary."""
+    them); "event_prediction" is their `event_prediction.compare` summary. With `agent` (a
+    trained hierarchical agent, whose `wm` and `etm` these are), "bootstrap" compares its
+    manager bootstraps with Monte-Carlo returns (`event_prediction.bootstrap_vs_returns`)."""
     from s2hwm import config as config_lib
     from s2hwm.training.envs import make_env
     from s2hwm.world_model.world_model import WorldModel
@@ -681,6 +715,19 @@ def study_seed(
         row["event_prediction"], row["event_prediction_errors"] = event_prediction(
             wm, etm, held, cfg, settings.events_ahead
         )
+    if agent is not None and hasattr(agent, "bootstrap"):
+        from s2hwm.analysis.event_prediction import bootstrap_vs_returns
+
+        def make(i: int):
+            return make_env(env_cfg, seed + i, randomize=False)
+
+        row["bootstrap"] = bootstrap_vs_returns(
+            agent,
+            make,
+            settings.eval_episodes,
+            10_000 * seed + HELD_OUT_OFFSET,
+            cfg.actor_critic.gamma,
+        )
     plots = []
     for g, p in zip(gates, phases):
         masks = boundary_masks(g, cfg.events)
@@ -690,13 +737,13 @@ def study_seed(
 
 def load_run_model(
     run_dir: str | Path, events_overrides: dict[str, Any] | None = None
-) -> tuple[Any, torch.nn.Module, torch.nn.Module | None, dict[str, Any]]:
-    """A trained run's config, the agent's own world model and ETM (None without) and where it
+) -> tuple[Any, Any, dict[str, Any]]:
+    """A trained run's config, its agent (with a sparse-context world model) and where it
     came from (`run`,
     `method`, `checkpoint`, `env_steps`), from its latest checkpoint
     (`training.eval_run.load_agent`). `events_overrides` replace entries of the run's events
     section (the acceptance rules). Judge it with
-    `study_seed(cfg, cfg.seed, settings, wm=wm, etm=etm)`:
+    `study_seed(cfg, cfg.seed, settings, wm=agent.wm, etm=agent.etm, agent=agent)`:
     fresh oracle episodes of the run's env (randomize off) are the held-out set; its replay is
     not used, since replay rows carry no phase labels."""
     from s2hwm import config as config_lib
@@ -708,14 +755,13 @@ def load_run_model(
     wm = getattr(agent, "wm", None)
     if wm is None or not cfg.world_model.context:
         raise ValueError(f"run {str(run_dir)!r} ({cfg.method}) has no sparse-context world model")
-    etm = getattr(agent, "etm", None) if getattr(agent, "use_etm", False) else None
     meta = {
         "run": str(run_dir),
         "method": cfg.method,
         "checkpoint": str(path),
         "env_steps": int(data["counters"]["env_steps"]),
     }
-    return cfg, wm, etm, meta
+    return cfg, agent, meta
 
 
 def save_event_prediction(out: Path, errors: Sequence[tuple[int, tuple]], title: str) -> None:

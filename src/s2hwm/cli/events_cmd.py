@@ -177,10 +177,11 @@ def run(args: argparse.Namespace) -> int:
         if bad:
             raise ValueError(f"--set {bad[0]}.*: with --run only events.* can be set")
         for run_dir in tqdm(args.run, desc="runs", file=sys.stderr, disable=args.quiet):
-            cfg, wm, etm, meta = study.load_run_model(run_dir, overrides.get("events"))
+            cfg, agent, meta = study.load_run_model(run_dir, overrides.get("events"))
             settings = _settings(args, cfg)
             info["threads"] = _threads(args, cfg)
-            row, eps = study.study_seed(cfg, cfg.seed, settings, wm=wm, etm=etm)
+            etm = agent.etm if getattr(agent, "use_etm", False) else None
+            row, eps = study.study_seed(cfg, cfg.seed, settings, wm=agent.wm, etm=etm, agent=agent)
             rows.append({**row, **meta})
             plots.append(eps)
         info.update({"title": f"Event study of {len(rows)} run(s)", "runs": args.run})

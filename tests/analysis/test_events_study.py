@@ -323,3 +323,38 @@ def test_monte_carlo_returns_and_agreement():
     assert a["corr"] == pytest.approx(1.0) and a["mae"] == pytest.approx(2.0)
     assert a["bias"] == pytest.approx(-2.0)
     assert np.isnan(agreement(np.ones(3), np.arange(3.0))["corr"])  # a constant prediction
+
+
+def test_a_killed_study_resumes_from_its_finished_seeds(tmp_path, capsys, monkeypatch):
+    from s2hwm.analysis import events_study
+
+    args = ["events", "--env", "key_door", "--episodes", "6", "--updates", "3", "--quiet"]
+    args += ["--eval-episodes", "2", "--set", "events.etm_max_len=3"]
+    fresh, resumed = tmp_path / "fresh", tmp_path / "resumed"
+    assert main([*args, "--seeds", "0,1", "--out", str(fresh)]) == 0
+    assert main([*args, "--seeds", "0", "--out", str(resumed)]) == 0  # stopped after seed 0
+    assert (resumed / "seeds" / "seed0.json").is_file()
+    calls = []
+    real = events_study.study_seed
+    monkeypatch.setattr(
+        events_study,
+        "study_seed",
+        lambda cfg, seed, *a, **k: calls.append(seed) or real(cfg, seed, *a, **k),
+    )
+    assert main([*args, "--seeds", "0,1", "--out", str(resumed)]) == 0
+    assert calls == [1]  # seed 0 was read back, not trained again
+    a = json.loads((fresh / "summary.json").read_text())
+    b = json.loads((resumed / "summary.json").read_text())
+    timing = ("collect_s", "train_s", "etm_train_s")
+    drop = lambda rows: [{k: v for k, v in r.items() if k not in timing} for r in rows]  # noqa: E731
+    assert drop(a["seeds"]) == drop(b["seeds"]) and a["mean"] == b["mean"]
+    assert (resumed / "episodes_seed0.png").is_file() and (
+        resumed / "event_prediction.npz"
+    ).is_file()
+    capsys.readouterr()
+    # Another study in the same folder is refused, naming the file.
+    assert (
+        main([*args[:-2], "--set", "events.etm_max_len=4", "--seeds", "0", "--out", str(resumed)])
+        == 2
+    )
+    assert "seed0.json holds seed 0 of a different study" in capsys.readouterr().err

@@ -735,6 +735,69 @@ def study_seed(
     return row, plots
 
 
+# ---- per-seed results (a killed study resumes) -----------------------------------------------
+def _seed_paths(out: Path, seed: int) -> tuple[Path, Path]:
+    return out / "seeds" / f"seed{seed}.json", out / "seeds" / f"seed{seed}.npz"
+
+
+def save_seed(
+    out: str | Path, key: dict[str, Any], row: dict[str, Any], plots: Sequence[dict[str, Any]]
+) -> None:
+    """OUT/seeds/seed<S>.json (the study's `key` and the seed's measures) and .npz (the raw
+    k-event errors and the plotted episodes), each written atomically."""
+    import io
+    import json
+
+    from s2hwm.training.checkpoint import atomic_write_bytes
+
+    js, npz = _seed_paths(Path(out), row["seed"])
+    js.parent.mkdir(parents=True, exist_ok=True)
+    arrays: dict[str, np.ndarray] = {}
+    errors = row.get("event_prediction_errors")
+    if errors is not None:
+        arrays["etm_error"], arrays["rssm_error"] = errors
+    for i, ep in enumerate(plots):
+        for name, value in ep.items():
+            arrays[f"plot{i}_{name}"] = np.asarray(value)
+    buf = io.BytesIO()
+    np.savez(buf, **arrays)
+    atomic_write_bytes(npz, buf.getvalue())
+    measures = {k: v for k, v in row.items() if k != "event_prediction_errors"}
+    text = json.dumps({"key": key, "row": measures}, default=lambda o: o.item())
+    atomic_write_bytes(js, text.encode())
+
+
+def load_seed(
+    out: str | Path, seed: int, key: dict[str, Any]
+) -> tuple[dict[str, Any], list[dict[str, Any]]] | None:
+    """A seed saved by `save_seed` under the same `key` -> (row, plots); None when absent.
+    ValueError when OUT holds that seed from a different study (another command or config)."""
+    import json
+
+    js, npz = _seed_paths(Path(out), seed)
+    if not (js.is_file() and npz.is_file()):
+        return None
+    saved = json.loads(js.read_text())
+    if saved["key"] != json.loads(json.dumps(key, default=lambda o: o.item())):
+        raise ValueError(
+            f"{js} holds seed {seed} of a different study (its config or settings differ); "
+            "use another --out, or delete OUT/seeds to start again"
+        )
+    row = saved["row"]
+    plots: dict[int, dict[str, Any]] = {}
+    with np.load(npz, allow_pickle=False) as data:
+        if "etm_error" in data:
+            row["event_prediction_errors"] = (data["etm_error"], data["rssm_error"])
+        for name in data.files:
+            if name.startswith("plot"):
+                i, field = name.removeprefix("plot").split("_", 1)
+                value = data[name]
+                plots.setdefault(int(i), {})[field] = (
+                    [str(x) for x in value] if field == "phase" else value
+                )
+    return row, [plots[i] for i in sorted(plots)]
+
+
 def load_run_model(
     run_dir: str | Path, events_overrides: dict[str, Any] | None = None
 ) -> tuple[Any, Any, dict[str, Any]]:

@@ -200,8 +200,9 @@ def run(args: argparse.Namespace) -> int:
             raise ValueError(f"method {method!r} has no sparse context (world_model.context)")
         settings = _settings(args, cfg)
         info["threads"] = _threads(args, cfg)
+        per_seed = settings.updates + _etm_updates(settings, cfg)
         bar = tqdm(
-            total=(settings.updates + _etm_updates(settings, cfg)) * len(seeds),
+            total=per_seed * len(seeds),
             desc="events",
             unit="update",
             file=sys.stderr,
@@ -211,9 +212,15 @@ def run(args: argparse.Namespace) -> int:
             for seed in seeds:
                 bar.set_postfix_str(f"seed {seed}")
                 cfg = make_config(method, preset, merge_overrides(over, {"seed": seed}))
-                row, eps = study.study_seed(cfg, seed, settings, progress=bar.update)
-                rows.append(row)
-                plots.append(eps)
+                key = {"config": to_dict(cfg), "settings": dataclasses.asdict(settings)}
+                done = study.load_seed(args.out, seed, key)
+                if done is None:
+                    done = study.study_seed(cfg, seed, settings, progress=bar.update)
+                    study.save_seed(args.out, key, *done)
+                else:
+                    bar.update(per_seed)
+                rows.append(done[0])
+                plots.append(done[1])
         finally:
             bar.close()
         name = args.env + (f" {cfg.env.obs}" if cfg.env.name == "peg_transfer" else "")

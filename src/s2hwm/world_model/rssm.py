@@ -131,6 +131,13 @@ class RSSM(nn.Module):
             parts.append(state["context"])
         return torch.cat(parts, -1)
 
+    def coarse_z(self, state: State) -> tuple[Tensor, Tensor]:
+        """The latent the coarse path reads: (z^c, its log-probs) with `coarse_latent`, else the
+        fine (z, log-probs). state [...] -> ([..., S*K], [..., S, K])"""
+        if self.coarse_latent:
+            return state["coarse_stoch"], state["coarse_logits"]
+        return state["stoch"], state["logits"]
+
     def _cat(self, *parts: Tensor | None) -> Tensor:
         """Concatenate the inputs that exist (the context is None without context)."""
         return torch.cat([p for p in parts if p is not None], -1)
@@ -238,7 +245,7 @@ class RSSM(nn.Module):
         """
         T, B = embed.shape[:2]
         state = start if start is not None else self.initial(B, embed.device)
-        z0 = state["coarse_stoch"] if self.coarse_latent else state["stoch"]
+        z0 = self.coarse_z(state)[0]
         embed_proj = self._project(embed)  # [T, B, H]: all steps in one product
         resets = is_first.any(1).tolist()  # one host read; steps without a reset skip the masks
         steps = []
@@ -252,7 +259,7 @@ class RSSM(nn.Module):
         prior = {"logits": self._dist(self.prior(self._cat(post["deter"], m)), False)[1]}
         if self.context:
             keep = (~is_first.bool()).float().unsqueeze(-1)
-            z = post["coarse_stoch"] if self.coarse_latent else post["stoch"]
+            z = self.coarse_z(post)[0]
             z_prev = torch.cat([z0.unsqueeze(0), z[:-1]], 0) * keep
             coarse = self.coarse(torch.cat([m, z_prev, prev_action], -1))
             prior["coarse_logits"] = self._dist(coarse, False)[1]

@@ -202,10 +202,9 @@ class WorldModel(nn.Module):
         metrics: dict[str, Tensor] = {}
         if cfg.context:
             c = cfg.coarse_scale
-            z = post["coarse_stoch"] if cfg.coarse_latent else post["stoch"]
+            z, coarse_post = self.rssm.coarse_z(post)
             first = z if cfg.coarse_input == "stoch" else embed.float()
             coarse_feat = torch.cat([first, post["context"]], -1)
-            coarse_post = post["coarse_logits"] if cfg.coarse_latent else post["logits"]
             ckl, cdyn, _ = kl_loss(coarse_post, prior["coarse_logits"], cfg)
             terms["coarse_kl"] = (ckl, c)
             target_r = reward

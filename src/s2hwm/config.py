@@ -77,6 +77,10 @@ class WorldModelConfig:
     # Context changes per replayed sequence that the sparsity loss does not charge (one change of
     # every context dim at one step counts 1; 0: every change is charged).
     sparse_free: float = 0.0
+    # What the sparsity loss charges: "gate" = each open context dim, 1 / context_size each
+    # (THICK), or "step" = each step with any open gate, 1 however many dims open (what the
+    # acceptance rules count as an event; with "gate" a one-dim change costs 1/16 of an event).
+    sparse_unit: str = "gate"
     # > 0: lambda_sparse is adapted by dual ascent so that the context-change rate (fraction of
     # replayed steps, episode starts excluded, with any open gate) stays near this target;
     # lambda_sparse is then only its initial value (as Director adapts its goal KL weight).
@@ -440,6 +444,7 @@ def _validate(cfg: Config) -> None:
         "world_model.norm": (cfg.world_model.norm, ("layer", "none")),
         "world_model.coarse_input": (cfg.world_model.coarse_input, ("stoch", "embed")),
         "world_model.posterior_input": (cfg.world_model.posterior_input, ("full", "context")),
+        "world_model.sparse_unit": (cfg.world_model.sparse_unit, ("gate", "step")),
         "world_model.gate_grad": (
             cfg.world_model.gate_grad,
             ("relu", "through", "through_candidate"),

@@ -72,6 +72,22 @@ def test_sparsity_free_changes_per_sequence():
     assert gg.grad[:, 0].abs().sum() == 0 and (gg.grad[:, 1] > 0).all()
 
 
+def test_sparsity_per_step_charges_an_event_once():
+    # g [T=2, B=1, M=4]: step 0 opens one dim, step 1 all four: per gate 5/8, per step 1.
+    g = torch.zeros(2, 1, 4)
+    g[0, 0, 1] = 1.0
+    g[1, 0] = 1.0
+    assert sparsity_loss(g).item() == pytest.approx(5 / 8)
+    assert sparsity_loss(g, unit="step").item() == pytest.approx(1.0)
+    assert sparsity_loss(g, free=1.0, unit="step").item() == pytest.approx(2 / 2)
+    gg = g.clone().requires_grad_(True)
+    sparsity_loss(gg, unit="step").backward()
+    assert gg.grad[0, 0].tolist() == [0.0, 0.5, 0.0, 0.0]  # the one open dim of step 0
+    assert gg.grad[1, 0].sum().item() == pytest.approx(0.5)  # one of step 1's tied dims
+    with pytest.raises(ValueError, match="'dims'"):
+        sparsity_loss(g, unit="dims")
+
+
 def test_dual_ascent_step_direction_size_and_clip():
     from s2hwm.world_model.losses import dual_ascent_log_weight
 

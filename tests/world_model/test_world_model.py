@@ -237,6 +237,18 @@ def test_sparse_free_changes_are_not_charged_in_the_loss():
         make_config("s2hwm", "debug", {"world_model": {"sparse_free": -0.5}})
 
 
+def test_sparse_unit_step_charges_the_loss_per_event():
+    """sparse_unit 'step': the sparsity term is lambda * (fraction of steps with an open gate)."""
+    b = batch(VEC)
+    torch.manual_seed(5)
+    wm = make("s2hwm_flat", VEC, sparse_warmup=0, sparse_unit="step", lambda_sparse=2.0)
+    post, _, metrics, _ = wm.loss(b)
+    expected = (post["gate"] > 0).any(-1).float().mean()
+    assert metrics["wm/sparsity_loss"].item() == pytest.approx(expected.item())
+    with pytest.raises(ConfigError, match="sparse_unit"):
+        make_config("s2hwm", "debug", {"world_model": {"sparse_unit": "dims"}})
+
+
 def test_bf16_autocast_close_to_fp32():
     wm = make("s2hwm_flat", IMG)
     b = batch(IMG)

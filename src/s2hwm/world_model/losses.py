@@ -58,16 +58,21 @@ def kl_loss(post_logp: Tensor, prior_logp: Tensor, cfg) -> tuple[Tensor, Tensor,
     return kl_dyn_rep(post_logp, prior_logp, cfg.free_bits, cfg.dyn_scale, cfg.rep_scale)
 
 
-def sparsity_loss(gate: Tensor, free: float = 0.0) -> Tensor:
+def sparsity_loss(gate: Tensor, free: float = 0.0, unit: str = "gate") -> Tensor:
     """L0 penalty on the gates g [T, B, M] (THICK; paper Eq. sparse-context-update). -> []
 
-    free = 0: mean(g) over everything. free > 0: per sequence, the summed mean(g) over dims
-    (a change of every dim at one step counts 1) is free up to `free`:
-    mean_B(max(sum_T mean_M g, free)) / T, so that many context changes per sequence cost nothing.
+    unit "gate": a step's cost is mean_M g (THICK: each open dim costs 1 / M); "step": a
+    step's cost is max_M g (a step with any open gate, what the acceptance rules count as an
+    event, costs 1 however many dims open; the gradient reaches the open dims through the max).
+    free = 0: the mean of the step costs. free > 0: per sequence, the summed step costs are
+    free up to `free`: mean_B(max(sum_T cost, free)) / T, so that many changes cost nothing.
     """
+    if unit not in ("gate", "step"):
+        raise ValueError(f"sparsity unit {unit!r}; allowed: 'gate', 'step'")
+    cost = gate.mean(-1) if unit == "gate" else gate.amax(-1)  # [T, B]
     if free <= 0:
-        return gate.mean()
-    per_seq = gate.mean(-1).sum(0).clamp(min=free)  # [B]
+        return cost.mean()
+    per_seq = cost.sum(0).clamp(min=free)  # [B]
     return per_seq.mean() / gate.shape[0]
 
 

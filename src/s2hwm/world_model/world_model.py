@@ -220,7 +220,7 @@ class WorldModel(nn.Module):
                 nll = self.heads["coarse_decoder"].nll(cflat, target).view(T, B)
                 terms[f"coarse_{recon}"] = (nll, c)
             gate = post["gate"]
-            metrics["wm/sparsity_loss"] = sparsity_loss(gate, cfg.sparse_free)
+            metrics["wm/sparsity_loss"] = sparsity_loss(gate, cfg.sparse_free, cfg.sparse_unit)
             metrics["wm/gate_open"] = (gate > 0).float().mean()
             metrics["wm/gate_any"] = (gate > 0).any(-1).float().mean()  # steps with an event
             changes = (gate.detach() > 0).any(-1)[~is_first]  # steps >= 1 of an episode

@@ -69,6 +69,8 @@ def sparsity_loss(gate: Tensor, free: float = 0.0, unit: str = "gate") -> Tensor
     """
     if unit not in ("gate", "step"):
         raise ValueError(f"sparsity unit {unit!r}; allowed: 'gate', 'step'")
+    if free <= 0 and unit == "gate":
+        return gate.mean()
     cost = gate.mean(-1) if unit == "gate" else gate.amax(-1)  # [T, B]
     if free <= 0:
         return cost.mean()

@@ -1,10 +1,10 @@
 """Learning test: S²-HWM (debug preset) on the two-stage KeyDoor task (envs/toy.py).
 
-Two claims on one trained agent (trained once per session, `trained` fixture); claim 1 is in
-the default suite (CI), claim 2 runs with `-m slow` (its docstring says why):
+Two claims on each trained agent (one run per seed, `trained` fixture; seed 0 in the default
+suite, seeds 1 and 2 with `-m slow`):
 1. the deterministic policy succeeds in >= 90% of evaluation episodes;
 2. accepted manager boundaries fall near the stage change (the key pickup) more often than
-   boundaries placed at random at the same rate.
+   boundaries placed at random at the same rate, by at least 0.3 (recall >= chance + 0.3).
 
 Task: KeyDoor with the key beyond the door (length 6, start 0, door 1, key 5) and the key flag
 hidden, so the way to the key passes the door without it and the stage is held only in memory.
@@ -12,13 +12,19 @@ Settings beyond the debug preset are in OVERRIDES, each with its reason; the con
 the method's default (config.CONTEXT_MODEL: the coarse path's own h-free latent, the coarse
 return target, the `through` gate gradient, the sparsity warmup; docs/design.md §2). Measured
 on this test's settings, one run per line (docs/paper_to_code.md, "Learning test settings"):
-- default context model: seed 0 success 1.00, manager boundaries at the pickup 1.00 vs
-  chance 0.61 (48 episodes); seed 1 success 0.00 (its train-mode episodes succeeded and then
-  fell back to 0.33), boundaries 1.00 vs 0.50 (46 episodes); seed 2 success 1.00, boundaries
-  1.00 vs 0.62 (48 episodes). Both claims on 2 of 3 seeds, the alignment on 3 of 3;
-- THICK's model with `gate_grad: through_candidate` (this test's previous setting), seed 0:
-  success 1.00, boundaries 0.02 vs chance 0.46; on the previous core, seeds 0-7, both claims
-  held on 4 of 8 seeds.
+- 2000 env steps (this test): seed 0 success 1.00, manager boundaries at the pickup 1.00 vs
+  chance 0.61 (48 episodes): both claims; seed 1 success 0.00, boundaries 1.00 vs 0.50 (46
+  episodes): claim 2 only (its training episodes reached 1.00 near 1200 steps, then 0.3-0.67;
+  its deterministic policy shuttles between cells 3 and 4 and never reaches the key); seed 2
+  success 1.00, 1.00 vs 0.62 (48 episodes): both claims. So `-m slow` fails on seed 1;
+- 3000 env steps: seed 0 success 1.00, 1.00 vs 0.62 (both claims); seed 1 success 1.00, 0.94
+  vs 0.60 (both: it had recovered); seed 2 success 0.00, no pickup in 48 train-mode episodes
+  (it solved the task near 1900 steps, then collapsed to shuttling between cells 0 and 1).
+  Every seed solves the task at some point; on one seed per budget the policy does not keep
+  it, so a longer budget moves the failure instead of removing it;
+- THICK's model with `gate_grad: through_candidate` (this test's earlier setting), seed 0:
+  success 1.00, boundaries 0.02 vs chance 0.46; seeds 0-7 on an earlier core: both claims on
+  4 of 8 seeds.
 A result that holds for some seeds only is a finding (docs/paper_to_code.md).
 
 Alignment measure (`s2hwm.analysis.alignment`, shared with `s2hwm report`): for an episode whose
@@ -147,13 +153,17 @@ OVERRIDES = {
 }
 
 
-@pytest.fixture(scope="module")
-def trained(tmp_path_factory):
-    """(config, trained agent, training seconds): one run shared by the tests below."""
-    torch.manual_seed(0)
-    cfg = make_config("s2hwm", "debug", OVERRIDES)
+SEEDS = [0, pytest.param(1, marks=pytest.mark.slow), pytest.param(2, marks=pytest.mark.slow)]
+
+
+@pytest.fixture(scope="module", params=SEEDS)
+def trained(request, tmp_path_factory):
+    """(config, trained agent, training seconds): one run per seed, shared by the tests below."""
+    seed = request.param
+    torch.manual_seed(seed)
+    cfg = make_config("s2hwm", "debug", {**OVERRIDES, "seed": seed})
     start = time.perf_counter()
-    trainer = Trainer(cfg, tmp_path_factory.mktemp("keydoor") / "run", progress=False)
+    trainer = Trainer(cfg, tmp_path_factory.mktemp(f"keydoor{seed}") / "run", progress=False)
     trainer.run()
     return cfg, trainer.agent, time.perf_counter() - start
 
@@ -162,8 +172,10 @@ def test_s2hwm_solves_keydoor(trained):
     cfg, agent, train_s = trained
     evals = _rollouts(agent, ENV_ID, 16, 1_000_000, mode="eval")
     success = float(np.mean([s for _, _, s, _ in evals]))
-    print(f"train {train_s:.0f}s, eval success {success:.2f}")
-    assert success >= 0.9, f"eval success {success:.2f} < 0.90 after {train_s:.0f}s"
+    print(f"seed {cfg.seed}: train {train_s:.0f}s, eval success {success:.2f}")
+    assert success >= 0.9, (
+        f"seed {cfg.seed}: eval success {success:.2f} < 0.90 after {train_s:.0f}s"
+    )
 
 
 def etm_boundaries(gates, ev) -> np.ndarray:
@@ -174,13 +186,9 @@ def etm_boundaries(gates, ev) -> np.ndarray:
     return accept_etm(g, first, ev.etm_threshold, ev.etm_max_len)[0].numpy()
 
 
-@pytest.mark.slow
 def test_s2hwm_event_boundaries_align_with_the_stage_change(trained):
-    """Claim 2, with `-m slow` (`python -m pytest -m slow tests/learning/test_keydoor.py`).
-    At the default context model it held on seeds 0-2 (1.00 vs chance 0.50-0.62, module
-    docstring); with THICK's model it held on about half of the seeds and flipped with float
-    rounding on one (0.94 vs 0.61, then 0.02 vs 0.46). It stays out of the default suite
-    until it is measured on more seeds."""
+    """Claim 2: on the agent's own train-mode episodes (the policy that fills its replay), the
+    manager's accepted boundaries hit the key pickup at least 0.3 more often than chance."""
     cfg, agent, train_s = trained
     rollouts = _rollouts(agent, ENV_ID, 48, 2_000_000, mode="train")
     manager = boundary_alignment([(p, b) for p, b, _, _ in rollouts], WINDOW)
@@ -189,9 +197,11 @@ def test_s2hwm_event_boundaries_align_with_the_stage_change(trained):
     etm_hit, etm_chance = etm.hit, etm.chance
     open_frac = float(np.mean([g.mean() for *_, g in rollouts]))
     print(
-        f"train {train_s:.0f}s, gate open {open_frac:.3f}; manager boundary within +/-{WINDOW} "
-        f"of the key pickup: {hit:.2f} vs chance {chance:.2f} over {n} episodes; ETM boundary: "
-        f"{etm_hit:.2f} vs chance {etm_chance:.2f}"
+        f"seed {cfg.seed}: train {train_s:.0f}s, gate open {open_frac:.3f}; manager boundary "
+        f"within +/-{WINDOW} of the key pickup: {hit:.2f} vs chance {chance:.2f} over {n} "
+        f"episodes; ETM boundary: {etm_hit:.2f} vs chance {etm_chance:.2f}"
     )
-    assert n >= 10, f"only {n} rollouts picked up the key"
-    assert hit > chance, f"boundary hit rate {hit:.2f} not above chance {chance:.2f}"
+    assert n >= 10, f"seed {cfg.seed}: only {n} rollouts picked up the key"
+    assert hit >= chance + 0.3, (
+        f"seed {cfg.seed}: boundary hit rate {hit:.2f} < chance {chance:.2f} + 0.3"
+    )

@@ -207,15 +207,15 @@ def _tiny_models():
     import gymnasium as gym
     import torch
 
-    from s2hwm.analysis.events_study import make_etm
     from s2hwm.config import make_config
+    from s2hwm.events.etm import build_etm
     from s2hwm.world_model.world_model import WorldModel
 
     cfg = make_config("s2hwm", "debug", {"env": {"name": "key_door"}})
     torch.manual_seed(0)
     obs = gym.spaces.Box(-1, 1, (4,), np.float32)
     wm = WorldModel(cfg.world_model, obs, gym.spaces.Discrete(3)).eval()
-    return cfg, wm, make_etm(cfg).eval()
+    return cfg, wm, build_etm(cfg).eval()
 
 
 def _posterior(wm, length, open_steps):

@@ -42,7 +42,7 @@ from s2hwm.agents.manager_returns import (
 from s2hwm.agents.returns import ReturnNormalizer, discount_weights
 from s2hwm.config import ActorCriticConfig, Config, WorldModelConfig
 from s2hwm.events.acceptance import ManagerSchedule
-from s2hwm.events.etm import ETM
+from s2hwm.events.etm import build_etm
 from s2hwm.events.segments import next_boundary_index
 from s2hwm.nets.distributions import (
     BoundedNormal,
@@ -189,15 +189,7 @@ class HierarchicalAgent(Agent):
         self.schedule = ManagerSchedule(cfg.events)
         self.use_etm = cfg.etm.enabled and wm_cfg.context
         if self.use_etm:
-            self.etm = ETM(
-                cfg.etm,
-                stoch=wm_cfg.stoch,
-                classes=wm_cfg.classes,
-                context_size=wm_cfg.context_size,
-                max_len=cfg.events.etm_max_len,
-                reward_bins=wm_cfg.bins,
-                unimix=wm_cfg.unimix,
-            )
+            self.etm = build_etm(cfg)
         self.to(self.device)
         actor_params = list(self.manager.parameters()) + list(self.worker.parameters())
         critic_params = [p for c in self.critics for p in c.net.parameters()]

@@ -28,6 +28,7 @@ windows from generators seeded with s.
 
 from __future__ import annotations
 
+import contextlib
 import math
 import time
 from collections.abc import Callable, Sequence
@@ -40,6 +41,7 @@ import numpy as np
 import torch
 
 from s2hwm.analysis.alignment import boundary_alignment, boundary_precision, transition_alignment
+from s2hwm.events.etm import build_etm
 
 KEYS = ("obs", "action", "reward", "is_first", "is_terminal")
 HELD_OUT_OFFSET = 5_000  # reset seeds of held-out episodes: 10_000 seed + 5_000 + i
@@ -190,22 +192,31 @@ def train_world_model(
 
 
 # ---- 3. gates ---------------------------------------------------------------------------------
+@contextlib.contextmanager
+def eval_mode(*modules: torch.nn.Module):
+    """Modules in eval mode (no gate noise) inside the block, their own modes restored after."""
+    modes = [m.training for m in modules]
+    for m in modules:
+        m.eval()
+    try:
+        yield
+    finally:
+        for m, mode in zip(modules, modes):
+            m.train(mode)
+
+
 @torch.no_grad()
 def episode_gates(wm: torch.nn.Module, episodes: Sequence[dict[str, np.ndarray]]) -> list:
     """Posterior gates of each episode (eval mode, one sequence from its start) -> [L, M] each."""
-    was_training = wm.training
-    wm.eval()
     device = next(wm.parameters()).device
     out = []
-    try:
+    with eval_mode(wm):
         for ep in episodes:
             batch = {k: torch.as_tensor(ep[k])[None].to(device) for k in KEYS}
             post, *_ = wm.loss(batch)
             if "gate" not in post:
                 raise ValueError("the world model has no sparse context (world_model.context)")
             out.append(post["gate"][0].float().cpu().numpy())
-    finally:
-        wm.train(was_training)
     return out
 
 
@@ -213,19 +224,15 @@ def episode_gates(wm: torch.nn.Module, episodes: Sequence[dict[str, np.ndarray]]
 def episode_posteriors(wm: torch.nn.Module, episodes: Sequence[dict[str, np.ndarray]]) -> list:
     """Posterior states of each episode, the mode of every latent (no sampling), eval mode,
     one sequence from its start -> dicts of CPU tensors [L, ...] (the RSSM state keys)."""
-    was_training = wm.training
-    wm.eval()
     device = next(wm.parameters()).device
     out = []
-    try:
+    with eval_mode(wm):
         for ep in episodes:
             obs = torch.as_tensor(ep["obs"])[:, None].to(device)  # time-major [L, 1, ...]
             is_first = torch.as_tensor(ep["is_first"])[:, None].to(device)
             prev = wm.prev_actions(torch.as_tensor(ep["action"])[:, None].to(device), is_first)
             post, _ = wm.rssm.observe(wm.embed(obs), prev, is_first, sample=False)
             out.append({k: v[:, 0].float().cpu() for k, v in post.items()})
-    finally:
-        wm.train(was_training)
     return out
 
 
@@ -549,22 +556,6 @@ def plot_episodes(
 
 
 # ---- 5. event prediction ----------------------------------------------------------------------
-def make_etm(cfg) -> torch.nn.Module:
-    """A fresh ETM for the config's world model and events section (as the hierarchy builds it)."""
-    from s2hwm.events.etm import ETM
-
-    w = cfg.world_model
-    return ETM(
-        cfg.etm,
-        stoch=w.stoch,
-        classes=w.classes,
-        context_size=w.context_size,
-        max_len=cfg.events.etm_max_len,
-        reward_bins=w.bins,
-        unimix=w.unimix,
-    ).to(cfg.train.device)
-
-
 def train_etm(
     etm: torch.nn.Module,
     posts: Sequence[dict[str, torch.Tensor]],
@@ -607,15 +598,11 @@ def event_prediction(
 
     posts = episode_posteriors(wm, held)
     actions = [wm.action_input(torch.as_tensor(ep["action"])) for ep in held]
-    was_training = wm.training
-    wm.eval()
-    etm.eval()
     try:
-        errs = errors_from_episodes(wm, etm, posts, actions, cfg.events, events_ahead)
+        with eval_mode(wm, etm):
+            errs = errors_from_episodes(wm, etm, posts, actions, cfg.events, events_ahead)
     except NotAvailable as exc:
         return {"error": str(exc)}, (np.zeros((0, events_ahead)), np.zeros((0, events_ahead)))
-    finally:
-        wm.train(was_training)
     return compare(*errs), errs
 
 
@@ -692,7 +679,7 @@ def study_seed(
     if etm is None and train_eps and etm_updates > 0 and cfg.etm.enabled:
         t2 = time.perf_counter()
         torch.manual_seed(seed)
-        etm = make_etm(cfg)
+        etm = build_etm(cfg).to(cfg.train.device)
         steps = sum(len(ep["action"]) for ep in train_eps)
         # Windows long enough for two ETM segments of the longest length, as the data allows.
         length = min(max(settings.batch_length, 2 * cfg.events.etm_max_len), steps)

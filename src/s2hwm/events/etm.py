@@ -210,3 +210,18 @@ class ETM(nn.Module):
         metrics["etm/loss"] = float(loss.detach())
         metrics.update({k: float(v.detach()) for k, v in parts.items()})
         return metrics
+
+
+def build_etm(cfg) -> ETM:
+    """The ETM of a full config (its `etm` section, the world model's latent and context sizes,
+    `events.etm_max_len`), as the hierarchy and the event study build it."""
+    w = cfg.world_model
+    return ETM(
+        cfg.etm,
+        stoch=w.stoch,
+        classes=w.classes,
+        context_size=w.context_size,
+        max_len=cfg.events.etm_max_len,
+        reward_bins=w.bins,
+        unimix=w.unimix,
+    )

@@ -83,7 +83,8 @@ class WorldModelConfig:
     sparse_unit: str = "gate"
     # > 0: lambda_sparse is adapted by dual ascent so that the context-change rate (fraction of
     # replayed steps, episode starts excluded, with any open gate) stays near this target;
-    # lambda_sparse is then only its initial value (as Director adapts its goal KL weight).
+    # lambda_sparse is then only its initial value (as Director adapts its goal KL weight);
+    # the ascent starts after `sparse_warmup`.
     # 0: a fixed lambda_sparse (THICK).
     target_change_rate: float = 0.0
     # Step of the dual ascent on log(lambda_sparse) per update, scaled by the relative error

@@ -300,5 +300,12 @@ def test_world_model_dual_ascent_moves_lambda_towards_the_target():
     wm.loss(b)
     assert float(wm.log_lambda_sparse.exp()) == lam
     assert "log_lambda_sparse" not in make("s2hwm_flat", VEC).state_dict()
+    # With a warmup, lambda stays at its initial value until the ramp is done, then moves.
+    wm = make("s2hwm_flat", VEC, target_change_rate=0.05, lambda_sparse=1.0, sparse_warmup=3)
+    for _ in range(3):
+        wm.loss(b)
+    assert float(wm.log_lambda_sparse.exp()) == 1.0
+    wm.loss(b)
+    assert float(wm.log_lambda_sparse.exp()) > 1.0
     with pytest.raises(ConfigError, match="target_change_rate"):
         make_config("s2hwm", "debug", {"world_model": {"target_change_rate": 1.5}})

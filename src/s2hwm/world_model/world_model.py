@@ -144,8 +144,9 @@ class WorldModel(nn.Module):
         return done
 
     def sparse_weight(self, calls: int) -> float | Tensor:
-        """lambda_sparse after `calls` training calls: ramped linearly over `sparse_warmup`,
-        times the dual-ascent factor where `target_change_rate` > 0."""
+        """lambda_sparse after `calls` training calls: ramped linearly over `sparse_warmup`;
+        where `target_change_rate` > 0 the ramp scales the dual-ascent weight, which moves only
+        after the ramp."""
         cfg = self.cfg
         if cfg.target_change_rate > 0:
             base = self.log_lambda_sparse.exp()
@@ -234,7 +235,9 @@ class WorldModel(nn.Module):
             weight = self.sparse_weight(calls)
             total = total + weight * metrics["wm/sparsity_loss"]
             metrics["wm/lambda_sparse"] = torch.as_tensor(weight, dtype=torch.float32)
-            if cfg.target_change_rate > 0 and self.training:
+            if cfg.target_change_rate > 0 and self.training and calls >= cfg.sparse_warmup:
+                # Dual ascent starts once the ramp is done: during it the rate is high by
+                # design, and log(lambda) would grow without bound under a small weight.
                 self.log_lambda_sparse.copy_(
                     dual_ascent_log_weight(
                         self.log_lambda_sparse, rate, cfg.target_change_rate, cfg.sparse_dual_lr

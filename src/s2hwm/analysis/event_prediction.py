@@ -20,6 +20,7 @@ import numpy as np  # noqa: E402
 import torch  # noqa: E402
 
 from s2hwm.analysis.episodes import field  # noqa: E402
+from s2hwm.world_model.losses import discounted_returns  # noqa: E402
 
 
 class NotAvailable(RuntimeError):
@@ -297,13 +298,11 @@ def errors_from_checkpoint(
 # ---- the manager's bootstrap against Monte-Carlo returns ------------------------------------
 def monte_carlo_returns(reward: np.ndarray, gamma: float) -> np.ndarray:
     """reward [L]: r[t], received on acting at step t -> G [L], G_t = sum_k gamma^k r[t + k]
-    up to the episode's end (the value V(s_t) estimates; truncated where the episode was)."""
-    out = np.zeros(len(reward), dtype=np.float64)
-    running = 0.0
-    for t in range(len(reward) - 1, -1, -1):
-        running = float(reward[t]) + gamma * running
-        out[t] = running
-    return out
+    up to the episode's end (the value V(s_t) estimates; truncated where the episode was).
+    One episode through `losses.discounted_returns` (no terminal or reset inside it)."""
+    r = torch.as_tensor(np.asarray(reward, np.float64))[:, None]
+    keep = torch.ones_like(r)
+    return discounted_returns(r, keep, torch.zeros_like(r, dtype=torch.bool), gamma)[:, 0].numpy()
 
 
 def agreement(pred: np.ndarray, target: np.ndarray) -> dict[str, float]:

@@ -109,6 +109,11 @@ class WorldModelConfig:
     # imagination, so it holds only what the observation shows plus m, while the fine model
     # keeps DreamerV3's posterior (docs/design.md §2). False: the coarse path reads z (THICK).
     coarse_latent: bool = False
+    # Whether the coarse prior reads a_{t-1}: True = p_c(z^c_t | m_t, z^c_{t-1}, a_{t-1}) (THICK);
+    # False = p_c(z^c_t | m_t, z^c_{t-1}), so what the actions do to the coarse path must be
+    # written into m by the context cell (which reads a_{t-1}): m then holds the current
+    # behaviour and changes where it changes, also in a task whose observation is Markov.
+    coarse_action: bool = True
     # Target of the coarse reward head: 0 = the reward r_t (THICK); in (0, 1) = the discounted
     # return sum_k coarse_return^k r_{t+k} within the replayed sequence, so that the coarse
     # model needs the stage on every step between an event and the reward it leads to, not only

@@ -143,6 +143,25 @@ def test_coarse_latent_keeps_h_out_of_the_coarse_path():
     assert not hasattr(make("s2hwm_flat", VEC, coarse_latent=False).rssm, "cpost_in")
 
 
+def test_coarse_action_false_keeps_the_action_out_of_the_coarse_prior():
+    """coarse_action=False: p_c(z^c_t | m_t, z^c_{t-1}) does not read a_{t-1}, so an action
+    reaches the coarse prior only through m (the context cell still reads it)."""
+    wm = make("s2hwm_flat", VEC, coarse_latent=True, coarse_action=False).eval()
+    rssm = wm.rssm
+    assert rssm.coarse.net[0].in_features == rssm.msize + rssm.zsize
+    m, z = torch.randn(2, rssm.msize), torch.eye(rssm.zsize)[:2]
+    a = rssm._coarse_prior(m, z, torch.zeros(2, 4))
+    assert torch.equal(a, rssm._coarse_prior(m, z, torch.ones(2, 4)))
+    prev = wm.initial(2)
+    s0 = rssm.img_step(dict(prev), torch.zeros(2, 4), sample=False)
+    s1 = rssm.img_step(dict(prev), torch.ones(2, 4), sample=False)
+    assert not torch.equal(s0["context"], s1["context"])
+    with_action = make("s2hwm_flat", VEC, coarse_latent=True).rssm
+    assert with_action.coarse.net[0].in_features == rssm.msize + rssm.zsize + 4
+    wm.train()
+    wm.loss(batch(VEC))[3].backward()
+
+
 def test_coarse_return_is_the_coarse_reward_target():
     """coarse_return=d: the coarse reward head is trained on the discounted return; 0: reward."""
     b = batch(VEC)

@@ -83,7 +83,9 @@ class RSSM(nn.Module):
         self.coarse_latent = self.context and cfg.coarse_latent
         if self.context:
             self.ctx = linear(H + M, 2 * M)  # [..., :M] -> m~, [..., M:] -> rho
-            self.coarse = MLP(M + Z + A, H, 1, out=Z, act=cfg.act, norm_kind=cfg.norm)
+            self.coarse_action = cfg.coarse_action
+            coarse_in = M + Z + (A if cfg.coarse_action else 0)
+            self.coarse = MLP(coarse_in, H, 1, out=Z, act=cfg.act, norm_kind=cfg.norm)
         if self.coarse_latent:
             # The coarse path's own latent z^c: posterior q_c(z^c_t | m_t, e_t) (no h), prior
             # p_c (self.coarse) in imagination; the context cell reads [z^c_{t-1}, a_{t-1}].
@@ -163,6 +165,12 @@ class RSSM(nn.Module):
         state["stoch"], state["logits"] = self._dist(self.post_out(pre), sample)
         return state
 
+    def _coarse_prior(self, m: Tensor, z_prev: Tensor, prev_action: Tensor) -> Tensor:
+        """Raw logits of p_c(z^c_t | m_t, z^c_{t-1}[, a_{t-1}]). [..., M], [..., Z], [..., A]
+        -> [..., Z]"""
+        action = prev_action if self.coarse_action else None
+        return self.coarse(self._cat(m, z_prev, action))
+
     def _core(self, prev: State, action: Tensor) -> State:
         """Deterministic part of a step: h_t and the context. prev: state [N], action [N, A]"""
         x = self.img_in(torch.cat([prev["stoch"], action], -1))
@@ -191,7 +199,7 @@ class RSSM(nn.Module):
         raw = self.prior(self._cat(state["deter"], state.get("context")))
         state["stoch"], state["logits"] = self._dist(raw, sample)
         if self.coarse_latent:
-            craw = self.coarse(torch.cat([state["context"], prev["coarse_stoch"], prev_action], -1))
+            craw = self._coarse_prior(state["context"], prev["coarse_stoch"], prev_action)
             state["coarse_stoch"], state["coarse_logits"] = self._dist(craw, sample)
         return state
 
@@ -261,7 +269,7 @@ class RSSM(nn.Module):
             keep = (~is_first.bool()).float().unsqueeze(-1)
             z = self.coarse_z(post)[0]
             z_prev = torch.cat([z0.unsqueeze(0), z[:-1]], 0) * keep
-            coarse = self.coarse(torch.cat([m, z_prev, prev_action], -1))
+            coarse = self._coarse_prior(m, z_prev, prev_action)
             prior["coarse_logits"] = self._dist(coarse, False)[1]
         return post, prior
 

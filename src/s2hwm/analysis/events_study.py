@@ -169,7 +169,8 @@ def train_world_model(
     progress: Callable[[int], Any] | None = None,
 ) -> dict[str, float]:
     """`updates` Adam steps on `wm.loss` (the caller seeds torch). -> the last update's metrics
-    (loss, kl, gate_open), as floats."""
+    (loss, kl, gate_open, gate_any, and the training-mode change_rate and lambda_sparse, which
+    show gates opened only by the gate noise), as floats."""
     stream = concat_episodes(episodes)
     device = next(wm.parameters()).device
     opt = torch.optim.Adam(wm.parameters(), lr=wm_cfg.lr, eps=wm_cfg.eps)
@@ -185,7 +186,7 @@ def train_world_model(
         if progress is not None:
             progress(1)
         last = {"loss": float(loss.detach())}
-        for k in ("wm/kl", "wm/gate_open", "wm/gate_any"):
+        for k in ("wm/kl", "wm/gate_open", "wm/gate_any", "wm/change_rate", "wm/lambda_sparse"):
             if k in metrics:
                 last[k.removeprefix("wm/")] = float(metrics[k])
     return last

@@ -16,6 +16,7 @@ from s2hwm.agents.base import Agent, adam, compile_networks
 from s2hwm.agents.flat import FlatActorCritic
 from s2hwm.agents.hierarchy import HierarchicalAgent
 from s2hwm.config import Config
+from s2hwm.nets.layers import eval_mode
 
 
 def make_agent(cfg: Config, obs_space: gym.Space, act_space: gym.Space) -> Agent:
@@ -60,17 +61,14 @@ class DreamerAgent(Agent):
         """
         if mode not in ("train", "eval"):
             raise ValueError(f"mode must be 'train' or 'eval', got {mode!r}")
-        was_training = self.training
-        self.eval()  # no gate noise while acting
         obs_t, first = self.obs_to_device(obs, is_first)
         if state is None:
             state = self.initial_state(obs_t.shape[0])
         sample = mode == "train"
-        with self.autocast():
+        with eval_mode(self), self.autocast():  # no gate noise while acting
             embed = self.wm.embed(obs_t)
             latent = self.wm.obs_step(state["latent"], state["action"], embed, first, sample)
             action = self.ac.actor.act(self.wm.feat(latent), sample=sample).float()
-        self.train(was_training)
         extras = {}
         if "gate" in latent:
             extras["gate"] = latent["gate"].float().cpu().numpy()

@@ -54,7 +54,7 @@ from s2hwm.nets.distributions import (
     straight_through,
     unimix_probs,
 )
-from s2hwm.nets.layers import MLP
+from s2hwm.nets.layers import MLP, eval_mode
 from s2hwm.world_model.heads import ScalarHead
 
 State = dict[str, Tensor]
@@ -254,9 +254,8 @@ class HierarchicalAgent(Agent):
             state = self.initial_state(len(is_first))
         obs_t, first = self.obs_to_device(obs, is_first)
         explore = mode == "train"
-        was_training = self.training
-        self.eval()  # gate noise is a training regulariser of the model, not of acting
-        with self.autocast():
+        # Gate noise is a training regulariser of the model, not of acting.
+        with eval_mode(self), self.autocast():
             embed = self.wm.embed(obs_t)
             latent = self.wm.obs_step(state["latent"], state["action"], embed, first, explore)
             gate = self._gate(latent)
@@ -273,7 +272,6 @@ class HierarchicalAgent(Agent):
                 action = F.one_hot(action.argmax(-1), self.action_size).float()
             else:
                 action = action.clamp(-1, 1)
-        self.train(was_training)
         new_state = {
             "latent": latent,
             "action": action,

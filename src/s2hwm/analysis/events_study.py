@@ -28,7 +28,6 @@ windows from generators seeded with s.
 
 from __future__ import annotations
 
-import contextlib
 import math
 import time
 from collections.abc import Callable, Sequence
@@ -42,6 +41,7 @@ import torch
 
 from s2hwm.analysis.alignment import boundary_alignment, boundary_precision, transition_alignment
 from s2hwm.events.etm import build_etm
+from s2hwm.nets.layers import eval_mode
 
 KEYS = ("obs", "action", "reward", "is_first", "is_terminal")
 HELD_OUT_OFFSET = 5_000  # reset seeds of held-out episodes: 10_000 seed + 5_000 + i
@@ -193,19 +193,6 @@ def train_world_model(
 
 
 # ---- 3. gates ---------------------------------------------------------------------------------
-@contextlib.contextmanager
-def eval_mode(*modules: torch.nn.Module):
-    """Modules in eval mode (no gate noise) inside the block, their own modes restored after."""
-    modes = [m.training for m in modules]
-    for m in modules:
-        m.eval()
-    try:
-        yield
-    finally:
-        for m, mode in zip(modules, modes):
-            m.train(mode)
-
-
 @torch.no_grad()
 def episode_gates(wm: torch.nn.Module, episodes: Sequence[dict[str, np.ndarray]]) -> list:
     """Posterior gates of each episode (eval mode, one sequence from its start) -> [L, M] each."""

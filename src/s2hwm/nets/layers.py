@@ -8,12 +8,26 @@ under bf16 autocast activations stay bf16 between matmuls (DreamerV3's bf16 comp
 
 from __future__ import annotations
 
+import contextlib
 import math
 
 import torch
 from torch import Tensor, nn
 
 NORM_EPS = 1e-3  # DreamerV3's LayerNorm epsilon
+
+
+@contextlib.contextmanager
+def eval_mode(*modules: nn.Module):
+    """Modules in eval mode (no gate noise) inside the block, their own modes restored after."""
+    modes = [m.training for m in modules]
+    for m in modules:
+        m.eval()
+    try:
+        yield
+    finally:
+        for m, mode in zip(modules, modes):
+            m.train(mode)
 
 
 def activation(name: str) -> nn.Module:

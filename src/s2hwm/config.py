@@ -153,7 +153,8 @@ class EventsConfig:
     # Acceptance rules on event evidence g (docs/design.md §3).
     manager_threshold: float = 1.0  # sum_i g_{t,i} needed to accept a manager update
     manager_min_gap: int = 4
-    manager_max_gap: int = 32
+    # The longest a goal is held when no gate opens (Director's K = 8; docs/design.md §3).
+    manager_max_gap: int = 8
     fixed_k: int = 0  # > 0: manager every K steps, ignoring g (w/o Event-Gated Updates, K = 15)
     etm_threshold: float = 1.0
     etm_max_len: int = 32
@@ -179,12 +180,20 @@ class HierarchyConfig:
     codes: int = 64  # codebook size
     goal_units: int = 512
     goal_kl_target: float = 3.0  # nats, beta adapted to hold it
+    # Which replayed states train the goal autoencoder: "boundaries" (h at accepted manager
+    # boundaries: what a segment reaches) or "all" (every replayed posterior state, Director).
+    goal_states: str = "all"
     horizon: int = 16  # imagination horizon with the hierarchy (Director)
     worker_goal_weight: float = 1.0
-    worker_extr_weight: float = 0.0
+    worker_extr_weight: float = 1.0  # ours (Director: 0); docs/design.md §5
     manager_extr_weight: float = 1.0
     manager_expl_weight: float = 0.1
-    manager_entropy: float = 1e-3
+    manager_entropy: float = 1e-3  # the manager's entropy bonus scale (its start if adapted)
+    # Normalised entropy (0 deterministic, 1 broadest) each policy is held at by adapting its
+    # bonus scale (Director: 0.5 for both; agents/entropy.py). 0: a fixed scale, the worker's
+    # actor_critic.entropy and the manager's manager_entropy.
+    worker_entropy_target: float = 0.5
+    manager_entropy_target: float = 0.5
     # Goal and exploration returns ignore episode ends (ours: with a dense positive bonus cut
     # at termination, the worker learned to avoid finishing KeyDoor; see docs/paper_to_code.md).
     intrinsic_through_terminals: bool = True
@@ -457,6 +466,7 @@ def _validate(cfg: Config) -> None:
         ),
         "actor_critic.actor_grad": (cfg.actor_critic.actor_grad, ("auto", "reinforce", "dynamics")),
         "train.precision": (cfg.train.precision, ("fp32", "bf16")),
+        "hierarchy.goal_states": (cfg.hierarchy.goal_states, ("boundaries", "all")),
         "method": (cfg.method, tuple(METHODS)),
         "preset": (cfg.preset, tuple(PRESETS)),
     }
@@ -496,6 +506,12 @@ def _validate(cfg: Config) -> None:
         value = getattr(cfg.world_model, key)
         if value < 0:
             raise ConfigError(f"config key 'world_model.{key}' must be >= 0, got {value}")
+    for key in ("worker_entropy_target", "manager_entropy_target"):
+        value = getattr(cfg.hierarchy, key)
+        if not 0.0 <= value < 1.0:
+            raise ConfigError(
+                f"config key 'hierarchy.{key}' must be 0 (a fixed scale) or in (0, 1), got {value}"
+            )
     if not 0.0 <= cfg.etm.omega <= 1.0:
         raise ConfigError(f"config key 'etm.omega' must be in [0, 1], got {cfg.etm.omega}")
     if not 0.0 < cfg.actor_critic.gamma <= 1.0:

@@ -195,6 +195,9 @@ def test_train_step_metrics_and_checkpoint_roundtrip(tmp_path):
     changed = [k for k, v in agent.state_dict().items() if not torch.equal(v, before[k])]
     for part in ("wm.", "etm.", "goal_ae.", "manager.", "worker.", "manager_critic."):
         assert any(k.startswith(part) for k in changed), part
+    # Both entropy scales adapt towards their targets and are saved with the agent.
+    for part in ("worker_ent.scale", "manager_ent.scale"):
+        assert part in changed, part
     path = tmp_path / "agent.pt"
     torch.save(agent.save_state(), path)
     other, _ = agent_for("s2hwm")
@@ -206,6 +209,28 @@ def test_train_step_metrics_and_checkpoint_roundtrip(tmp_path):
     a2, _, e2 = other.policy(obs, np.ones(3, bool), None, mode="eval")
     assert np.array_equal(a1, a2) and np.array_equal(e1["code"], e2["code"])
     assert e1["boundary"].all()  # episode start is always an update point
+
+
+def test_entropy_scales_stay_fixed_without_targets():
+    agent, _ = agent_for(
+        "s2hwm", hierarchy={"worker_entropy_target": 0.0, "manager_entropy_target": 0.0}
+    )
+    metrics = agent.train_step(batch())
+    assert metrics["worker/entropy_scale"] == pytest.approx(agent.cfg.actor_critic.entropy)
+    assert metrics["manager/entropy_scale"] == pytest.approx(agent.cfg.hierarchy.manager_entropy)
+    assert 0.0 <= metrics["worker/entropy_norm"] <= 1.0
+
+
+def test_goal_autoencoder_trains_on_boundaries_or_on_every_state():
+    b = batch()
+    every = b["obs"].shape[0] * b["obs"].shape[1]
+    agent, _ = agent_for("s2hwm", hierarchy={"goal_states": "all"})
+    assert agent.train_step(b)["goal/samples"] == every
+    agent, _ = agent_for(
+        "s2hwm", hierarchy={"goal_states": "boundaries"}, events={"manager_max_gap": 4}
+    )
+    # Boundaries only: at the max gap and where gates open, never at the two episode starts.
+    assert 0 < agent.train_step(b)["goal/samples"] < every
 
 
 def test_no_etm_ablation_trains_without_event_bootstrap():

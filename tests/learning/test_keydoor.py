@@ -144,12 +144,9 @@ OVERRIDES = {
     "actor_critic": {"actor_lr": 3e-4, "critic_lr": 3e-4},
     # The context model is the method's default (config.CONTEXT_MODEL).
     "world_model": {"lr": 1e-3},
-    # Episodes are 9-24 steps: the default max gap (32) and ETM max length (32) are sized for
-    # 300-step PegTransfer episodes. The min gap is the default 4: with a live context, events
-    # every 2 steps made the manager drop its goals before the key was found.
-    "events": {"manager_min_gap": 4, "manager_max_gap": 8, "etm_max_len": 8},
-    # The worker also sees the task reward (Director: helps where the task reward is usable).
-    "hierarchy": {"worker_extr_weight": 1.0},
+    # Episodes are 9-24 steps: the default ETM max length (32) is sized for 300-step
+    # PegTransfer episodes. The manager's gaps are the defaults (min 4, max 8).
+    "events": {"etm_max_len": 8},
 }
 
 

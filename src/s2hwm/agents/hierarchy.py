@@ -32,6 +32,7 @@ import torch.nn.functional as F
 from torch import Tensor, nn
 
 from s2hwm.agents.base import Agent, adam, compile_networks
+from s2hwm.agents.entropy import EntropyScale
 from s2hwm.agents.manager_returns import (
     event_bootstrap,
     manager_bootstrap,
@@ -186,6 +187,8 @@ class HierarchicalAgent(Agent):
         self.worker_extr_norm = _normalizer(ac)
         self.manager_norm = _normalizer(ac)
         self.expl_norm = _normalizer(ac)
+        self.worker_ent = EntropyScale(ac.entropy, hc.worker_entropy_target)
+        self.manager_ent = EntropyScale(hc.manager_entropy, hc.manager_entropy_target)
         self.schedule = ManagerSchedule(cfg.events)
         self.use_etm = cfg.etm.enabled and wm_cfg.context
         if self.use_etm:
@@ -370,13 +373,15 @@ class HierarchicalAgent(Agent):
         return {k: v.detach() for k, v in post.items()}, metrics
 
     def _train_goal(self, post: State, batch) -> dict:
-        """Goal autoencoder on h at accepted manager boundaries (what each segment reaches)."""
+        """Goal autoencoder on h at accepted manager boundaries (what each segment reaches), or
+        on every replayed state (`hierarchy.goal_states`)."""
         is_first = batch["is_first"].bool()
         boundary = self.schedule.sequence(self._gate(post), is_first)
         reach = boundary & ~is_first
         metrics = {"events/manager_seg_len": _mean_gap(boundary)}
         h = post["deter"][reach]
-        if h.shape[0] == 0:  # no boundary in this batch: fall back to every state (Director)
+        if self.cfg.hierarchy.goal_states == "all" or h.shape[0] == 0:
+            # Every state (Director); also the fallback when the batch holds no boundary.
             h = post["deter"].flatten(0, 1)
         with self.autocast():
             loss, parts = self.goal_ae.loss(h)
@@ -443,18 +448,18 @@ class HierarchicalAgent(Agent):
                 scale = self.expl_norm.update(ret_x)
                 adv_m = adv_m + hc.manager_expl_weight * (ret_x - v_x[:-1]) / scale
 
-            # Worker: REINFORCE on every step (discrete), entropy regulariser (DreamerV3).
+            # Worker: REINFORCE on every step, entropy bonus held at its target (agents/entropy.py).
             wdist = self.worker_dist(feat[:-1], goal[:-1])
             logp_a = wdist.log_prob(traj["action"])
             ent_w = wdist.entropy()
-            loss_w = -(weight * (logp_a * adv_w + ac.entropy * ent_w)).mean()
+            loss_w = -(weight * (logp_a * adv_w + self.worker_ent() * ent_w)).mean()
             # Manager: REINFORCE at its decision points t < H only.
             at = update[:-1].nonzero(as_tuple=True)
             decide = weight[at]
             mdist = self.manager_dist(feat[:-1][at])
             logp_c = mdist.log_prob(F.one_hot(traj["code"][:-1][at], self.codes).float())
             ent_m = mdist.entropy()
-            loss_m = -(decide * (logp_c * adv_m[at] + hc.manager_entropy * ent_m)).sum()
+            loss_m = -(decide * (logp_c * adv_m[at] + self.manager_ent() * ent_m)).sum()
             loss_m = loss_m / decide.sum().clamp(min=1.0)
         actor_params = [p for g in self.optimizers["actor"].param_groups for p in g["params"]]
         self.optimize("actor", loss_w + loss_m, actor_params, ac.grad_clip)
@@ -471,6 +476,11 @@ class HierarchicalAgent(Agent):
         self.optimize("critic", loss_c, critic_params, ac.grad_clip)
         for critic in self.critics:
             critic.update_slow()
+        with torch.no_grad():
+            ent_w_norm = wdist.normalized_entropy().mean()
+            ent_m_norm = mdist.normalized_entropy().mean()
+        self.worker_ent.update(ent_w_norm)
+        self.manager_ent.update(ent_m_norm)
 
         with torch.no_grad():
             codes = traj["code"][:-1][update[:-1]]
@@ -487,11 +497,15 @@ class HierarchicalAgent(Agent):
                 "manager/return": ret_m[0].mean(),
                 "manager/expl_reward": r_x.mean(),
                 "manager/entropy": ent_m.mean(),
+                "manager/entropy_norm": ent_m_norm,
+                "manager/entropy_scale": self.manager_ent().clone(),
                 "manager/actor_loss": loss_m,
                 "worker/goal_reward": r_g.mean(),
                 "worker/return": ret_g[0].mean(),
                 "worker/extr_return": ret_e[0].mean() if ret_e is not None else 0.0,
                 "worker/entropy": ent_w.mean(),
+                "worker/entropy_norm": ent_w_norm,
+                "worker/entropy_scale": self.worker_ent().clone(),
                 "worker/actor_loss": loss_w,
                 "critic/loss": loss_c,
                 "imag/reward": reward.mean(),

@@ -249,6 +249,10 @@ class OneHotCategorical:
     def entropy(self) -> Tensor:
         return categorical_entropy(self.logp)
 
+    def normalized_entropy(self) -> Tensor:
+        """H / log K: 0 deterministic, 1 uniform. [...]"""
+        return self.entropy() / math.log(self.probs.shape[-1])
+
 
 class BoundedNormal:
     """Continuous policy (DreamerV3 'bounded normal'): mean tanh(mu), std in [min_std, max_std]."""
@@ -256,6 +260,7 @@ class BoundedNormal:
     def __init__(self, mean: Tensor, std_logit: Tensor, min_std: float = 0.1, max_std: float = 1.0):
         self.loc = torch.tanh(mean.float())
         self.std = (max_std - min_std) * torch.sigmoid(std_logit.float() + 2.0) + min_std
+        self.min_std, self.max_std = min_std, max_std
 
     @property
     def mode(self) -> Tensor:
@@ -271,3 +276,9 @@ class BoundedNormal:
 
     def entropy(self) -> Tensor:
         return (0.5 + 0.5 * math.log(2 * math.pi) + torch.log(self.std)).sum(-1)
+
+    def normalized_entropy(self) -> Tensor:
+        """Per-dimension entropy between its values at min_std (0) and max_std (1), averaged
+        over the action dimensions. [...]"""
+        lo, hi = math.log(self.min_std), math.log(self.max_std)
+        return ((torch.log(self.std) - lo) / (hi - lo)).mean(-1)

@@ -181,8 +181,9 @@ class HierarchyConfig:
     goal_units: int = 512
     goal_kl_target: float = 3.0  # nats, beta adapted to hold it
     # Which replayed states train the goal autoencoder: "boundaries" (h at accepted manager
-    # boundaries: what a segment reaches) or "all" (every replayed posterior state, Director).
-    goal_states: str = "all"
+    # boundaries: what a segment reaches) or "all" (every replayed posterior state, Director;
+    # it broke the hidden-key KeyDoor test, docs/results/learning/toy.md).
+    goal_states: str = "boundaries"
     horizon: int = 16  # imagination horizon with the hierarchy (Director)
     worker_goal_weight: float = 1.0
     worker_extr_weight: float = 1.0  # ours (Director: 0); docs/design.md §5
@@ -190,10 +191,11 @@ class HierarchyConfig:
     manager_expl_weight: float = 0.1
     manager_entropy: float = 1e-3  # the manager's entropy bonus scale (its start if adapted)
     # Normalised entropy (0 deterministic, 1 broadest) each policy is held at by adapting its
-    # bonus scale (Director: 0.5 for both; agents/entropy.py). 0: a fixed scale, the worker's
-    # actor_critic.entropy and the manager's manager_entropy.
-    worker_entropy_target: float = 0.5
-    manager_entropy_target: float = 0.5
+    # bonus scale (Director uses 0.5 for both; agents/entropy.py). 0 (the default): a fixed
+    # scale, the worker's actor_critic.entropy and the manager's manager_entropy. Measured in
+    # docs/results/learning/toy.md: 0.5 did not make the toy tasks more reliable.
+    worker_entropy_target: float = 0.0
+    manager_entropy_target: float = 0.0
     # Goal and exploration returns ignore episode ends (ours: with a dense positive bonus cut
     # at termination, the worker learned to avoid finishing KeyDoor; see docs/paper_to_code.md).
     intrinsic_through_terminals: bool = True

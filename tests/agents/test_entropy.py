@@ -49,7 +49,11 @@ def test_normalized_entropy_of_the_discrete_policy_spans_zero_to_one():
 
 def test_normalized_entropy_of_the_continuous_policy_is_zero_at_min_std_one_at_max_std():
     mean = torch.zeros(2, 3)
-    assert torch.allclose(BoundedNormal(mean, torch.full((2, 3), -50.0)).normalized_entropy(),
-                          torch.zeros(2), atol=1e-4)
-    assert torch.allclose(BoundedNormal(mean, torch.full((2, 3), 50.0)).normalized_entropy(),
-                          torch.ones(2), atol=1e-4)
+    assert torch.allclose(
+        BoundedNormal(mean, torch.full((2, 3), -50.0)).normalized_entropy(),
+        torch.zeros(2),
+        atol=1e-4,
+    )
+    assert torch.allclose(
+        BoundedNormal(mean, torch.full((2, 3), 50.0)).normalized_entropy(), torch.ones(2), atol=1e-4
+    )

@@ -195,9 +195,8 @@ def test_train_step_metrics_and_checkpoint_roundtrip(tmp_path):
     changed = [k for k, v in agent.state_dict().items() if not torch.equal(v, before[k])]
     for part in ("wm.", "etm.", "goal_ae.", "manager.", "worker.", "manager_critic."):
         assert any(k.startswith(part) for k in changed), part
-    # Both entropy scales adapt towards their targets and are saved with the agent.
-    for part in ("worker_ent.scale", "manager_ent.scale"):
-        assert part in changed, part
+    # With the default (fixed) entropy scales nothing adapts; the scales are saved regardless.
+    assert "worker_ent.scale" in before and "worker_ent.scale" not in changed
     path = tmp_path / "agent.pt"
     torch.save(agent.save_state(), path)
     other, _ = agent_for("s2hwm")
@@ -209,6 +208,21 @@ def test_train_step_metrics_and_checkpoint_roundtrip(tmp_path):
     a2, _, e2 = other.policy(obs, np.ones(3, bool), None, mode="eval")
     assert np.array_equal(a1, a2) and np.array_equal(e1["code"], e2["code"])
     assert e1["boundary"].all()  # episode start is always an update point
+
+
+def test_entropy_scales_adapt_towards_their_targets():
+    agent, _ = agent_for(
+        "s2hwm", hierarchy={"worker_entropy_target": 0.5, "manager_entropy_target": 0.5}
+    )
+    metrics = agent.train_step(batch())
+    for name, init in (
+        ("worker", agent.cfg.actor_critic.entropy),
+        ("manager", agent.cfg.hierarchy.manager_entropy),
+    ):
+        norm, scale = metrics[f"{name}/entropy_norm"], metrics[f"{name}/entropy_scale"]
+        # one controller step: up by 1.1 below the band, down above it, else unchanged
+        expected = init * 1.1 if norm < 0.5 / 1.1 else init / 1.1 if norm > 0.55 else init
+        assert scale == pytest.approx(expected), name
 
 
 def test_entropy_scales_stay_fixed_without_targets():

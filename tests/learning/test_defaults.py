@@ -62,7 +62,9 @@ def test_debug_preset_learns_at_the_method_defaults(method, case, seed, tmp_path
         for m in read_metrics(tmp_path / "metrics.jsonl")
         if "eval/success_rate" in m
     ]
-    print(f"\n{method} {case} seed {seed}: score {score:.2f}, wall {wall:.0f} s, cpu {cpu:.0f} s, "
-          f"eval curve {curve}")
+    print(
+        f"\n{method} {case} seed {seed}: score {score:.2f}, wall {wall:.0f} s, cpu {cpu:.0f} s, "
+        f"eval curve {curve}"
+    )
     assert score >= 0.9, f"{method} {case} seed {seed}: score {score:.2f} < 0.9; curve {curve}"
     assert cpu <= BUDGET_S, f"{method} {case} seed {seed}: {cpu:.0f} CPU s > {BUDGET_S} s"

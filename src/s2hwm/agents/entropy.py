@@ -49,7 +49,9 @@ class EntropyScale(nn.Module):
     def __init__(self, init: float, target: float):
         super().__init__()
         if not 0.0 <= target < 1.0:
-            raise ValueError(f"entropy target {target} is not allowed; allowed: 0 (fixed) or in (0, 1)")
+            raise ValueError(
+                f"entropy target {target} is not allowed; allowed: 0 (fixed) or in (0, 1)"
+            )
         if init <= 0.0:
             raise ValueError(f"entropy scale {init} is not allowed; allowed: > 0")
         self.target = float(target)

@@ -4,9 +4,10 @@ A fixed entropy bonus (DreamerV3's 3e-4) works where advantages are small until 
 found: the return normaliser divides by max(1, P95 - P5), so sparse returns leave the bonus in
 charge and the policy stays broad. The hierarchy's worker is paid a dense goal reward whose
 normalised advantages are O(1) from the first update, so a fixed bonus is negligible and the
-worker becomes deterministic before the task reward is ever seen (docs/design.md §5). Director
-holds each policy's normalised entropy near a target instead, by a multiplicative controller
-on the bonus scale; this module is that controller.
+worker can become deterministic before the task reward is ever seen (docs/design.md §5).
+Director holds each policy's normalised entropy near a target instead, by a multiplicative
+controller on the bonus scale; this module is that controller. The hierarchy uses it where
+`hierarchy.worker_entropy_target` / `manager_entropy_target` > 0 (off by default).
 
 Normalised entropy (`normalized_entropy` of the policy distributions in nets/distributions.py)
 is 0 for a deterministic policy and 1 for the broadest one the distribution allows.

@@ -5,8 +5,9 @@ the budget (env steps; for CartPole also the train ratio, so that its 500-step e
 time limit), then runs the deterministic policy: success rate on envs/toy.py's Corridor and
 KeyDoor (default layouts), mean return / 500 on CartPole-v1. Claim: >= 0.9 for `gas_dreamerv3`
 and for `s2hwm`, on each of 3 seeds, each run <= 10 CPU minutes. The budgets are the ones at
-which `gas_dreamerv3` reaches 0.9; the measurements per seed behind them, and what the
-hierarchy needed to match them, are in docs/results/learning/toy.md.
+which `gas_dreamerv3` reached 0.9 on the seeds measured (KeyDoor: 2 of 3 seeds at 3000 steps,
+so that case fails for the flat agent too); the measurements per seed, and where the hierarchy
+falls short, are in docs/results/learning/toy.md.
 
 `-m slow` only: 18 runs of 2-10 minutes each. Run one case with e.g.
 `python -m pytest -m slow tests/learning/test_defaults.py -k "s2hwm and corridor and 0" -s`.

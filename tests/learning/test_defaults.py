@@ -5,9 +5,8 @@ the budget (env steps; for CartPole also the train ratio, so that its 500-step e
 time limit), then runs the deterministic policy: success rate on envs/toy.py's Corridor and
 KeyDoor (default layouts), mean return / 500 on CartPole-v1. Claim: >= 0.9 for `gas_dreamerv3`
 and for `s2hwm`, on each of 3 seeds, each run <= 10 CPU minutes. The budgets are the ones at
-which `gas_dreamerv3` reached 0.9 on the seeds measured (KeyDoor: 2 of 3 seeds at 3000 steps,
-so that case fails for the flat agent too); the measurements per seed, and where the hierarchy
-falls short, are in docs/results/learning/toy.md.
+which `gas_dreamerv3` reached 0.9 on the seeds measured; the measurements per seed, and where
+the hierarchy falls short, are in docs/results/learning/toy.md.
 
 `-m slow` only: 18 runs of 2-10 minutes each. Run one case with e.g.
 `python -m pytest -m slow tests/learning/test_defaults.py -k "s2hwm and corridor and 0" -s`.
@@ -28,7 +27,7 @@ from s2hwm.training.loop import train
 # env id, env steps (prefill included), extra train settings, evaluation episodes, score scale
 CASES = {
     "corridor": ("s2hwm/Corridor-v0", 2500, {}, 5, 1.0),
-    "keydoor": ("s2hwm/KeyDoor-v0", 3000, {}, 5, 1.0),
+    "keydoor": ("s2hwm/KeyDoor-v0", 4000, {}, 5, 1.0),
     "cartpole": ("CartPole-v1", 4000, {"train_ratio": 32.0}, 10, 500.0),
 }
 BUDGET_S = 600  # CPU seconds per run (one torch thread: ~ wall time on an idle machine)

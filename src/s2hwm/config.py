@@ -211,6 +211,10 @@ class TrainConfig:
     replay_chunk: int = 1024  # steps per persisted replay chunk
     prefill_random: int = 7000  # GAS: 7k random + 3k scripted-oracle steps
     prefill_oracle: int = 3000
+    # Share of each batch's sequences drawn from the oracle prefill steps while replay holds
+    # them (the rest uniform over replay). 0 (GAS): uniform replay only, so the few oracle
+    # episodes fade to a small share of what the model trains on as the run grows.
+    oracle_fraction: float = 0.0
     eval_every: int = 10_000
     eval_episodes: int = 10
     checkpoint_every: int = 5000
@@ -514,6 +518,9 @@ def _validate(cfg: Config) -> None:
             raise ConfigError(
                 f"config key 'hierarchy.{key}' must be 0 (a fixed scale) or in (0, 1), got {value}"
             )
+    if not 0.0 <= cfg.train.oracle_fraction <= 1.0:
+        value = cfg.train.oracle_fraction
+        raise ConfigError(f"config key 'train.oracle_fraction' must be in [0, 1], got {value}")
     if not 0.0 <= cfg.etm.omega <= 1.0:
         raise ConfigError(f"config key 'etm.omega' must be in [0, 1], got {cfg.etm.omega}")
     if not 0.0 < cfg.actor_critic.gamma <= 1.0:

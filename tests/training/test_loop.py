@@ -257,6 +257,49 @@ def test_oracle_prefill_uses_an_envs_oracle_action(tmp_path):
     assert set(lengths) == {7} and set(success) == {1.0}  # key 0, start 2, door 5: 2 + 5 steps
 
 
+class _RewardCounter(FakeAgent):
+    """Records each batch's rewarded steps per sequence, `[B]`."""
+
+    seen: list[np.ndarray] = []
+
+    def train_step(self, batch):
+        _RewardCounter.seen.append((batch["reward"] > 0).sum(1).numpy())
+        return super().train_step(batch)
+
+
+@pytest.mark.parametrize("fraction", [0.0, 0.5])
+def test_oracle_fraction_draws_that_share_of_each_batch_from_the_oracle_steps(tmp_path, fraction):
+    # KeyDoor's expert succeeds every 7 steps, so a 16-step window of its steps holds >= 2
+    # rewards; the random prefill and the fake agent's random steps rarely reach the door.
+    cfg = make_config(
+        "gas_dreamerv3",
+        "debug",
+        {
+            "env": {"name": "s2hwm/KeyDoor-v0", "obs": "state", "num_envs": 2},
+            "train": {
+                "steps": 1400,
+                "prefill_random": 600,
+                "prefill_oracle": 200,
+                "oracle_fraction": fraction,
+                "train_ratio": 32.0,
+                "eval_every": 10_000,
+                "eval_episodes": 0,
+                "checkpoint_every": 10_000,
+                "replay_chunk": 64,
+            },
+        },
+    )
+    _RewardCounter.seen = []
+    train(cfg, tmp_path, agent_factory=_RewardCounter, progress=False)
+    seen = np.stack(_RewardCounter.seen)  # [updates, B]
+    assert len(seen) == int(600 * 32 / 128)
+    if fraction:
+        assert (seen[:, :4] >= 2).all()  # the first half: oracle windows
+        assert (seen[:, 4:] >= 2).mean() < 0.5  # the rest uniform over 1400 mostly random steps
+    else:
+        assert (seen >= 2).mean() < 0.5
+
+
 def test_oracle_prefill_without_an_oracle_warns_and_acts_randomly(tmp_path, capsys):
     cfg = _cfg(steps=150, prefill_random=0, prefill_oracle=150)
     train(cfg, tmp_path, agent_factory=FakeAgent, progress=False)

@@ -54,6 +54,15 @@ def test_sample_shapes_and_windows_are_contiguous_stored_rows():
     np.testing.assert_array_equal(batch["is_first"], steps % 10 == 0)
 
 
+def test_sample_within_a_step_range_keeps_windows_inside_it():
+    replay = Replay(_spec(), E, capacity=E * 100, seed=0)
+    _fill(replay, 250)  # rows 150..249 held
+    steps = replay.sample(2000, 8, within=(120, 180))["obs"][..., 0]
+    assert steps.min() == 150 and steps.max() == 179  # clipped to the held rows, both ends hit
+    with pytest.raises(ReplayError, match="no 8-step window inside steps 100..155"):
+        replay.sample(4, 8, within=(100, 155))  # only 150..154 held: shorter than a window
+
+
 def test_sampling_is_roughly_uniform_over_starts_and_streams():
     replay = Replay(_spec(), E, capacity=E * 50, seed=1)
     _fill(replay, 60)

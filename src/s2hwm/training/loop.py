@@ -237,7 +237,7 @@ class Trainer:
             return
         self.counters["train_acc"] += num_new * t.train_ratio / (t.batch_size * t.batch_length)
         while self.counters["train_acc"] >= 1.0:
-            batch = _to_torch(self.replay.sample(t.batch_size, t.batch_length), t.device)
+            batch = _to_torch(self._sample(), t.device)
             try:
                 metrics = self.agent.train_step(batch)
             except FloatingPointError as err:  # the agent's own non-finite check
@@ -248,6 +248,22 @@ class Trainer:
             self.counters["updates"] += 1
             self.counters["train_acc"] -= 1.0
             means.add(metrics)
+
+    def _sample(self) -> dict[str, np.ndarray]:
+        """One batch `[B, T, ...]`: `train.oracle_fraction` of its sequences from the oracle
+        prefill steps while replay still holds a window of them, the rest uniform."""
+        t, E = self.cfg.train, self.cfg.env.num_envs
+        n_oracle = round(t.oracle_fraction * t.batch_size) if self.oracle_policy else 0
+        # Vector steps whose actions came from the oracle (`_policy` switches on env steps).
+        lo, hi = -(-t.prefill_random // E), -(-(t.prefill_random + t.prefill_oracle) // E)
+        r = self.replay
+        held = min(hi, r.count) - max(lo, r.count - r.steps_per_stream)  # oracle steps held
+        if n_oracle == 0 or held < t.batch_length:
+            return r.sample(t.batch_size, t.batch_length)
+        parts = [r.sample(n_oracle, t.batch_length, within=(lo, hi))]
+        if n_oracle < t.batch_size:
+            parts.append(r.sample(t.batch_size - n_oracle, t.batch_length))
+        return {k: np.concatenate([p[k] for p in parts]) for k in parts[0]}
 
     def _diverged(self, what: str) -> None:
         last = self.ckpts.latest_path()

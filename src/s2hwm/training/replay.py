@@ -123,13 +123,24 @@ class Replay:
         return sorted(out, key=lambda f: (f[1], f[2]))
 
     # ---- sampling -------------------------------------------------------------------------
-    def sample(self, batch: int, length: int) -> dict[str, np.ndarray]:
-        """Uniform windows `[batch, length, ...]` from the stored rows."""
+    def sample(
+        self, batch: int, length: int, within: tuple[int, int] | None = None
+    ) -> dict[str, np.ndarray]:
+        """Uniform windows `[batch, length, ...]` from the stored rows; with `within=(lo, hi)`,
+        only windows that lie inside vector steps [lo, hi) of the run (e.g. its oracle prefill).
+        """
         held = self.steps_per_stream
         if held < length:
             raise ReplayError(f"replay holds {held} steps per stream, need {length} to sample")
+        lo, hi = self.count - held, self.count - length + 1  # window starts allowed
+        if within is not None:
+            lo, hi = max(lo, within[0]), min(hi, within[1] - length + 1)
+            if hi <= lo:
+                raise ReplayError(
+                    f"replay holds no {length}-step window inside steps {within[0]}..{within[1]}"
+                )
         stream = self.rng.integers(0, self.num_streams, size=batch)
-        start = self.rng.integers(self.count - held, self.count - length + 1, size=batch)
+        start = self.rng.integers(lo, hi, size=batch)
         cols = (start[:, None] + np.arange(length)[None, :]) % self.capacity
         rows = stream[:, None]
         return {k: arr[rows, cols] for k, arr in self.data.items()}

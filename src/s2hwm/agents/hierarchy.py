@@ -379,10 +379,9 @@ class HierarchicalAgent(Agent):
         boundary = self.schedule.sequence(self._gate(post), is_first)
         reach = boundary & ~is_first
         metrics = {"events/manager_seg_len": _mean_gap(boundary)}
-        h = post["deter"][reach]
-        if self.cfg.hierarchy.goal_states == "all" or h.shape[0] == 0:
-            # Every state (Director); also the fallback when the batch holds no boundary.
-            h = post["deter"].flatten(0, 1)
+        every = self.cfg.hierarchy.goal_states == "all" or not bool(reach.any())
+        # Every state (Director); also the fallback when the batch holds no boundary.
+        h = post["deter"].flatten(0, 1) if every else post["deter"][reach]
         with self.autocast():
             loss, parts = self.goal_ae.loss(h)
         params = list(self.goal_ae.parameters())

@@ -146,6 +146,10 @@ class ActorCriticConfig:
     retnorm_high: float = 0.95  # P95
     retnorm_limit: float = 1.0  # divide by max(limit, P95 - P5)
     actor_grad: str = "auto"  # auto | reinforce | dynamics (auto: reinforce for discrete)
+    # Posterior states imagination starts from in one update, drawn without replacement from
+    # the batch's B x T; 0 (DreamerV3, Director): all of them. Imagination and the policy
+    # losses grow with this count and dominate a CPU update (docs/design.md §7).
+    imag_starts: int = 0
 
 
 @dataclass
@@ -512,6 +516,12 @@ def _validate(cfg: Config) -> None:
         value = getattr(cfg.world_model, key)
         if value < 0:
             raise ConfigError(f"config key 'world_model.{key}' must be >= 0, got {value}")
+    if cfg.actor_critic.imag_starts < 0:
+        value = cfg.actor_critic.imag_starts
+        raise ConfigError(
+            f"config key 'actor_critic.imag_starts' must be 0 (all B x T states) or > 0, "
+            f"got {value}"
+        )
     for key in ("worker_entropy_target", "manager_entropy_target"):
         value = getattr(cfg.hierarchy, key)
         if not 0.0 <= value < 1.0:

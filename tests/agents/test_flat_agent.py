@@ -162,3 +162,37 @@ def test_non_finite_metrics_stop_the_update():
     agent = agent_for("gas_dreamerv3", VEC)
     with pytest.raises(FloatingPointError, match="wm/x"):
         agent.finish({"wm/x": float("nan"), "wm/y": 1.0})
+
+
+def test_imagination_starts_are_distinct_rows_of_the_batch_with_their_continuation():
+    from s2hwm.agents.base import imagination_starts
+
+    B, T = 3, 6
+    post = {"deter": torch.arange(B * T, dtype=torch.float32).reshape(B, T, 1)}
+    is_terminal = torch.zeros(B, T, dtype=torch.bool)
+    is_terminal[1, 2] = True  # row 8
+    start, cont = imagination_starts(post, is_terminal, 0)
+    assert start["deter"].shape == (18, 1) and cont.sum() == 17  # 0: every state
+    torch.manual_seed(0)
+    start, cont = imagination_starts(post, is_terminal, 12)
+    rows = start["deter"][:, 0].long()
+    assert len(set(rows.tolist())) == 12  # without replacement
+    np.testing.assert_array_equal(cont.numpy(), (rows != 8).float().numpy())
+    assert imagination_starts(post, is_terminal, 100)[0]["deter"].shape[0] == 18
+
+
+@pytest.mark.parametrize("method", ["gas_dreamerv3", "s2hwm"])
+def test_imag_starts_sets_how_many_states_imagination_starts_from(method):
+    agent = agent_for(method, actor_critic={"horizon": 4, "imag_starts": 5})
+    owner = agent.ac if method == "gas_dreamerv3" else agent
+    seen = []
+    original = owner.imagine
+
+    def recording(*args, **kwargs):
+        start = args[-1] if method == "gas_dreamerv3" else args[0]
+        seen.append(start["deter"].shape[0])
+        return original(*args, **kwargs)
+
+    owner.imagine = recording
+    metrics = agent.train_step(batch(VEC, DISC))
+    assert seen == [5] and all(np.isfinite(v) for v in metrics.values())

@@ -12,7 +12,7 @@ import gymnasium as gym
 import numpy as np
 import torch
 
-from s2hwm.agents.base import Agent, adam, compile_networks
+from s2hwm.agents.base import Agent, adam, compile_networks, imagination_starts
 from s2hwm.agents.flat import FlatActorCritic
 from s2hwm.agents.hierarchy import HierarchicalAgent
 from s2hwm.config import Config
@@ -88,9 +88,7 @@ class DreamerAgent(Agent):
             "wm", wm_loss, list(self.wm.parameters()), wm_cfg.grad_clip
         )
 
-        B, T = batch["is_first"].shape
-        start = {k: v.detach().reshape(B * T, *v.shape[2:]) for k, v in post.items()}
-        start_cont = 1.0 - batch["is_terminal"].reshape(B * T).float()
+        start, start_cont = imagination_starts(post, batch["is_terminal"], ac_cfg.imag_starts)
         with self.autocast():
             actor_loss, critic_loss, ac_metrics, _ = self.ac.loss(self.wm, start, start_cont)
         metrics.update(ac_metrics)

@@ -28,6 +28,25 @@ class CheckpointVersionError(ValueError):
     """A checkpoint written in another format than this code reads."""
 
 
+def imagination_starts(
+    post: dict[str, Tensor], is_terminal: Tensor, count: int
+) -> tuple[dict[str, Tensor], Tensor]:
+    """Start states for imagination: `count` of the batch's posterior states, drawn without
+    replacement (torch's global generator), or all of them when count is 0 or >= B x T.
+
+    post: {key: [B, T, ...]} (detached here); is_terminal: [B, T].
+    -> ({key: [N, ...]}, start_cont [N] = 1 - is_terminal), N = min(count, B x T) or B x T
+    """
+    flat = {k: v.detach().flatten(0, 1) for k, v in post.items()}
+    cont = 1.0 - is_terminal.flatten(0, 1).float()
+    total = cont.shape[0]
+    if 0 < count < total:
+        idx = torch.randperm(total, device=cont.device)[:count]
+        flat = {k: v[idx] for k, v in flat.items()}
+        cont = cont[idx]
+    return flat, cont
+
+
 def adam(params, lr: float, eps: float) -> torch.optim.Adam:
     """Adam with one fused kernel for all parameters where the device has it (CPU, CUDA)."""
     params = list(params)

@@ -31,7 +31,7 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
-from s2hwm.agents.base import Agent, adam, compile_networks
+from s2hwm.agents.base import Agent, adam, compile_networks, imagination_starts
 from s2hwm.agents.entropy import EntropyScale
 from s2hwm.agents.manager_returns import (
     event_bootstrap,
@@ -394,7 +394,8 @@ class HierarchicalAgent(Agent):
 
     def _train_policy(self, post: State, batch) -> dict:
         ac, hc = self.cfg.actor_critic, self.cfg.hierarchy
-        start = {k: v.flatten(0, 1) for k, v in post.items() if k != "logits"}
+        states = {k: v for k, v in post.items() if k != "logits"}
+        start, start_cont = imagination_starts(states, batch["is_terminal"], ac.imag_starts)
         with self.autocast():
             traj = self.imagine(start, hc.horizon)
             feat, deter, goal, update = traj["feat"], traj["deter"], traj["goal"], traj["update"]
@@ -408,7 +409,6 @@ class HierarchicalAgent(Agent):
             with torch.no_grad():
                 reward = self.wm.heads["reward"](feat[1:]).mean  # [H, N]
                 cont = self.wm.heads["cont"](feat[1:]).mean
-                start_cont = 1.0 - batch["is_terminal"].float().flatten(0, 1)
                 cont_all = torch.cat([start_cont[None], cont], 0)
                 weight = discount_weights(cont_all, ac.gamma)[:-1]  # [H, N] for states 0..H-1
                 # Intrinsic streams (goal reaching, exploration) are not cut by episode ends: a

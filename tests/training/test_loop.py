@@ -357,3 +357,14 @@ def test_the_lock_of_a_killed_process_does_not_block_a_resume(tmp_path):
     lock = RunLock(tmp_path)
     lock.acquire()  # SIGKILL released it
     lock.release()
+
+
+def test_progress_bar_starts_afresh_when_training_starts(tmp_path, capsys):
+    # Two bars: "prefill", then "train" from the first training step, so the rate and the ETA
+    # shown during training are not the far faster prefill's.
+    cfg = _cfg(steps=300, prefill_random=100, eval_episodes=0)
+    train(cfg, tmp_path, agent_factory=FakeAgent, progress=True)
+    err = capsys.readouterr().err
+    assert "prefill:" in err and "train:" in err
+    assert err.index("prefill:") < err.index("train:")
+    assert "train: 100%" in err.replace("\r", "\n")

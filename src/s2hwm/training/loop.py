@@ -366,23 +366,30 @@ class Trainer:
             self.lock.release()
         return {"run_dir": str(self.paths.root), **self.counters}
 
+    def _bar(self, step: int, prefill_end: int) -> tqdm:
+        """The progress bar from env step `step`: "prefill" up to `prefill_end`, then "train"."""
+        return tqdm(
+            total=self.cfg.train.steps,
+            initial=step,
+            desc="prefill" if step < prefill_end else "train",
+            unit="step",
+            dynamic_ncols=True,
+            mininterval=1.0,
+            smoothing=0.05,  # the rate (and ETA) of recent steps
+            disable=not self.progress,
+            file=sys.stderr,
+        )
+
     def _loop(self) -> None:
         cfg, t, c = self.cfg, self.cfg.train, self.counters
         num_envs = cfg.env.num_envs
         evaluate = t.eval_episodes > 0
         means = Mean()
         self._last_log = (time.perf_counter(), c["env_steps"], c["updates"])
-        bar = tqdm(
-            total=t.steps,
-            initial=c["env_steps"],
-            unit="step",
-            dynamic_ncols=True,
-            mininterval=1.0,
-            smoothing=0.05,  # the rate (and ETA) of recent steps: prefill steps are far faster
-            disable=not self.progress,
-            file=sys.stderr,
-        )
-        with bar, stop_requests() as stop:
+        prefill_end = t.prefill_random + t.prefill_oracle
+        bar = self._bar(c["env_steps"], prefill_end)
+        with contextlib.ExitStack() as stack, stop_requests() as stop:
+            stack.callback(lambda: bar.close())
             while c["env_steps"] < t.steps:
                 before = c["env_steps"]
                 episodes = self.driver.step(self._policy(before))
@@ -390,6 +397,9 @@ class Trainer:
                 self._record_episodes(step, episodes)
                 self._train_updates(num_envs, means)
                 bar.update(num_envs)
+                if before < prefill_end <= step < t.steps:
+                    bar.close()  # a new bar, so that its rate and ETA are the training phase's
+                    bar = self._bar(step, prefill_end)
                 # Same step: log, then evaluate, then checkpoint (docs/run_directory.md).
                 if _crossed(before, step, t.log_every):
                     self._log(step, means, bar)

@@ -215,6 +215,10 @@ class TrainConfig:
     replay_chunk: int = 1024  # steps per persisted replay chunk
     prefill_random: int = 7000  # GAS: 7k random + 3k scripted-oracle steps
     prefill_oracle: int = 3000
+    # Share of oracle prefill steps that take a uniformly random action instead (all envs at
+    # once). 0: pure demonstrations, which show the world model nothing of what other actions
+    # do in the task's later phases (docs/results/learning/peg_transfer.md, entry 5).
+    prefill_oracle_eps: float = 0.0
     # Share of each batch's sequences drawn from the oracle prefill steps while replay holds
     # them (the rest uniform over replay). 0 (GAS): uniform replay only, so the few oracle
     # episodes fade to a small share of what the model trains on as the run grows.
@@ -528,6 +532,9 @@ def _validate(cfg: Config) -> None:
             raise ConfigError(
                 f"config key 'hierarchy.{key}' must be 0 (a fixed scale) or in (0, 1), got {value}"
             )
+    if not 0.0 <= cfg.train.prefill_oracle_eps <= 1.0:
+        value = cfg.train.prefill_oracle_eps
+        raise ConfigError(f"config key 'train.prefill_oracle_eps' must be in [0, 1], got {value}")
     if not 0.0 <= cfg.train.oracle_fraction <= 1.0:
         value = cfg.train.oracle_fraction
         raise ConfigError(f"config key 'train.oracle_fraction' must be in [0, 1], got {value}")

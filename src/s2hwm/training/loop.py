@@ -177,7 +177,10 @@ class Trainer:
         )
         self.action_rng = np.random.default_rng([cfg.seed, 2])
         self.random_policy = RandomPolicy(self.act_space, cfg.env.num_envs, self.action_rng)
-        self.oracle_policy = OraclePolicy(self.envs) if oracle_available(self.envs) else None
+        self.oracle_policy = None
+        if oracle_available(self.envs):
+            eps = cfg.train.prefill_oracle_eps
+            self.oracle_policy = OraclePolicy(self.envs, eps, self.random_policy)
         if self.oracle_policy is None and cfg.train.prefill_oracle > 0:
             print(
                 f"warning: env {cfg.env.name!r} has no oracle_action(); its "

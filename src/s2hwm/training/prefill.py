@@ -55,14 +55,19 @@ class OracleHook(gym.Wrapper):
 
 
 class OraclePolicy:
-    """The scripted expert of every sub-env (`oracle_action()`), via `VectorEnv.call`."""
+    """The scripted expert of every sub-env (`oracle_action()`), via `VectorEnv.call`; with
+    `eps` > 0, all sub-envs take one uniformly random action instead on that share of steps
+    (drawn from `random`), so that the demonstrations also show what other actions do."""
 
-    def __init__(self, envs: gym.vector.VectorEnv):
+    def __init__(self, envs: gym.vector.VectorEnv, eps: float = 0.0, random=None):
         self.envs = envs
         discrete = isinstance(envs.single_action_space, spaces.Discrete)
         self.dtype = np.int64 if discrete else np.float32
+        self.eps, self.random = eps, random
 
     def __call__(self, obs: np.ndarray, is_first: np.ndarray) -> np.ndarray:
+        if self.eps > 0 and self.random.rng.random() < self.eps:
+            return np.asarray(self.random(obs, is_first), self.dtype)
         return np.asarray(self.envs.call("oracle_action"), self.dtype)
 
 

@@ -78,6 +78,7 @@ def test_unknown_preset_and_method():
         ({"hierarchy": {"worker_entropy_target": 1.0}}, "hierarchy.worker_entropy_target"),
         ({"hierarchy": {"manager_entropy_target": -0.5}}, "hierarchy.manager_entropy_target"),
         ({"train": {"oracle_fraction": 1.5}}, "train.oracle_fraction"),
+        ({"train": {"prefill_oracle_eps": -0.1}}, "train.prefill_oracle_eps"),
         ({"actor_critic": {"imag_starts": -1}}, "actor_critic.imag_starts"),
         ({"hierarchy": {"goal_states": "some"}}, "hierarchy.goal_states"),
         ({"actor_critic": {"gamma": 0.0}}, "actor_critic.gamma"),

@@ -300,6 +300,31 @@ def test_oracle_fraction_draws_that_share_of_each_batch_from_the_oracle_steps(tm
         assert (seen >= 2).mean() < 0.5
 
 
+def test_prefill_oracle_eps_mixes_random_actions_into_the_demonstrations(tmp_path):
+    # KeyDoor's expert alone: every episode 7 steps and successful; with half the steps
+    # random, episodes take longer (a random step never shortens the shortest path).
+    cfg = make_config(
+        "gas_dreamerv3",
+        "debug",
+        {
+            "env": {"name": "s2hwm/KeyDoor-v0", "obs": "state", "num_envs": 2},
+            "train": {
+                "steps": 400,
+                "prefill_random": 0,
+                "prefill_oracle": 400,
+                "prefill_oracle_eps": 0.5,
+                "eval_episodes": 0,
+                "checkpoint_every": 10_000,
+                "replay_chunk": 64,
+            },
+        },
+    )
+    train(cfg, tmp_path, agent_factory=FakeAgent, progress=False)
+    lines = read_metrics(tmp_path / "metrics.jsonl")
+    lengths = [x["episode/length"] for x in lines if "episode/length" in x]
+    assert len(lengths) >= 5 and min(lengths) >= 7 and np.mean(lengths) > 9
+
+
 def test_oracle_prefill_without_an_oracle_warns_and_acts_randomly(tmp_path, capsys):
     cfg = _cfg(steps=150, prefill_random=0, prefill_oracle=150)
     train(cfg, tmp_path, agent_factory=FakeAgent, progress=False)

@@ -3,7 +3,7 @@
     python bench/wm_reward_oracle.py [--method gas_dreamerv3] [--preset cpu] [--obs state]
         [--episodes 100] [--test-episodes 4] [--updates 600] [--every 100] [--seed 0]
         [--set world_model.lr=0.001 ...]
-    python bench/wm_reward_oracle.py --run-dir RUN [--checkpoint PATH] --updates 0
+    python bench/wm_reward_oracle.py --run-dir RUN [--checkpoint PATH] --updates 0 [--imagine]
 
 Collects `--episodes` scripted-oracle PegTransfer single-transfer episodes (every one ends in
 success, +1 on its last step) and `--test-episodes` held-out ones (other reset seeds), then
@@ -14,7 +14,11 @@ loss, and for each held-out episode the reward predicted (posterior features, th
 mean) at the success step and the largest prediction at any other step. A world model that
 has learned the reward shows a value near 1 at the success step and near 0 elsewhere.
 With `--run-dir`, the world model (and config) of a training run's latest or given
-checkpoint is used instead of a fresh one; `--updates 0` then only measures it.
+checkpoint is used instead of a fresh one; `--updates 0` then only measures it. `--imagine`
+(a flat agent's run) also rolls the run's actor out in its world model for the actor-critic
+horizon from every posterior state of the held-out episodes and prints, per phase of the
+start state, the mean and largest imagined reward per step and the actor's commonest
+imagined actions: where the world model credits the policy with reward it never earned.
 """
 
 from __future__ import annotations
@@ -22,6 +26,7 @@ from __future__ import annotations
 import argparse
 import json
 import time
+from collections import Counter
 
 import numpy as np
 import torch
@@ -48,6 +53,32 @@ def reward_at_success(wm: WorldModel, episodes: list[dict]) -> list[tuple[float,
     return out
 
 
+def imagined_reward_by_phase(agent, episodes: list[dict]) -> dict[str, dict]:
+    """Imagined reward per step of the agent's own rollouts, by the phase of the start state."""
+    rewards: dict[str, list[float]] = {}
+    actions: dict[str, Counter] = {}
+    with torch.no_grad():
+        for ep in episodes:
+            batch = {k: torch.as_tensor(ep[k])[None] for k in events_study.KEYS}
+            post, _, _, _ = agent.wm.loss(batch)
+            traj = agent.ac.imagine(agent.wm, {k: v[0] for k, v in post.items()})
+            r = agent.wm.heads["reward"](traj["feat"][1:]).mean  # [H, N]
+            a = traj["action"]
+            a = a.argmax(-1) if a.dim() == 3 else a
+            for t, phase in enumerate(ep["phase"]):
+                rewards.setdefault(phase, []).append(float(r[:, t].mean()))
+                actions.setdefault(phase, Counter()).update(a[:, t].tolist())
+    return {
+        phase: {
+            "starts": len(v),
+            "mean": round(float(np.mean(v)), 3),
+            "max": round(float(np.max(v)), 3),
+            "actions": actions[phase].most_common(3),
+        }
+        for phase, v in rewards.items()
+    }
+
+
 def main() -> None:
     p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     p.add_argument("--method", default="gas_dreamerv3")
@@ -61,6 +92,7 @@ def main() -> None:
     p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE")
     p.add_argument("--run-dir", default=None)
     p.add_argument("--checkpoint", default=None)
+    p.add_argument("--imagine", action="store_true")
     args = p.parse_args()
     torch.set_num_threads(1)
     if args.run_dir:
@@ -82,6 +114,12 @@ def main() -> None:
         wm = WorldModel(cfg.world_model, env.observation_space, env.action_space)
     if args.updates == 0:
         print(json.dumps({"update": 0, "test_success_vs_elsewhere": reward_at_success(wm, test)}))
+        if args.imagine:
+            print(
+                json.dumps(
+                    {"imagined_reward_by_start_phase": imagined_reward_by_phase(agent, test)}
+                )
+            )
         return
     data = {k: np.concatenate([e[k] for e in train]) for k in events_study.KEYS}
     steps = len(data["reward"])

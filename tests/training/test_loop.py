@@ -230,25 +230,17 @@ def test_eval_step_checkpoints_can_be_kept_for_reports(tmp_path):
     assert out["env_steps"] == 600
 
 
+def _keydoor_cfg(**train_kw):
+    """KeyDoor (it has an oracle_action()) on 2 envs, no evaluation or periodic checkpoints."""
+    t = {"eval_every": 10_000, "eval_episodes": 0, "checkpoint_every": 10_000, "replay_chunk": 64}
+    t.update(train_kw)
+    env = {"name": "s2hwm/KeyDoor-v0", "obs": "state", "num_envs": 2}
+    return make_config("gas_dreamerv3", "debug", {"env": env, "train": t})
+
+
 def test_oracle_prefill_uses_an_envs_oracle_action(tmp_path):
     # KeyDoor has oracle_action(): every prefill episode is the expert's (shortest, successful).
-    cfg = make_config(
-        "gas_dreamerv3",
-        "debug",
-        {
-            "env": {"name": "s2hwm/KeyDoor-v0", "obs": "state", "num_envs": 2},
-            "train": {
-                "steps": 120,
-                "prefill_random": 0,
-                "prefill_oracle": 120,
-                "eval_every": 10_000,
-                "eval_episodes": 0,
-                "checkpoint_every": 10_000,
-                "log_every": 10,
-                "replay_chunk": 64,
-            },
-        },
-    )
+    cfg = _keydoor_cfg(steps=120, prefill_random=0, prefill_oracle=120, log_every=10)
     train(cfg, tmp_path, agent_factory=FakeAgent, progress=False)
     lines = read_metrics(tmp_path / "metrics.jsonl")
     lengths = [x["episode/length"] for x in lines if "episode/length" in x]
@@ -271,23 +263,12 @@ class _RewardCounter(FakeAgent):
 def test_oracle_fraction_draws_that_share_of_each_batch_from_the_oracle_steps(tmp_path, fraction):
     # KeyDoor's expert succeeds every 7 steps, so a 16-step window of its steps holds >= 2
     # rewards; the random prefill and the fake agent's random steps rarely reach the door.
-    cfg = make_config(
-        "gas_dreamerv3",
-        "debug",
-        {
-            "env": {"name": "s2hwm/KeyDoor-v0", "obs": "state", "num_envs": 2},
-            "train": {
-                "steps": 1400,
-                "prefill_random": 600,
-                "prefill_oracle": 200,
-                "oracle_fraction": fraction,
-                "train_ratio": 32.0,
-                "eval_every": 10_000,
-                "eval_episodes": 0,
-                "checkpoint_every": 10_000,
-                "replay_chunk": 64,
-            },
-        },
+    cfg = _keydoor_cfg(
+        steps=1400,
+        prefill_random=600,
+        prefill_oracle=200,
+        oracle_fraction=fraction,
+        train_ratio=32.0,
     )
     _RewardCounter.seen = []
     train(cfg, tmp_path, agent_factory=_RewardCounter, progress=False)
@@ -303,22 +284,7 @@ def test_oracle_fraction_draws_that_share_of_each_batch_from_the_oracle_steps(tm
 def test_prefill_oracle_eps_mixes_random_actions_into_the_demonstrations(tmp_path):
     # KeyDoor's expert alone: every episode 7 steps and successful; with half the steps
     # random, episodes take longer (a random step never shortens the shortest path).
-    cfg = make_config(
-        "gas_dreamerv3",
-        "debug",
-        {
-            "env": {"name": "s2hwm/KeyDoor-v0", "obs": "state", "num_envs": 2},
-            "train": {
-                "steps": 400,
-                "prefill_random": 0,
-                "prefill_oracle": 400,
-                "prefill_oracle_eps": 0.5,
-                "eval_episodes": 0,
-                "checkpoint_every": 10_000,
-                "replay_chunk": 64,
-            },
-        },
-    )
+    cfg = _keydoor_cfg(steps=400, prefill_random=0, prefill_oracle=400, prefill_oracle_eps=0.5)
     train(cfg, tmp_path, agent_factory=FakeAgent, progress=False)
     lines = read_metrics(tmp_path / "metrics.jsonl")
     lengths = [x["episode/length"] for x in lines if "episode/length" in x]

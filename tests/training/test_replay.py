@@ -59,6 +59,7 @@ def test_sample_within_a_step_range_keeps_windows_inside_it():
     _fill(replay, 250)  # rows 150..249 held
     steps = replay.sample(2000, 8, within=(120, 180))["obs"][..., 0]
     assert steps.min() == 150 and steps.max() == 179  # clipped to the held rows, both ends hit
+    assert replay.holds(8, (120, 180)) and not replay.holds(8, (100, 155))
     with pytest.raises(ReplayError, match="no 8-step window inside steps 100..155"):
         replay.sample(4, 8, within=(100, 155))  # only 150..154 held: shorter than a window
 

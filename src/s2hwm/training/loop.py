@@ -177,6 +177,12 @@ class Trainer:
         )
         self.action_rng = np.random.default_rng([cfg.seed, 2])
         self.random_policy = RandomPolicy(self.act_space, cfg.env.num_envs, self.action_rng)
+        # Vector steps whose actions came from the oracle (`_policy` switches on env steps).
+        E, t = cfg.env.num_envs, cfg.train
+        self.oracle_steps = (
+            -(-t.prefill_random // E),
+            -(-(t.prefill_random + t.prefill_oracle) // E),
+        )
         self.oracle_policy = None
         if oracle_available(self.envs):
             eps = cfg.train.prefill_oracle_eps
@@ -255,15 +261,11 @@ class Trainer:
     def _sample(self) -> dict[str, np.ndarray]:
         """One batch `[B, T, ...]`: `train.oracle_fraction` of its sequences from the oracle
         prefill steps while replay still holds a window of them, the rest uniform."""
-        t, E = self.cfg.train, self.cfg.env.num_envs
+        t, r = self.cfg.train, self.replay
         n_oracle = round(t.oracle_fraction * t.batch_size) if self.oracle_policy else 0
-        # Vector steps whose actions came from the oracle (`_policy` switches on env steps).
-        lo, hi = -(-t.prefill_random // E), -(-(t.prefill_random + t.prefill_oracle) // E)
-        r = self.replay
-        held = min(hi, r.count) - max(lo, r.count - r.steps_per_stream)  # oracle steps held
-        if n_oracle == 0 or held < t.batch_length:
+        if n_oracle == 0 or not r.holds(t.batch_length, self.oracle_steps):
             return r.sample(t.batch_size, t.batch_length)
-        parts = [r.sample(n_oracle, t.batch_length, within=(lo, hi))]
+        parts = [r.sample(n_oracle, t.batch_length, within=self.oracle_steps)]
         if n_oracle < t.batch_size:
             parts.append(r.sample(t.batch_size - n_oracle, t.batch_length))
         return {k: np.concatenate([p[k] for p in parts]) for k in parts[0]}

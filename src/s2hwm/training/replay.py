@@ -123,6 +123,18 @@ class Replay:
         return sorted(out, key=lambda f: (f[1], f[2]))
 
     # ---- sampling -------------------------------------------------------------------------
+    def _starts(self, length: int, within: tuple[int, int] | None) -> tuple[int, int]:
+        """[lo, hi): the vector steps a held `length`-step window (inside `within`) may start."""
+        lo, hi = self.count - self.steps_per_stream, self.count - length + 1
+        if within is not None:
+            lo, hi = max(lo, within[0]), min(hi, within[1] - length + 1)
+        return lo, hi
+
+    def holds(self, length: int, within: tuple[int, int] | None = None) -> bool:
+        """Whether `sample(..., length, within)` has a window to draw."""
+        lo, hi = self._starts(length, within)
+        return hi > lo
+
     def sample(
         self, batch: int, length: int, within: tuple[int, int] | None = None
     ) -> dict[str, np.ndarray]:
@@ -132,13 +144,11 @@ class Replay:
         held = self.steps_per_stream
         if held < length:
             raise ReplayError(f"replay holds {held} steps per stream, need {length} to sample")
-        lo, hi = self.count - held, self.count - length + 1  # window starts allowed
-        if within is not None:
-            lo, hi = max(lo, within[0]), min(hi, within[1] - length + 1)
-            if hi <= lo:
-                raise ReplayError(
-                    f"replay holds no {length}-step window inside steps {within[0]}..{within[1]}"
-                )
+        lo, hi = self._starts(length, within)
+        if hi <= lo:
+            raise ReplayError(
+                f"replay holds no {length}-step window inside steps {within[0]}..{within[1]}"
+            )
         stream = self.rng.integers(0, self.num_streams, size=batch)
         start = self.rng.integers(lo, hi, size=batch)
         cols = (start[:, None] + np.arange(length)[None, :]) % self.capacity

@@ -80,6 +80,7 @@ def test_unknown_preset_and_method():
         ({"train": {"oracle_fraction": 1.5}}, "train.oracle_fraction"),
         ({"train": {"prefill_oracle_eps": -0.1}}, "train.prefill_oracle_eps"),
         ({"actor_critic": {"imag_starts": -1}}, "actor_critic.imag_starts"),
+        ({"actor_critic": {"repval": -0.3}}, "actor_critic.repval"),
         ({"hierarchy": {"goal_states": "some"}}, "hierarchy.goal_states"),
         ({"actor_critic": {"gamma": 0.0}}, "actor_critic.gamma"),
         ({"world_model": {"deter": 100, "gru_blocks": 8}}, "world_model.deter"),

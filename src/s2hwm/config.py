@@ -150,6 +150,15 @@ class ActorCriticConfig:
     # the batch's B x T; 0 (DreamerV3, Director): all of them. Imagination and the policy
     # losses grow with this count and dominate a CPU update (docs/design.md §7).
     imag_starts: int = 0
+    # Whether imagination may start from demonstration states (rows the oracle acted on in
+    # the prefill, marked in the batch). False: the policies imagine from the agent's own
+    # experience only, while the world model and the replay value loss still learn from the
+    # demonstrations (docs/design.md §7).
+    demo_starts: bool = True
+    # Weight of the critic's replay value loss: lambda-returns of the replayed real rewards,
+    # bootstrapped by the imagination returns (DreamerV3's current code, weight 0.3; its 2023
+    # paper has none). 0: off (docs/design.md §7).
+    repval: float = 0.0
 
 
 @dataclass
@@ -520,6 +529,9 @@ def _validate(cfg: Config) -> None:
         value = getattr(cfg.world_model, key)
         if value < 0:
             raise ConfigError(f"config key 'world_model.{key}' must be >= 0, got {value}")
+    if cfg.actor_critic.repval < 0:
+        value = cfg.actor_critic.repval
+        raise ConfigError(f"config key 'actor_critic.repval' must be >= 0, got {value}")
     if cfg.actor_critic.imag_starts < 0:
         value = cfg.actor_critic.imag_starts
         raise ConfigError(

@@ -53,6 +53,7 @@ def batch(obs, act, B=3, T=6, seed=0):
         "reward": torch.rand(B, T, generator=g),
         "is_first": is_first,
         "is_terminal": is_terminal,
+        "is_last": is_terminal.clone(),
     }
 
 
@@ -171,14 +172,35 @@ def test_imagination_starts_are_distinct_rows_of_the_batch_with_their_continuati
     post = {"deter": torch.arange(B * T, dtype=torch.float32).reshape(B, T, 1)}
     is_terminal = torch.zeros(B, T, dtype=torch.bool)
     is_terminal[1, 2] = True  # row 8
-    start, cont = imagination_starts(post, is_terminal, 0)
+    start, cont, idx = imagination_starts(post, is_terminal, 0)
     assert start["deter"].shape == (18, 1) and cont.sum() == 17  # 0: every state
+    assert idx.tolist() == list(range(18))
     torch.manual_seed(0)
-    start, cont = imagination_starts(post, is_terminal, 12)
+    start, cont, idx = imagination_starts(post, is_terminal, 12)
     rows = start["deter"][:, 0].long()
     assert len(set(rows.tolist())) == 12  # without replacement
+    assert rows.tolist() == idx.tolist()  # the index names the flattened B x T position
     np.testing.assert_array_equal(cont.numpy(), (rows != 8).float().numpy())
     assert imagination_starts(post, is_terminal, 100)[0]["deter"].shape[0] == 18
+
+
+def test_imagination_starts_leave_out_the_states_exclude_marks():
+    from s2hwm.agents.base import imagination_starts
+
+    B, T = 4, 5
+    post = {"deter": torch.arange(B * T, dtype=torch.float32).reshape(B, T, 1)}
+    is_terminal = torch.zeros(B, T, dtype=torch.bool)
+    exclude = torch.zeros(B, T, dtype=torch.bool)
+    exclude[:2] = True  # rows 0-9, e.g. demonstration windows
+    start, _, idx = imagination_starts(post, is_terminal, 0, exclude)
+    assert idx.tolist() == list(range(10, 20))
+    torch.manual_seed(0)
+    start, _, idx = imagination_starts(post, is_terminal, 6, exclude)
+    assert len(set(idx.tolist())) == 6 and min(idx.tolist()) >= 10
+    assert start["deter"][:, 0].long().tolist() == idx.tolist()
+    # Nothing left (replay holds demonstrations only): every state.
+    _, _, idx = imagination_starts(post, is_terminal, 0, torch.ones(B, T, dtype=torch.bool))
+    assert idx.tolist() == list(range(20))
 
 
 @pytest.mark.parametrize("method", ["gas_dreamerv3", "s2hwm"])
@@ -196,3 +218,36 @@ def test_imag_starts_sets_how_many_states_imagination_starts_from(method):
     owner.imagine = recording
     metrics = agent.train_step(batch(VEC, DISC))
     assert seen == [5] and all(np.isfinite(v) for v in metrics.values())
+
+
+@pytest.mark.parametrize("method", ["gas_dreamerv3", "s2hwm"])
+def test_repval_adds_the_replay_value_loss_to_the_critic_only(method):
+    data = batch(VEC, DISC)
+    plain = agent_for(method).train_step(data)
+    assert "critic/replay_loss" not in plain
+    agent = agent_for(method, actor_critic={"horizon": 4, "repval": 0.3})
+    metrics = agent.train_step(data)
+    assert metrics["critic/replay_loss"] > 0 and np.isfinite(metrics["critic/replay_return"])
+    # Same seed, same batch: the world model and actor see the same losses either way.
+    assert metrics["wm/loss"] == pytest.approx(plain["wm/loss"])
+    assert metrics["critic/loss"] != pytest.approx(plain["critic/loss"])
+
+
+@pytest.mark.parametrize("method", ["gas_dreamerv3", "s2hwm"])
+def test_demo_starts_false_imagines_from_the_agents_own_rows_only(method):
+    data = batch(VEC, DISC, B=4)
+    data["demo"] = torch.zeros(4, 6, dtype=torch.bool)
+    data["demo"][:3] = True  # three demonstration windows, one of the agent's
+    for demo_starts, want in ((True, 24), (False, 6)):
+        agent = agent_for(method, actor_critic={"horizon": 4, "demo_starts": demo_starts})
+        owner = agent.ac if method == "gas_dreamerv3" else agent
+        seen, original = [], owner.imagine
+
+        def recording(*args, _original=original, seen=seen, **kwargs):
+            start = args[-1] if method == "gas_dreamerv3" else args[0]
+            seen.append(start["deter"].shape[0])
+            return _original(*args, **kwargs)
+
+        owner.imagine = recording
+        agent.train_step(data)
+        assert seen == [want]

@@ -67,3 +67,55 @@ def test_return_normalizer_tracks_the_range():
         scale = norm.update(x)
     assert scale.item() == pytest.approx(90.0, rel=1e-3)
     assert set(norm.state_dict()) == {"lo", "hi"}
+
+
+def test_replay_returns_hand_computed_across_terminal_truncation_and_reset():
+    from s2hwm.agents.returns import replay_returns
+
+    # One replayed window, T = 6: s0 s1 s2(terminal, last) | s3(first) s4(truncated, last)
+    # | s5(first). reward[t] arrives at s_t; boot[t] = 10 t; gamma 0.5, lam 0.5.
+    reward = torch.tensor([0.0, 1.0, 2.0, 0.0, 4.0, 0.0])[:, None]
+    term = torch.tensor([0, 0, 1, 0, 0, 0], dtype=torch.bool)[:, None]
+    last = torch.tensor([0, 0, 1, 0, 1, 0], dtype=torch.bool)[:, None]
+    boot = torch.arange(6.0)[:, None] * 10
+    got = replay_returns(reward, term, last, boot, 0.5, 0.5)[:, 0]
+    # R_4 is s4's own (last) return: it reaches into the next episode and is weighted 0 by
+    # the caller; R_3 = r_4 + g boot_4 (truncated: bootstrap, no recursion past the end);
+    # R_2: weighted 0; R_1 = r_2 (terminal: no bootstrap);
+    # R_0 = r_1 + g ((1 - l) boot_1 + l R_1) = 1 + 0.5 (0.5 * 10 + 0.5 * 2) = 4.
+    R4 = 0.0 + 0.5 * (0.5 * 50 + 0.5 * 50)
+    R3 = 4.0 + 0.5 * 40
+    R2 = 0.0 + 0.5 * (0.5 * 30 + 0.5 * R3)
+    assert got.tolist() == pytest.approx([4.0, 2.0, R2, R3, R4])
+
+
+def test_replay_returns_without_episode_ends_are_lambda_returns():
+    from s2hwm.agents.returns import replay_returns
+
+    torch.manual_seed(0)
+    T, B = 9, 4
+    reward, boot = torch.randn(T, B), torch.randn(T, B)
+    flags = torch.zeros(T, B, dtype=torch.bool)
+    got = replay_returns(reward, flags, flags, boot, 0.99, 0.9)
+    want = lambda_returns(reward[1:], torch.ones(T - 1, B), boot, 0.99, 0.9)
+    assert torch.allclose(got, want, atol=1e-5)
+
+
+def test_replay_targets_bootstrap_from_imagination_where_it_started():
+    from s2hwm.agents.returns import replay_targets
+
+    B, T = 2, 3
+    batch = {
+        "reward": torch.zeros(B, T),
+        "is_terminal": torch.zeros(B, T, dtype=torch.bool),
+        "is_last": torch.zeros(B, T, dtype=torch.bool),
+    }
+    batch["is_last"][1, 0] = True
+    slow = torch.full((T, B), 1.0)
+    # Imagination started at flattened positions 2 (b 0, t 2) and 4 (b 1, t 1).
+    index, start_return = torch.tensor([2, 4]), torch.tensor([5.0, 7.0])
+    ret, weight = replay_targets(slow, batch, index, start_return, 1.0, 0.0)
+    # lam 0, gamma 1: R_t = r_{t+1} + boot_{t+1}.
+    assert ret[:, 0].tolist() == pytest.approx([1.0, 5.0])
+    assert ret[:, 1].tolist() == pytest.approx([7.0, 1.0])
+    assert weight[:, 0].tolist() == [1.0, 1.0] and weight[:, 1].tolist() == [0.0, 1.0]

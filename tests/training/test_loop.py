@@ -250,12 +250,14 @@ def test_oracle_prefill_uses_an_envs_oracle_action(tmp_path):
 
 
 class _RewardCounter(FakeAgent):
-    """Records each batch's rewarded steps per sequence, `[B]`."""
+    """Records each batch's rewarded steps per sequence `[B]` and its demo mask `[B, T]`."""
 
     seen: list[np.ndarray] = []
+    demo: list[np.ndarray] = []
 
     def train_step(self, batch):
         _RewardCounter.seen.append((batch["reward"] > 0).sum(1).numpy())
+        _RewardCounter.demo.append(batch["demo"].numpy())
         return super().train_step(batch)
 
 
@@ -270,15 +272,21 @@ def test_oracle_fraction_draws_that_share_of_each_batch_from_the_oracle_steps(tm
         oracle_fraction=fraction,
         train_ratio=32.0,
     )
-    _RewardCounter.seen = []
+    _RewardCounter.seen, _RewardCounter.demo = [], []
     train(cfg, tmp_path, agent_factory=_RewardCounter, progress=False)
     seen = np.stack(_RewardCounter.seen)  # [updates, B]
+    demo = np.stack(_RewardCounter.demo)  # [updates, B, T]: rows of steps 600..799
     assert len(seen) == int(600 * 32 / 128)
     if fraction:
         assert (seen[:, :4] >= 2).all()  # the first half: oracle windows
         assert (seen[:, 4:] >= 2).mean() < 0.5  # the rest uniform over 1400 mostly random steps
+        assert demo[:, :4].all()
     else:
         assert (seen >= 2).mean() < 0.5
+    # Uniform windows reach the oracle steps now and then (~15% of 16-step windows over
+    # 1400 steps), and the mask marks those rows only.
+    rest = demo[:, 4:]
+    assert 0 < rest.mean() < 0.5 and not rest.all(-1).all()
 
 
 def test_prefill_oracle_eps_mixes_random_actions_into_the_demonstrations(tmp_path):

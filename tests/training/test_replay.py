@@ -64,6 +64,18 @@ def test_sample_within_a_step_range_keeps_windows_inside_it():
         replay.sample(4, 8, within=(100, 155))  # only 150..154 held: shorter than a window
 
 
+def test_sample_with_steps_names_each_rows_vector_step():
+    replay = Replay(_spec(), E, capacity=E * 100, seed=0)
+    _fill(replay, 250)
+    batch = replay.sample(64, 8, steps=True)
+    np.testing.assert_array_equal(batch["step"], batch["obs"][..., 0])  # _fill stores the step
+    again = Replay(_spec(), E, capacity=E * 100, seed=0)
+    _fill(again, 250)
+    plain = again.sample(64, 8)  # the same draws without the extra key
+    assert "step" not in plain
+    np.testing.assert_array_equal(plain["obs"], batch["obs"])
+
+
 def test_sampling_is_roughly_uniform_over_starts_and_streams():
     replay = Replay(_spec(), E, capacity=E * 50, seed=1)
     _fill(replay, 60)

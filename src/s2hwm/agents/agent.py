@@ -88,9 +88,20 @@ class DreamerAgent(Agent):
             "wm", wm_loss, list(self.wm.parameters()), wm_cfg.grad_clip
         )
 
-        start, start_cont = imagination_starts(post, batch["is_terminal"], ac_cfg.imag_starts)
+        demo = None if ac_cfg.demo_starts else batch.get("demo")
+        start, start_cont, index = imagination_starts(
+            post, batch["is_terminal"], ac_cfg.imag_starts, demo
+        )
         with self.autocast():
-            actor_loss, critic_loss, ac_metrics, _ = self.ac.loss(self.wm, start, start_cont)
+            actor_loss, critic_loss, ac_metrics, traj = self.ac.loss(self.wm, start, start_cont)
+            if ac_cfg.repval > 0:
+                rep_loss, rep_ret = self.ac.replay_value_loss(
+                    self.wm.feat(post), batch, index, traj["return"][0]
+                )
+                critic_loss = critic_loss + ac_cfg.repval * rep_loss
+                ac_metrics["critic/loss"] = critic_loss.detach().float()
+                ac_metrics["critic/replay_loss"] = rep_loss.detach().float()
+                ac_metrics["critic/replay_return"] = rep_ret
         metrics.update(ac_metrics)
         actor_params = list(self.ac.actor.parameters())
         critic_params = list(self.ac.critic.parameters())

@@ -29,22 +29,27 @@ class CheckpointVersionError(ValueError):
 
 
 def imagination_starts(
-    post: dict[str, Tensor], is_terminal: Tensor, count: int
-) -> tuple[dict[str, Tensor], Tensor]:
+    post: dict[str, Tensor], is_terminal: Tensor, count: int, exclude: Tensor | None = None
+) -> tuple[dict[str, Tensor], Tensor, Tensor]:
     """Start states for imagination: `count` of the batch's posterior states, drawn without
-    replacement (torch's global generator), or all of them when count is 0 or >= B x T.
+    replacement (torch's global generator), or all of them when count is 0 or >= their number;
+    with `exclude` [B, T] (bool), only from the states it does not mark (from all of them
+    if it marks every state, e.g. while replay holds demonstrations only).
 
     post: {key: [B, T, ...]} (detached here); is_terminal: [B, T].
-    -> ({key: [N, ...]}, start_cont [N] = 1 - is_terminal), N = min(count, B x T) or B x T
+    -> ({key: [N, ...]}, start_cont [N] = 1 - is_terminal, index [N] into the flattened B x T)
     """
     flat = {k: v.detach().flatten(0, 1) for k, v in post.items()}
     cont = 1.0 - is_terminal.flatten(0, 1).float()
-    total = cont.shape[0]
-    if 0 < count < total:
-        idx = torch.randperm(total, device=cont.device)[:count]
+    idx = torch.arange(cont.shape[0], device=cont.device)
+    if exclude is not None and not exclude.all():
+        idx = (~exclude.flatten().bool()).nonzero(as_tuple=True)[0]
+    if 0 < count < idx.shape[0]:
+        idx = idx[torch.randperm(idx.shape[0], device=cont.device)[:count]]
+    if idx.shape[0] < cont.shape[0]:
         flat = {k: v[idx] for k, v in flat.items()}
         cont = cont[idx]
-    return flat, cont
+    return flat, cont, idx
 
 
 def adam(params, lr: float, eps: float) -> torch.optim.Adam:

@@ -40,7 +40,7 @@ from s2hwm.agents.manager_returns import (
     maxcos,
     worker_returns,
 )
-from s2hwm.agents.returns import ReturnNormalizer, discount_weights
+from s2hwm.agents.returns import ReturnNormalizer, discount_weights, replay_targets
 from s2hwm.config import ActorCriticConfig, Config, WorldModelConfig
 from s2hwm.events.acceptance import ManagerSchedule
 from s2hwm.events.etm import build_etm
@@ -395,7 +395,10 @@ class HierarchicalAgent(Agent):
     def _train_policy(self, post: State, batch) -> dict:
         ac, hc = self.cfg.actor_critic, self.cfg.hierarchy
         states = {k: v for k, v in post.items() if k != "logits"}
-        start, start_cont = imagination_starts(states, batch["is_terminal"], ac.imag_starts)
+        demo = None if ac.demo_starts else batch.get("demo")
+        start, start_cont, index = imagination_starts(
+            states, batch["is_terminal"], ac.imag_starts, demo
+        )
         with self.autocast():
             traj = self.imagine(start, hc.horizon)
             feat, deter, goal, update = traj["feat"], traj["deter"], traj["goal"], traj["update"]
@@ -471,6 +474,14 @@ class HierarchicalAgent(Agent):
             )
             if dist_e is not None:
                 loss_c = loss_c + self.worker_extr_critic.loss(dist_e, ret_e, weight, x_w)
+            if ac.repval > 0:  # the extrinsic manager critic on the replayed real rewards
+                x_rep = self.wm.feat(states).detach().transpose(0, 1)  # [T, B, F]
+                with torch.no_grad():
+                    slow = self.manager_critic.slow(x_rep).mean
+                ret_rep, w_rep = replay_targets(slow, batch, index, ret_m[0], ac.gamma, ac.lam)
+                dist_rep = self.manager_critic.dist(x_rep[:-1])
+                loss_rep = self.manager_critic.loss(dist_rep, ret_rep, w_rep, x_rep[:-1])
+                loss_c = loss_c + ac.repval * loss_rep
         critic_params = [p for g in self.optimizers["critic"].param_groups for p in g["params"]]
         self.optimize("critic", loss_c, critic_params, ac.grad_clip)
         for critic in self.critics:
@@ -512,6 +523,9 @@ class HierarchicalAgent(Agent):
             }
             for i in range(self.codes):
                 metrics[f"manager/code_hist/{i:02d}"] = p[i]
+            if ac.repval > 0:
+                metrics["critic/replay_loss"] = loss_rep
+                metrics["critic/replay_return"] = ret_rep.mean()
         return {k: v.detach() if torch.is_tensor(v) else v for k, v in metrics.items()}
 
     def train_step(self, batch: dict) -> dict[str, float]:

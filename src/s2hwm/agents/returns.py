@@ -30,6 +30,57 @@ def lambda_returns(reward: Tensor, cont: Tensor, value: Tensor, gamma: float, la
     return torch.stack(out[::-1])
 
 
+def replay_returns(
+    reward: Tensor, is_terminal: Tensor, is_last: Tensor, boot: Tensor, gamma: float, lam: float
+) -> Tensor:
+    """Lambda-returns over a replayed sequence (DreamerV3's replay value loss).
+
+    Replay indexing, time-major: reward[t] = r_t (received on arriving at s_t), is_terminal[t]
+    and is_last[t] flags of s_t, boot[t] = a value estimate of s_t; windows may span episodes.
+        R_t = r_{t+1} + gamma (1 - term_{t+1}) ((1 - l_{t+1}) boot_{t+1} + l_{t+1} R_{t+1}),
+        l_{t+1} = lam (1 - last_{t+1}),  R_{T-1} = boot_{T-1},
+    so a return never reaches past the last step of its episode (a terminal step adds its
+    reward only; a truncated last step bootstraps from boot). R_t at a step that is itself last
+    mixes in the next episode: its loss weight must be 0 (`1 - is_last`).
+    All inputs [T, B] -> returns [T - 1, B] for t = 0..T-2.
+    """
+    live = gamma * (1.0 - is_terminal[1:].float())
+    mix = lam * (1.0 - is_last[1:].float())
+    base = reward[1:] + live * (1.0 - mix) * boot[1:]
+    coef = live * mix
+    last, out = boot[-1], []
+    for t in range(base.shape[0] - 1, -1, -1):
+        last = torch.addcmul(base[t], coef[t], last)
+        out.append(last)
+    return torch.stack(out[::-1])
+
+
+@torch.no_grad()
+def replay_targets(
+    slow_value: Tensor,
+    batch: dict[str, Tensor],
+    start_index: Tensor,
+    start_return: Tensor,
+    gamma: float,
+    lam: float,
+) -> tuple[Tensor, Tensor]:
+    """Targets and weights of the replay value loss for a critic over a replayed batch.
+
+    Each step s_t is bootstrapped by the imagination return R_0 of the rollout that started
+    there (DreamerV3), or by the slow critic's value where none did.
+    slow_value [T, B] (the slow critic on the batch's posterior features); batch: reward,
+    is_terminal, is_last [B, T]; start_index [N] into the flattened B x T; start_return [N].
+    -> (returns [T - 1, B], weights [T - 1, B]: 0 on last steps)
+    """
+    T, B = slow_value.shape
+    boot = slow_value.float().transpose(0, 1).reshape(B * T).clone()
+    boot[start_index] = start_return.float()
+    boot = boot.view(B, T).transpose(0, 1)
+    flags = [batch[k].transpose(0, 1) for k in ("reward", "is_terminal", "is_last")]
+    ret = replay_returns(flags[0].float(), flags[1], flags[2], boot, gamma, lam)
+    return ret, 1.0 - flags[2][:-1].float()
+
+
 def discount_weights(cont: Tensor, gamma: float) -> Tensor:
     """Loss weights w_t = gamma^t prod_{k<=t} c_k: zero once a terminal state is reached.
 

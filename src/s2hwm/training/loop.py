@@ -260,15 +260,21 @@ class Trainer:
 
     def _sample(self) -> dict[str, np.ndarray]:
         """One batch `[B, T, ...]`: `train.oracle_fraction` of its sequences from the oracle
-        prefill steps while replay still holds a window of them, the rest uniform."""
+        prefill steps while replay still holds a window of them, the rest uniform. With an
+        oracle prefill, key "demo" [B, T] marks the rows the oracle acted on."""
         t, r = self.cfg.train, self.replay
-        n_oracle = round(t.oracle_fraction * t.batch_size) if self.oracle_policy else 0
-        if n_oracle == 0 or not r.holds(t.batch_length, self.oracle_steps):
+        if self.oracle_policy is None or t.prefill_oracle == 0:
             return r.sample(t.batch_size, t.batch_length)
-        parts = [r.sample(n_oracle, t.batch_length, within=self.oracle_steps)]
-        if n_oracle < t.batch_size:
-            parts.append(r.sample(t.batch_size - n_oracle, t.batch_length))
-        return {k: np.concatenate([p[k] for p in parts]) for k in parts[0]}
+        n = round(t.oracle_fraction * t.batch_size)
+        n = n if r.holds(t.batch_length, self.oracle_steps) else 0
+        parts = [r.sample(n, t.batch_length, self.oracle_steps, steps=True)] if n else []
+        if n < t.batch_size:
+            parts.append(r.sample(t.batch_size - n, t.batch_length, steps=True))
+        batch = {k: np.concatenate([p[k] for p in parts]) for k in parts[0]}
+        lo, hi = self.oracle_steps
+        step = batch.pop("step")
+        batch["demo"] = (step >= lo) & (step < hi)
+        return batch
 
     def _diverged(self, what: str) -> None:
         last = self.ckpts.latest_path()

@@ -136,10 +136,15 @@ class Replay:
         return hi > lo
 
     def sample(
-        self, batch: int, length: int, within: tuple[int, int] | None = None
+        self,
+        batch: int,
+        length: int,
+        within: tuple[int, int] | None = None,
+        steps: bool = False,
     ) -> dict[str, np.ndarray]:
         """Uniform windows `[batch, length, ...]` from the stored rows; with `within=(lo, hi)`,
-        only windows that lie inside vector steps [lo, hi) of the run (e.g. its oracle prefill).
+        only windows that lie inside vector steps [lo, hi) of the run (e.g. its oracle prefill);
+        with `steps`, also key "step": the run's vector step of every row [batch, length].
         """
         held = self.steps_per_stream
         if held < length:
@@ -153,7 +158,10 @@ class Replay:
         start = self.rng.integers(lo, hi, size=batch)
         cols = (start[:, None] + np.arange(length)[None, :]) % self.capacity
         rows = stream[:, None]
-        return {k: arr[rows, cols] for k, arr in self.data.items()}
+        out = {k: arr[rows, cols] for k, arr in self.data.items()}
+        if steps:
+            out["step"] = start[:, None] + np.arange(length)[None, :]
+        return out
 
     # ---- checkpointing --------------------------------------------------------------------
     def save(self) -> dict[str, Any]:

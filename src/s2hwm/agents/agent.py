@@ -15,6 +15,7 @@ import torch
 from s2hwm.agents.base import Agent, adam, compile_networks, imagination_starts
 from s2hwm.agents.flat import FlatActorCritic
 from s2hwm.agents.hierarchy import HierarchicalAgent
+from s2hwm.agents.returns import replay_value_loss
 from s2hwm.config import Config
 from s2hwm.nets.layers import eval_mode
 
@@ -95,8 +96,16 @@ class DreamerAgent(Agent):
         with self.autocast():
             actor_loss, critic_loss, ac_metrics, traj = self.ac.loss(self.wm, start, start_cont)
             if ac_cfg.repval > 0:
-                rep_loss, rep_ret = self.ac.replay_value_loss(
-                    self.wm.feat(post), batch, index, traj["return"][0]
+                rep_loss, rep_ret = replay_value_loss(
+                    self.ac.critic,
+                    self.ac.slow_critic,
+                    self.wm.feat(post),
+                    batch,
+                    index,
+                    traj["return"][0],
+                    ac_cfg.gamma,
+                    ac_cfg.lam,
+                    ac_cfg.slow_critic_reg,
                 )
                 critic_loss = critic_loss + ac_cfg.repval * rep_loss
                 ac_metrics["critic/loss"] = critic_loss.detach().float()

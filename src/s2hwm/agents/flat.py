@@ -8,7 +8,7 @@ scale, and train
             (discrete), or dynamics backprop -w_t (R_t - sg v_t) / S - eta H (continuous);
     critic: twohot NLL of R_t plus slow-critic regulariser -log p(sg(v_slow(s_t))), weighted w_t.
 With `repval` > 0 the critic also fits lambda-returns of the replayed sequences' real rewards
-(DreamerV3's replay value loss, `replay_value_loss`).
+(DreamerV3's replay value loss, `returns.replay_value_loss`).
 """
 
 from __future__ import annotations
@@ -18,12 +18,7 @@ import copy
 import torch
 from torch import Tensor, nn
 
-from s2hwm.agents.returns import (
-    ReturnNormalizer,
-    discount_weights,
-    lambda_returns,
-    replay_targets,
-)
+from s2hwm.agents.returns import ReturnNormalizer, discount_weights, lambda_returns
 from s2hwm.config import ActorCriticConfig, WorldModelConfig
 from s2hwm.nets.distributions import (
     BoundedNormal,
@@ -181,22 +176,3 @@ class FlatActorCritic(nn.Module):
         metrics = {k: v.detach().float() for k, v in metrics.items()}
         traj["return"] = returns.detach()
         return actor_loss, critic_loss, metrics, traj
-
-    def replay_value_loss(
-        self, feat: Tensor, batch: dict[str, Tensor], start_index: Tensor, start_return: Tensor
-    ) -> tuple[Tensor, Tensor]:
-        """Critic loss on the replayed sequences (DreamerV3's replay value loss): twohot NLL
-        of `returns.replay_targets` plus the slow-critic regulariser.
-
-        feat: posterior features [B, T, F] (detached here); batch: reward, is_terminal,
-        is_last [B, T]; start_index [N] into the flattened B x T, start_return [N]: where
-        imagination started and its R_0. -> (loss [], mean replay return [])
-        """
-        cfg = self.cfg
-        feat = feat.detach().transpose(0, 1)  # [T, B, F]
-        dist = self.critic(feat[:-1])
-        with torch.no_grad():
-            slow = self.slow_critic(feat).mean
-        ret, weight = replay_targets(slow, batch, start_index, start_return, cfg.gamma, cfg.lam)
-        nll = -dist.log_prob(ret) - cfg.slow_critic_reg * dist.log_prob(slow[:-1])
-        return (weight * nll).mean(), ret.mean()

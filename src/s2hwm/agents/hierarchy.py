@@ -40,7 +40,7 @@ from s2hwm.agents.manager_returns import (
     maxcos,
     worker_returns,
 )
-from s2hwm.agents.returns import ReturnNormalizer, discount_weights, replay_targets
+from s2hwm.agents.returns import ReturnNormalizer, discount_weights, replay_value_loss
 from s2hwm.config import ActorCriticConfig, Config, WorldModelConfig
 from s2hwm.events.acceptance import ManagerSchedule
 from s2hwm.events.etm import build_etm
@@ -475,12 +475,17 @@ class HierarchicalAgent(Agent):
             if dist_e is not None:
                 loss_c = loss_c + self.worker_extr_critic.loss(dist_e, ret_e, weight, x_w)
             if ac.repval > 0:  # the extrinsic manager critic on the replayed real rewards
-                x_rep = self.wm.feat(states).detach().transpose(0, 1)  # [T, B, F]
-                with torch.no_grad():
-                    slow = self.manager_critic.slow(x_rep).mean
-                ret_rep, w_rep = replay_targets(slow, batch, index, ret_m[0], ac.gamma, ac.lam)
-                dist_rep = self.manager_critic.dist(x_rep[:-1])
-                loss_rep = self.manager_critic.loss(dist_rep, ret_rep, w_rep, x_rep[:-1])
+                loss_rep, ret_rep = replay_value_loss(
+                    self.manager_critic.net,
+                    self.manager_critic.slow,
+                    self.wm.feat(states),
+                    batch,
+                    index,
+                    ret_m[0],
+                    ac.gamma,
+                    ac.lam,
+                    ac.slow_critic_reg,
+                )
                 loss_c = loss_c + ac.repval * loss_rep
         critic_params = [p for g in self.optimizers["critic"].param_groups for p in g["params"]]
         self.optimize("critic", loss_c, critic_params, ac.grad_clip)
@@ -525,7 +530,7 @@ class HierarchicalAgent(Agent):
                 metrics[f"manager/code_hist/{i:02d}"] = p[i]
             if ac.repval > 0:
                 metrics["critic/replay_loss"] = loss_rep
-                metrics["critic/replay_return"] = ret_rep.mean()
+                metrics["critic/replay_return"] = ret_rep
         return {k: v.detach() if torch.is_tensor(v) else v for k, v in metrics.items()}
 
     def train_step(self, batch: dict) -> dict[str, float]:

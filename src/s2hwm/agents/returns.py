@@ -18,13 +18,15 @@ def lambda_returns(reward: Tensor, cont: Tensor, value: Tensor, gamma: float, la
 
     DreamerV3 Eq. (lambda-return). reward, cont: [H, N]; value: [H+1, N] -> returns [H, N]
     """
-    H = reward.shape[0]
     disc = gamma * cont
-    # Everything but the recursive term in one vectorised op; the loop adds lam * disc * R_{t+1}.
-    base = reward + disc * (1 - lam) * value[1:]
-    coef = disc * lam
-    last, out = value[H], []
-    for t in range(H - 1, -1, -1):
+    # Everything but the recursive term in one vectorised op; the scan adds lam * disc * R_{t+1}.
+    return _backward_scan(reward + disc * (1 - lam) * value[1:], disc * lam, value[-1])
+
+
+def _backward_scan(base: Tensor, coef: Tensor, last: Tensor) -> Tensor:
+    """R_t = base_t + coef_t R_{t+1} for t = H-1..0, R_H = last. base, coef [H, N] -> [H, N]"""
+    out = []
+    for t in range(base.shape[0] - 1, -1, -1):
         last = torch.addcmul(base[t], coef[t], last)
         out.append(last)
     return torch.stack(out[::-1])
@@ -46,13 +48,7 @@ def replay_returns(
     """
     live = gamma * (1.0 - is_terminal[1:].float())
     mix = lam * (1.0 - is_last[1:].float())
-    base = reward[1:] + live * (1.0 - mix) * boot[1:]
-    coef = live * mix
-    last, out = boot[-1], []
-    for t in range(base.shape[0] - 1, -1, -1):
-        last = torch.addcmul(base[t], coef[t], last)
-        out.append(last)
-    return torch.stack(out[::-1])
+    return _backward_scan(reward[1:] + live * (1.0 - mix) * boot[1:], live * mix, boot[-1])
 
 
 @torch.no_grad()
@@ -79,6 +75,33 @@ def replay_targets(
     flags = [batch[k].transpose(0, 1) for k in ("reward", "is_terminal", "is_last")]
     ret = replay_returns(flags[0].float(), flags[1], flags[2], boot, gamma, lam)
     return ret, 1.0 - flags[2][:-1].float()
+
+
+def replay_value_loss(
+    critic: nn.Module,
+    slow_critic: nn.Module,
+    feat: Tensor,
+    batch: dict[str, Tensor],
+    start_index: Tensor,
+    start_return: Tensor,
+    gamma: float,
+    lam: float,
+    slow_reg: float,
+) -> tuple[Tensor, Tensor]:
+    """DreamerV3's replay value loss for a twohot critic and its slow copy (ScalarHeads):
+    NLL of `replay_targets` plus -slow_reg log p(sg(v_slow(s_t))), weighted 0 on last steps.
+
+    feat: posterior features [B, T, F] (detached here); batch: reward, is_terminal, is_last
+    [B, T]; start_index [N] into the flattened B x T, start_return [N]: where imagination
+    started and its R_0. -> (loss [], mean replay return [])
+    """
+    feat = feat.detach().transpose(0, 1)  # [T, B, F]
+    dist = critic(feat[:-1])
+    with torch.no_grad():
+        slow = slow_critic(feat).mean
+    ret, weight = replay_targets(slow, batch, start_index, start_return, gamma, lam)
+    nll = -dist.log_prob(ret) - slow_reg * dist.log_prob(slow[:-1])
+    return (weight * nll).mean(), ret.mean()
 
 
 def discount_weights(cont: Tensor, gamma: float) -> Tensor:

@@ -156,11 +156,11 @@ class Replay:
             )
         stream = self.rng.integers(0, self.num_streams, size=batch)
         start = self.rng.integers(lo, hi, size=batch)
-        cols = (start[:, None] + np.arange(length)[None, :]) % self.capacity
-        rows = stream[:, None]
+        step = start[:, None] + np.arange(length)[None, :]  # vector step of every row
+        rows, cols = stream[:, None], step % self.capacity
         out = {k: arr[rows, cols] for k, arr in self.data.items()}
         if steps:
-            out["step"] = start[:, None] + np.arange(length)[None, :]
+            out["step"] = step
         return out
 
     # ---- checkpointing --------------------------------------------------------------------

@@ -114,6 +114,11 @@ class WorldModelConfig:
     # written into m by the context cell (which reads a_{t-1}): m then holds the current
     # behaviour and changes where it changes, also in a task whose observation is Markov.
     coarse_action: bool = True
+    # Whether the coarse prior reads the previous coarse latent: True = p_c(z^c_t | m_t,
+    # z^c_{t-1}, a_{t-1}) (THICK); False = p_c(z^c_t | m_t, a_{t-1}), so what persists from
+    # step to step (a held block, a block at rest) reaches the coarse prior only through m, and
+    # with a Markov observation the context is still needed to carry it (docs/design.md §2).
+    coarse_stoch: bool = True
     # Target of the coarse reward head: 0 = the reward r_t (THICK); in (0, 1) = the discounted
     # return sum_k coarse_return^k r_{t+k} within the replayed sequence, so that the coarse
     # model needs the stage on every step between an event and the reward it leads to, not only

@@ -162,6 +162,22 @@ def test_coarse_action_false_keeps_the_action_out_of_the_coarse_prior():
     wm.loss(batch(VEC))[3].backward()
 
 
+def test_coarse_stoch_false_keeps_the_previous_latent_out_of_the_coarse_prior():
+    """coarse_stoch=False: p_c(z^c_t | m_t, a_{t-1}) does not read z^c_{t-1}, so what persists
+    reaches the coarse prior only through m; the fine prior is unchanged."""
+    wm = make("s2hwm_flat", VEC, coarse_latent=True, coarse_stoch=False).eval()
+    rssm = wm.rssm
+    assert rssm.coarse.net[0].in_features == rssm.msize + 4
+    m, a = torch.randn(2, rssm.msize), torch.eye(4)[:2]
+    z0, z1 = torch.eye(rssm.zsize)[:2], torch.eye(rssm.zsize)[2:4]
+    assert torch.equal(rssm._coarse_prior(m, z0, a), rssm._coarse_prior(m, z1, a))
+    assert not torch.equal(rssm._coarse_prior(m, z0, a), rssm._coarse_prior(m + 1, z0, a))
+    wm.train()
+    loss = wm.loss(batch(VEC))[3]
+    loss.backward()
+    assert rssm.ctx.weight.grad.abs().sum() > 0
+
+
 def test_coarse_return_is_the_coarse_reward_target():
     """coarse_return=d: the coarse reward head is trained on the discounted return; 0: reward."""
     b = batch(VEC)

@@ -11,6 +11,7 @@ One step t from prev = (h_{t-1}, z_{t-1}, m_{t-1}) and action a_{t-1}:
     with coarse_latent, a separate coarse latent z^c: q_c(z^c_t | m_t, e_t) when observing,
         p_c(z^c_t | m_t, z^c_{t-1}, a_{t-1}) when imagining; Phi_ctx reads [z^c_{t-1}, a_{t-1}]
     coarse prior p_c(z_t | m_t, z_{t-1}, a_{t-1})                        (THICK; no h)
+        (coarse_stoch false: p_c(z_t | m_t, a_{t-1}); coarse_action false: no a_{t-1})
 With `context: false` every m-part has size 0 and this is the plain DreamerV3 RSSM.
 
 A state is a dict of tensors with leading dims [...]: `deter` h [..., D], `stoch` z [..., S*K]
@@ -83,8 +84,8 @@ class RSSM(nn.Module):
         self.coarse_latent = self.context and cfg.coarse_latent
         if self.context:
             self.ctx = linear(H + M, 2 * M)  # [..., :M] -> m~, [..., M:] -> rho
-            self.coarse_action = cfg.coarse_action
-            coarse_in = M + Z + (A if cfg.coarse_action else 0)
+            self.coarse_action, self.coarse_stoch = cfg.coarse_action, cfg.coarse_stoch
+            coarse_in = M + (Z if cfg.coarse_stoch else 0) + (A if cfg.coarse_action else 0)
             self.coarse = MLP(coarse_in, H, 1, out=Z, act=cfg.act, norm_kind=cfg.norm)
         if self.coarse_latent:
             # The coarse path's own latent z^c: posterior q_c(z^c_t | m_t, e_t) (no h), prior
@@ -166,8 +167,9 @@ class RSSM(nn.Module):
         return state
 
     def _coarse_prior(self, m: Tensor, z_prev: Tensor, prev_action: Tensor) -> Tensor:
-        """Raw logits of p_c(z^c_t | m_t, z^c_{t-1}[, a_{t-1}]). [..., M], [..., Z], [..., A]
+        """Raw logits of p_c(z^c_t | m_t[, z^c_{t-1}][, a_{t-1}]). [..., M], [..., Z], [..., A]
         -> [..., Z]"""
+        z_prev = z_prev if self.coarse_stoch else None
         action = prev_action if self.coarse_action else None
         return self.coarse(self._cat(m, z_prev, action))
 

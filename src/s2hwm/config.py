@@ -239,6 +239,12 @@ class TrainConfig:
     oracle_fraction: float = 0.0
     eval_every: int = 10_000
     eval_episodes: int = 10
+    # The posterior z while acting in evaluation: "mode" (the argmax of each categorical, a
+    # latent that training never samples) or "sample" (as in training and as DreamerV3 acts in
+    # every mode; the policies still take their mode, and evaluation seeds the draws, so a
+    # rerun reproduces). docs/results/learning/toy.md: on KeyDoor the hierarchy's evaluation
+    # fails under "mode" where its training-mode episodes succeed.
+    eval_posterior: str = "mode"
     checkpoint_every: int = 5000
     log_every: int = 1000
     device: str = "cpu"
@@ -494,6 +500,7 @@ def _validate(cfg: Config) -> None:
         ),
         "actor_critic.actor_grad": (cfg.actor_critic.actor_grad, ("auto", "reinforce", "dynamics")),
         "train.precision": (cfg.train.precision, ("fp32", "bf16")),
+        "train.eval_posterior": (cfg.train.eval_posterior, ("mode", "sample")),
         "hierarchy.goal_states": (cfg.hierarchy.goal_states, ("boundaries", "all")),
         "method": (cfg.method, tuple(METHODS)),
         "preset": (cfg.preset, tuple(PRESETS)),

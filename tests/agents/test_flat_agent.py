@@ -251,3 +251,30 @@ def test_demo_starts_false_imagines_from_the_agents_own_rows_only(method):
         owner.imagine = recording
         agent.train_step(data)
         assert seen == [want]
+
+
+@pytest.mark.parametrize("method", ["gas_dreamerv3", "s2hwm"])
+def test_eval_posterior_sample_draws_the_latent_and_mode_takes_the_argmax(method):
+    """train.eval_posterior: "mode" acts on the argmax latent in eval mode (the same latent on
+    every call); "sample" draws it as training does, reproducibly under one seed."""
+    obs = np.random.default_rng(0).normal(size=(8, 6)).astype(np.float32)
+    first = np.ones(8, bool)
+    latents = {}
+    for choice in ("mode", "sample"):
+        agent = agent_for(method, train={"eval_posterior": choice})
+        runs = []
+        for seed in (1, 1, 2):
+            torch.manual_seed(seed)
+            state = agent.policy(obs, first, None, mode="eval")[1]
+            runs.append(state["latent"]["stoch"])
+        latents[choice] = runs
+        assert torch.equal(runs[0], runs[1])
+        z = runs[0].view(8, -1, agent.cfg.world_model.classes)
+        assert torch.equal(z.sum(-1), torch.ones_like(z.sum(-1)))  # one-hot either way
+    assert torch.equal(latents["mode"][0], latents["mode"][2])
+    assert not torch.equal(latents["sample"][0], latents["sample"][2])
+
+
+def test_eval_posterior_is_checked():
+    with pytest.raises(Exception, match="eval_posterior"):
+        make_config("gas_dreamerv3", "debug", {"train": {"eval_posterior": "argmax"}})

@@ -367,3 +367,28 @@ def test_progress_bar_starts_afresh_when_training_starts(tmp_path, capsys):
     assert "prefill:" in err and "train:" in err
     assert err.index("prefill:") < err.index("train:")
     assert "train: 100%" in err.replace("\r", "\n")
+
+
+def test_evaluation_with_a_sampled_posterior_reproduces_and_keeps_the_training_rng():
+    """run_episodes seeds the agent's draws per wave: the same summary twice, and torch's
+    global generator continues as if no evaluation had run."""
+    from s2hwm.agents import make_agent
+    from s2hwm.config import make_config
+    from s2hwm.envs.toy import KeyDoor
+    from s2hwm.training.evaluate import run_episodes
+
+    cfg = make_config("s2hwm", "debug", {"train": {"eval_posterior": "sample"}})
+    env = KeyDoor()
+    torch.manual_seed(0)
+    agent = make_agent(cfg, env.observation_space, env.action_space)
+    torch.manual_seed(5)
+    expected = torch.rand(3)
+    torch.manual_seed(5)
+    first, rec1 = run_episodes(agent, lambda i: KeyDoor(), 3, seed=100, batch=2)
+    assert torch.equal(torch.rand(3), expected)
+    second, rec2 = run_episodes(agent, lambda i: KeyDoor(), 3, seed=100, batch=2)
+    assert first["returns"] == second["returns"] and first["lengths"] == second["lengths"]
+    for a, b in zip(rec1["action"], rec2["action"]):
+        assert np.array_equal(np.asarray(a), np.asarray(b))
+    codes = [e["code"] for ep in rec1["extras"] for e in ep]
+    assert len(codes) > 0  # the hierarchy's extras are recorded at every step

@@ -66,9 +66,10 @@ class DreamerAgent(Agent):
         if state is None:
             state = self.initial_state(obs_t.shape[0])
         sample = mode == "train"
+        sample_z = sample or self.cfg.train.eval_posterior == "sample"
         with eval_mode(self), self.autocast():  # no gate noise while acting
             embed = self.wm.embed(obs_t)
-            latent = self.wm.obs_step(state["latent"], state["action"], embed, first, sample)
+            latent = self.wm.obs_step(state["latent"], state["action"], embed, first, sample_z)
             action = self.ac.actor.act(self.wm.feat(latent), sample=sample).float()
         extras = {}
         if "gate" in latent:

@@ -257,10 +257,11 @@ class HierarchicalAgent(Agent):
             state = self.initial_state(len(is_first))
         obs_t, first = self.obs_to_device(obs, is_first)
         explore = mode == "train"
+        sample_z = explore or self.cfg.train.eval_posterior == "sample"
         # Gate noise is a training regulariser of the model, not of acting.
         with eval_mode(self), self.autocast():
             embed = self.wm.embed(obs_t)
-            latent = self.wm.obs_step(state["latent"], state["action"], embed, first, explore)
+            latent = self.wm.obs_step(state["latent"], state["action"], embed, first, sample_z)
             gate = self._gate(latent)
             since = torch.where(first, torch.zeros_like(state["since"]), state["since"])
             accept, since = self.schedule(gate, since, first)

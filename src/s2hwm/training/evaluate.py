@@ -1,13 +1,16 @@
 """Deterministic evaluation: run the policy with mode="eval" on fresh, non-randomised envs.
 
-Episode i is reset with seed `seed + i`, so results do not depend on how many episodes run
-side by side. Per-step episode records (actions, rewards, info["phase"], agent extras) are
+Episode i is reset with seed `seed + i`; with the posterior taken at its mode
+(`train.eval_posterior`, the default) results do not depend on how many episodes run side by
+side. A sampled posterior draws from torch seeded per wave of episodes, so a rerun with the
+same episode count reproduces. Per-step episode records (actions, rewards, info["phase"], agent extras) are
 kept for later analyses; `save_records` writes them as one flat .npz (layout in
 docs/run_directory.md).
 """
 
 from __future__ import annotations
 
+import contextlib
 import json
 import os
 from collections.abc import Callable
@@ -43,7 +46,11 @@ def run_episodes(
     try:
         for start in range(0, episodes, n):
             k = min(n, episodes - start)
-            out = _run_wave(agent, envs[:k], [seed + start + i for i in range(k)])
+            # The agent's random draws (a sampled posterior, train.eval_posterior) come from
+            # a generator seeded by the wave's first episode, so a rerun reproduces and the
+            # training RNG is left as it was.
+            with _seeded(seed + start):
+                out = _run_wave(agent, envs[:k], [seed + start + i for i in range(k)])
             for ep in out:
                 returns.append(ep["return"])
                 lengths.append(ep["length"])
@@ -64,6 +71,15 @@ def run_episodes(
         "seed": seed,
     }
     return summary, records
+
+
+@contextlib.contextmanager
+def _seeded(seed: int):
+    """torch's global generators (CPU and the current CUDA device) seeded, restored after."""
+    devices = [torch.cuda.current_device()] if torch.cuda.is_available() else []
+    with torch.random.fork_rng(devices=devices):
+        torch.manual_seed(seed)
+        yield
 
 
 def _run_wave(agent: Any, envs: list[gym.Env], seeds: list[int]) -> list[dict[str, Any]]:

@@ -288,6 +288,19 @@ def test_compare_normalises_each_model_by_its_own_one_event_error():
     assert (q >= 0).all()
 
 
+def test_compare_is_not_available_when_a_one_event_error_is_zero():
+    """An ETM that predicts a small deterministic task exactly has nothing to normalise by:
+    the study records why for that seed instead of stopping (it did on KeyDoor seed 6)."""
+    from s2hwm.analysis.event_prediction import NotAvailable, compare
+
+    exact = np.array([[0.0, 0.0], [0.0, 0.5]])
+    some = np.array([[1.0, 2.0], [1.0, 3.0]])
+    with pytest.raises(NotAvailable, match="ETM's one-event error is 0.0"):
+        compare(exact, some)
+    with pytest.raises(NotAvailable, match="RSSM's one-event error is nan"):
+        compare(some, np.full((2, 2), np.nan))
+
+
 def test_the_study_trains_an_etm_and_writes_its_errors(tmp_path):
     from s2hwm.analysis.events_study import StudySettings, study_seed, write_outputs
     from s2hwm.config import make_config

@@ -187,7 +187,15 @@ def errors_from_episodes(
 def compare(etm_err: np.ndarray, rssm_err: np.ndarray) -> dict[str, Any]:
     """Per k: mean raw MSE of each model, each model's error over its own one-event MSE
     (`normalise`, as the report draws it), and the ETM/RSSM ratio of both; the ratio of the
-    normalised means pooled over k >= 2 ("ratio_k2plus"), and counts. Lists are length K."""
+    normalised means pooled over k >= 2 ("ratio_k2plus"), and counts. Lists are length K.
+    NotAvailable where a model's one-event error is 0 or undefined (e.g. an ETM that predicts
+    a small deterministic task exactly): there is nothing to normalise by."""
+    for name, err in (("ETM", etm_err), ("RSSM", rssm_err)):
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore", RuntimeWarning)  # an all-nan column
+            one_event = np.nanmean(np.asarray(err, dtype=np.float64)[:, 0])
+        if not np.isfinite(one_event) or one_event <= 0:
+            raise NotAvailable(f"the {name}'s one-event error is {one_event}: nothing to normalise by")
     etm_n, rssm_n = normalise(etm_err), normalise(rssm_err)
     with warnings.catch_warnings():
         warnings.simplefilter("ignore", RuntimeWarning)

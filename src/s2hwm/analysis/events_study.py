@@ -589,9 +589,9 @@ def event_prediction(
     try:
         with eval_mode(wm, etm):
             errs = errors_from_episodes(wm, etm, posts, actions, cfg.events, events_ahead)
+        return compare(*errs), errs
     except NotAvailable as exc:
         return {"error": str(exc)}, (np.zeros((0, events_ahead)), np.zeros((0, events_ahead)))
-    return compare(*errs), errs
 
 
 # ---- one seed ---------------------------------------------------------------------------------

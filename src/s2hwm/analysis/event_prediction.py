@@ -195,7 +195,9 @@ def compare(etm_err: np.ndarray, rssm_err: np.ndarray) -> dict[str, Any]:
             warnings.simplefilter("ignore", RuntimeWarning)  # an all-nan column
             one_event = np.nanmean(np.asarray(err, dtype=np.float64)[:, 0])
         if not np.isfinite(one_event) or one_event <= 0:
-            raise NotAvailable(f"the {name}'s one-event error is {one_event}: nothing to normalise by")
+            raise NotAvailable(
+                f"the {name}'s one-event error is {one_event}: nothing to normalise by"
+            )
     etm_n, rssm_n = normalise(etm_err), normalise(rssm_err)
     with warnings.catch_warnings():
         warnings.simplefilter("ignore", RuntimeWarning)

@@ -3,9 +3,9 @@
 Episode i is reset with seed `seed + i`; with the posterior taken at its mode
 (`train.eval_posterior`, the default) results do not depend on how many episodes run side by
 side. A sampled posterior draws from torch seeded per wave of episodes, so a rerun with the
-same episode count reproduces. Per-step episode records (actions, rewards, info["phase"], agent extras) are
-kept for later analyses; `save_records` writes them as one flat .npz (layout in
-docs/run_directory.md).
+same episode count reproduces. Per-step episode records (actions, rewards, info["phase"],
+agent extras) are kept for later analyses; `save_records` writes them as one flat .npz
+(layout in docs/run_directory.md).
 """
 
 from __future__ import annotations

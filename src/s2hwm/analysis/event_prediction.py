@@ -35,9 +35,11 @@ def multi_event_mse(pred: np.ndarray, target: np.ndarray) -> np.ndarray:
 def normalise(err: np.ndarray) -> np.ndarray:
     """err: [N, K] MSE per trajectory and number of events -> err / mean_n err[:, 0]."""
     err = np.asarray(err, dtype=np.float64)
-    one_event = np.nanmean(err[:, 0])
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", RuntimeWarning)  # an all-nan column
+        one_event = np.nanmean(err[:, 0])
     if not np.isfinite(one_event) or one_event <= 0:
-        raise ValueError("one-event MSE must be positive and finite to normalise by it")
+        raise ValueError(f"one-event error is {one_event}: nothing to normalise by")
     return err / one_event
 
 
@@ -190,15 +192,13 @@ def compare(etm_err: np.ndarray, rssm_err: np.ndarray) -> dict[str, Any]:
     normalised means pooled over k >= 2 ("ratio_k2plus"), and counts. Lists are length K.
     NotAvailable where a model's one-event error is 0 or undefined (e.g. an ETM that predicts
     a small deterministic task exactly): there is nothing to normalise by."""
+    normed = []
     for name, err in (("ETM", etm_err), ("RSSM", rssm_err)):
-        with warnings.catch_warnings():
-            warnings.simplefilter("ignore", RuntimeWarning)  # an all-nan column
-            one_event = np.nanmean(np.asarray(err, dtype=np.float64)[:, 0])
-        if not np.isfinite(one_event) or one_event <= 0:
-            raise NotAvailable(
-                f"the {name}'s one-event error is {one_event}: nothing to normalise by"
-            )
-    etm_n, rssm_n = normalise(etm_err), normalise(rssm_err)
+        try:
+            normed.append(normalise(err))
+        except ValueError as exc:
+            raise NotAvailable(f"the {name}'s {exc}") from exc
+    etm_n, rssm_n = normed
     with warnings.catch_warnings():
         warnings.simplefilter("ignore", RuntimeWarning)
         out = {

@@ -2,11 +2,12 @@
 
     python bench/eval_modes.py RUN_DIR [--checkpoint PATH] [--episodes 10] [--seed 1000000]
 
-Deterministic evaluation (`s2hwm eval`, the loop's evals) takes the mode of everything: the
-posterior's categoricals (the argmax of each, while training only ever samples them), the
-manager's code and the worker's (or the flat actor's) action. This runs the same episodes
-with each of them sampled instead, one at a time and together, and prints one JSON line per
-combination with the success rate; torch is seeded once, so a rerun prints the same lines.
+Deterministic evaluation (`s2hwm eval`, the loop's evals) takes the mode of the manager's
+code and of the worker's (or the flat actor's) action, and samples the posterior latent
+(`train.eval_posterior: sample`; with `mode` it takes the argmax of each categorical, a
+latent training never samples). This runs the same episodes with each of the three at its
+mode and sampled, one at a time and together, and prints one JSON line per combination with
+the success rate and mean return; torch is seeded once, so a rerun prints the same lines.
 A run whose training-mode episodes succeed while its evaluation fails shows here which of
 the three the failure comes from.
 """
@@ -39,8 +40,9 @@ class _Sampled:
         return self.dist.sample()
 
 
-def success_rate(agent, env_cfg: dict, episodes: int, seed: int) -> float:
-    wins = 0
+def success_rate(agent, env_cfg: dict, episodes: int, seed: int) -> tuple[float, float]:
+    """(success rate, mean return) of `episodes` evaluation episodes."""
+    wins, total = 0, 0.0
     for i in range(episodes):
         env = make_env(env_cfg, seed + i, randomize=False)
         obs, info = env.reset(seed=seed + i)
@@ -49,11 +51,12 @@ def success_rate(agent, env_cfg: dict, episodes: int, seed: int) -> float:
             with torch.no_grad():
                 action, state, _ = agent.policy(obs[None], np.array([first]), state, mode="eval")
             first = False
-            obs, _, term, trunc, info = env.step(action[0])
+            obs, reward, term, trunc, info = env.step(action[0])
+            total += float(reward)
             done = term or trunc
         wins += bool(info.get("is_success"))
         env.close()
-    return wins / episodes
+    return wins / episodes, total / episodes
 
 
 def main() -> None:
@@ -89,10 +92,11 @@ def main() -> None:
             )
         elif sampled["actor"]:
             continue  # the flat actor's sampled mode is training mode; not this question
-        rate = success_rate(agent, env_cfg, args.episodes, args.seed)
+        rate, mean_return = success_rate(agent, env_cfg, args.episodes, args.seed)
         row = {"step": int(data["counters"]["env_steps"]), "episodes": args.episodes}
         row.update({k: "sample" if v else "mode" for k, v in sampled.items()})
         row["success_rate"] = rate
+        row["mean_return"] = round(mean_return, 3)
         print(json.dumps(row), flush=True)
 
 

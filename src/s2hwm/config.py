@@ -211,7 +211,8 @@ class HierarchyConfig:
     # Normalised entropy (0 deterministic, 1 broadest) each policy is held at by adapting its
     # bonus scale (Director uses 0.5 for both; agents/entropy.py). 0 (the default): a fixed
     # scale, the worker's actor_critic.entropy and the manager's manager_entropy. Measured in
-    # docs/results/learning/toy.md: 0.5 did not make the toy tasks more reliable.
+    # docs/results/learning/toy.md: 0.5 for both, or for the manager alone, did not make the
+    # toy tasks more reliable.
     worker_entropy_target: float = 0.0
     manager_entropy_target: float = 0.0
     # Goal and exploration returns ignore episode ends (ours: with a dense positive bonus cut
@@ -239,12 +240,12 @@ class TrainConfig:
     oracle_fraction: float = 0.0
     eval_every: int = 10_000
     eval_episodes: int = 10
-    # The posterior z while acting in evaluation: "mode" (the argmax of each categorical, a
-    # latent that training never samples) or "sample" (as in training and as DreamerV3 acts in
-    # every mode; the policies still take their mode, and evaluation seeds the draws, so a
-    # rerun reproduces). docs/results/learning/toy.md: on KeyDoor the hierarchy's evaluation
-    # fails under "mode" where its training-mode episodes succeed.
-    eval_posterior: str = "mode"
+    # The posterior z while acting in evaluation: "sample" (as in training and as DreamerV3
+    # acts in every mode; the policies still take their mode, and evaluation seeds the draws,
+    # so a rerun reproduces) or "mode" (the argmax of each categorical, a latent training never
+    # samples: on KeyDoor the hierarchy's deterministic policy failed under it where its
+    # training-mode episodes succeeded; docs/results/learning/toy.md).
+    eval_posterior: str = "sample"
     checkpoint_every: int = 5000
     log_every: int = 1000
     device: str = "cpu"

@@ -72,7 +72,9 @@ def test_train_step_metrics_and_policy(method):
     assert ("gate" in extras) == (method == "s2hwm_flat")
     if "gate" in extras:
         assert extras["gate"].shape == (2, 16)
+    torch.manual_seed(0)  # the eval posterior is sampled (train.eval_posterior)
     a1, _, _ = agent.policy(obs, np.array([False, False]), state, mode="eval")
+    torch.manual_seed(0)
     a2, _, _ = agent.policy(obs, np.array([False, False]), state, mode="eval")
     assert np.array_equal(a1, a2)
 
@@ -113,7 +115,9 @@ def test_save_load_round_trip_gives_identical_outputs():
     assert a2.ac.retnorm.hi.item() == a1.ac.retnorm.hi.item()
     obs = np.random.default_rng(0).normal(size=(2, 6)).astype(np.float32)
     first = np.array([True, True])
+    torch.manual_seed(1)  # the eval posterior is sampled (train.eval_posterior)
     o1 = a1.policy(obs, first, None, mode="eval")
+    torch.manual_seed(1)
     o2 = a2.policy(obs, first, None, mode="eval")
     assert np.array_equal(o1[0], o2[0])
     assert torch.equal(o1[1]["latent"]["deter"], o2[1]["latent"]["deter"])

@@ -204,7 +204,9 @@ def test_train_step_metrics_and_checkpoint_roundtrip(tmp_path):
     for k, v in agent.state_dict().items():
         assert torch.equal(v, other.state_dict()[k]), k
     obs = np.stack([env.reset(seed=0)[0]] * 3)
+    torch.manual_seed(0)  # the eval posterior is sampled (train.eval_posterior)
     a1, _, e1 = agent.policy(obs, np.ones(3, bool), None, mode="eval")
+    torch.manual_seed(0)
     a2, _, e2 = other.policy(obs, np.ones(3, bool), None, mode="eval")
     assert np.array_equal(a1, a2) and np.array_equal(e1["code"], e2["code"])
     assert e1["boundary"].all()  # episode start is always an update point

@@ -3,9 +3,9 @@
 Episode i is reset with seed `seed + i`. The policies act at their mode; the posterior latent
 is sampled (`train.eval_posterior`, default "sample") from torch seeded per wave of episodes,
 so a rerun with the same episode count reproduces. With the posterior at its mode results do
-not depend on how many episodes run side by side either. Per-step episode records (actions, rewards, info["phase"],
-agent extras) are kept for later analyses; `save_records` writes them as one flat .npz
-(layout in docs/run_directory.md).
+not depend on how many episodes run side by side either. Per-step episode records (actions,
+rewards, info["phase"], agent extras) are kept for later analyses; `save_records` writes them
+as one flat .npz (layout in docs/run_directory.md).
 """
 
 from __future__ import annotations

@@ -11,20 +11,18 @@ hidden, so the way to the key passes the door without it and the stage is held o
 Settings beyond the debug preset are in OVERRIDES, each with its reason; the context model is
 the method's default (config.CONTEXT_MODEL: the coarse path's own h-free latent, the coarse
 return target, the `through` gate gradient, the sparsity warmup; docs/design.md §2). Measured
-on this test's settings, one run per line (docs/paper_to_code.md, "Learning test settings"):
-- 2000 env steps (this test): seed 0 success 1.00, manager boundaries at the pickup 1.00 vs
-  chance 0.61 (48 episodes): both claims; seed 1 success 0.00, boundaries 1.00 vs 0.50 (46
-  episodes): claim 2 only (its training episodes reached 1.00 near 1200 steps, then 0.3-0.67;
-  its deterministic policy shuttles between cells 3 and 4 and never reaches the key); seed 2
-  success 1.00, 1.00 vs 0.62 (48 episodes): both claims. So `-m slow` fails on seed 1;
-- 3000 env steps: seed 0 success 1.00, 1.00 vs 0.62 (both claims); seed 1 success 1.00, 0.94
-  vs 0.60 (both: it had recovered); seed 2 success 0.00, no pickup in 48 train-mode episodes
-  (it solved the task near 1900 steps, then collapsed to shuttling between cells 0 and 1).
-  Every seed solves the task at some point; on one seed per budget the policy does not keep
-  it, so a longer budget moves the failure instead of removing it;
-- THICK's model with `gate_grad: through_candidate` (this test's earlier setting), seed 0:
-  success 1.00, boundaries 0.02 vs chance 0.46; seeds 0-7 on an earlier core: both claims on
-  4 of 8 seeds.
+on this test's settings at the defaults (the posterior sampled in evaluation), one run per
+seed, 2000 env steps, AMD EPYC, one thread (docs/results/learning/toy.md, "The hidden-key
+KeyDoor learning test over 8 seeds"):
+- both claims on seeds 0, 1 and 7 (success 1.00; manager boundaries at the pickup 1.00 vs
+  chance 0.66, 0.49, 0.62 over 48 episodes);
+- seed 4: success 0.00, boundaries 0.96 vs 0.54 (claim 2 only: its training episodes pick up
+  the key and do not reach the door);
+- seeds 2, 3, 5, 6: success 0.00 and fewer than 10 pickups in 48 training-mode episodes (seed
+  3 solved the task in ~15 training episodes near 1500-1750 steps and lost it; seeds 5 and 6
+  did not succeed after their first ~20 episodes).
+So `-m slow` fails on seed 2. The same settings with the posterior at its mode in
+evaluation failed claim 1 on seed 1 (0.00; 1.00 sampled).
 A result that holds for some seeds only is a finding (docs/paper_to_code.md).
 
 Alignment measure (`s2hwm.analysis.alignment`, shared with `s2hwm report`): for an episode whose

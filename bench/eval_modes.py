@@ -40,7 +40,7 @@ class _Sampled:
         return self.dist.sample()
 
 
-def success_rate(agent, env_cfg: dict, episodes: int, seed: int) -> tuple[float, float]:
+def scores(agent, env_cfg: dict, episodes: int, seed: int) -> tuple[float, float]:
     """(success rate, mean return) of `episodes` evaluation episodes."""
     wins, total = 0, 0.0
     for i in range(episodes):
@@ -92,7 +92,7 @@ def main() -> None:
             )
         elif sampled["actor"]:
             continue  # the flat actor's sampled mode is training mode; not this question
-        rate, mean_return = success_rate(agent, env_cfg, args.episodes, args.seed)
+        rate, mean_return = scores(agent, env_cfg, args.episodes, args.seed)
         row = {"step": int(data["counters"]["env_steps"]), "episodes": args.episodes}
         row.update({k: "sample" if v else "mode" for k, v in sampled.items()})
         row["success_rate"] = rate

@@ -20,6 +20,7 @@ import numpy as np  # noqa: E402
 import torch  # noqa: E402
 
 from s2hwm.analysis.episodes import field  # noqa: E402
+from s2hwm.training.evaluate import seeded  # noqa: E402
 from s2hwm.world_model.losses import discounted_returns  # noqa: E402
 
 
@@ -217,14 +218,16 @@ def compare(etm_err: np.ndarray, rssm_err: np.ndarray) -> dict[str, Any]:
 
 # ---- extraction from a trained agent ---------------------------------------------------------
 def _episode_posteriors(agent, env, seed: int) -> dict[str, Any]:
-    """Run one deterministic episode; keep the posterior latent of every step ([T] lists)."""
+    """Run one deterministic episode (the posterior's draws seeded by `seed`, as evaluation
+    seeds them); keep the posterior latent of every step ([T] lists)."""
     obs, _ = env.reset(seed=seed)
     state, latents, first, done = None, [], True, False
-    while not done:
-        action, state, _ = agent.policy(obs[None], np.array([first]), state, mode="eval")
-        latents.append({k: v[0].detach() for k, v in state["latent"].items()})
-        obs, _, term, trunc, _ = env.step(action[0])
-        first, done = False, term or trunc
+    with seeded(seed):
+        while not done:
+            action, state, _ = agent.policy(obs[None], np.array([first]), state, mode="eval")
+            latents.append({k: v[0].detach() for k, v in state["latent"].items()})
+            obs, _, term, trunc, _ = env.step(action[0])
+            first, done = False, term or trunc
     return {k: torch.stack([lat[k] for lat in latents]) for k in latents[0]}
 
 

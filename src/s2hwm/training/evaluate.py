@@ -49,7 +49,7 @@ def run_episodes(
             # The agent's random draws (a sampled posterior, train.eval_posterior) come from
             # a generator seeded by the wave's first episode, so a rerun reproduces and the
             # training RNG is left as it was.
-            with _seeded(seed + start):
+            with seeded(seed + start):
                 out = _run_wave(agent, envs[:k], [seed + start + i for i in range(k)])
             for ep in out:
                 returns.append(ep["return"])
@@ -74,7 +74,7 @@ def run_episodes(
 
 
 @contextlib.contextmanager
-def _seeded(seed: int):
+def seeded(seed: int):
     """torch's global generators (CPU and the current CUDA device) seeded, restored after."""
     devices = [torch.cuda.current_device()] if torch.cuda.is_available() else []
     with torch.random.fork_rng(devices=devices):

@@ -203,18 +203,21 @@ class HierarchyConfig:
     # it broke the hidden-key KeyDoor test, docs/results/learning/toy.md).
     goal_states: str = "boundaries"
     horizon: int = 16  # imagination horizon with the hierarchy (Director)
-    worker_goal_weight: float = 1.0
+    # Weights of the worker's two normalised advantages (docs/design.md §5). Goal 0.1 (ours;
+    # Director: 1): at 1 the dense goal advantage, O(1) from the first update, outweighs the
+    # extrinsic one, which is ~0 until the task is solved, and holds the worker away from it.
+    worker_goal_weight: float = 0.1
     worker_extr_weight: float = 1.0  # ours (Director: 0); docs/design.md §5
     manager_extr_weight: float = 1.0
     manager_expl_weight: float = 0.1
     manager_entropy: float = 1e-3  # the manager's entropy bonus scale (its start if adapted)
     # Normalised entropy (0 deterministic, 1 broadest) each policy is held at by adapting its
-    # bonus scale (Director uses 0.5 for both; agents/entropy.py). 0 (the default): a fixed
-    # scale, the worker's actor_critic.entropy and the manager's manager_entropy. Measured in
-    # docs/results/learning/toy.md: 0.5 for both, or for the manager alone, did not make the
-    # toy tasks more reliable.
-    worker_entropy_target: float = 0.0
-    manager_entropy_target: float = 0.0
+    # bonus scale (Director: 0.5 for both; agents/entropy.py); 0: a fixed scale, the worker's
+    # actor_critic.entropy and the manager's manager_entropy. With fixed scales the manager
+    # collapses onto one code and the worker onto one action before the task is solved
+    # (docs/results/learning/toy.md, "Both entropy targets at the goal weight 0.1").
+    worker_entropy_target: float = 0.5
+    manager_entropy_target: float = 0.5
     # Goal and exploration returns ignore episode ends (ours: with a dense positive bonus cut
     # at termination, the worker learned to avoid finishing KeyDoor; see docs/paper_to_code.md).
     intrinsic_through_terminals: bool = True

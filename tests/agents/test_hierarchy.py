@@ -195,8 +195,8 @@ def test_train_step_metrics_and_checkpoint_roundtrip(tmp_path):
     changed = [k for k, v in agent.state_dict().items() if not torch.equal(v, before[k])]
     for part in ("wm.", "etm.", "goal_ae.", "manager.", "worker.", "manager_critic."):
         assert any(k.startswith(part) for k in changed), part
-    # With the default (fixed) entropy scales nothing adapts; the scales are saved regardless.
-    assert "worker_ent.scale" in before and "worker_ent.scale" not in changed
+    # The entropy scales adapt to their default targets (0.5) and are saved with the agent.
+    assert "worker_ent.scale" in changed and "manager_ent.scale" in changed
     path = tmp_path / "agent.pt"
     torch.save(agent.save_state(), path)
     other, _ = agent_for("s2hwm")
@@ -213,9 +213,9 @@ def test_train_step_metrics_and_checkpoint_roundtrip(tmp_path):
 
 
 def test_entropy_scales_adapt_towards_their_targets():
-    agent, _ = agent_for(
-        "s2hwm", hierarchy={"worker_entropy_target": 0.5, "manager_entropy_target": 0.5}
-    )
+    agent, _ = agent_for("s2hwm")  # the default targets, 0.5 each
+    assert agent.cfg.hierarchy.worker_entropy_target == 0.5
+    assert agent.cfg.hierarchy.manager_entropy_target == 0.5
     metrics = agent.train_step(batch())
     for name, init in (
         ("worker", agent.cfg.actor_critic.entropy),

@@ -7,7 +7,7 @@ normalised advantages are O(1) from the first update, so a fixed bonus is neglig
 worker can become deterministic before the task reward is ever seen (docs/design.md §5).
 Director holds each policy's normalised entropy near a target instead, by a multiplicative
 controller on the bonus scale; this module is that controller. The hierarchy uses it where
-`hierarchy.worker_entropy_target` / `manager_entropy_target` > 0 (off by default).
+`hierarchy.worker_entropy_target` / `manager_entropy_target` > 0 (0.5 for both by default).
 
 Normalised entropy (`normalized_entropy` of the policy distributions in nets/distributions.py)
 is 0 for a deterministic policy and 1 for the broadest one the distribution allows.

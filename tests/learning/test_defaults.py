@@ -6,11 +6,12 @@ time limit), then runs the deterministic policy: success rate on envs/toy.py's C
 KeyDoor (default layouts), mean return / 500 on CartPole-v1. Claim: >= 0.9 for `gas_dreamerv3`
 and for `s2hwm`, on each of 3 seeds, each run <= 10 CPU minutes. The Corridor and KeyDoor
 budgets are the ones at which `gas_dreamerv3` reached 0.9 on every seed. Measured (AMD EPYC,
-one thread; docs/results/learning/toy.md, "The slow tests with the posterior sampled"),
-seeds 0, 1, 2: `gas_dreamerv3` Corridor 1.0, 1.0, 1.0, KeyDoor 1.0, 1.0, 1.0, CartPole 0.31,
-1.00, 0.65; `s2hwm` Corridor 0.0, 1.0, 1.0, KeyDoor 1.0, 1.0, 1.0, CartPole 0.13, 0.30, 0.06.
-So the Corridor case fails on `s2hwm` seed 0, and the CartPole case on both methods: at
-4000 steps the flat agent itself reaches 0.9 on 1 seed of 3 on this machine.
+one thread; docs/results/learning/toy.md, "The slow tests with the posterior sampled" and
+"Both entropy targets at the goal weight 0.1"), seeds 0, 1, 2: `gas_dreamerv3` Corridor 1.0,
+1.0, 1.0, KeyDoor 1.0, 1.0, 1.0, CartPole 0.31, 1.00, 0.65; `s2hwm` at its defaults Corridor
+1.0, 1.0, 1.0, KeyDoor 1.0, 1.0, 1.0, CartPole 0.13, 0.12, 0.22. So the CartPole case fails
+on both methods: at 4000 steps the flat agent itself reaches 0.9 on 1 seed of 3 on this
+machine.
 
 `-m slow` only: 18 runs of 2-10 minutes each. Run one case with e.g.
 `python -m pytest -m slow tests/learning/test_defaults.py -k "s2hwm and corridor and 0" -s`.

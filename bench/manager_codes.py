@@ -30,6 +30,7 @@ import torch
 from torch import nn
 
 from s2hwm import config as config_lib
+from s2hwm.agents.returns import discount_weights
 from s2hwm.nets.distributions import OneHotCategorical
 from s2hwm.training.envs import make_env
 from s2hwm.training.eval_run import load_agent
@@ -110,10 +111,10 @@ def imagined(agent, latent: dict, c: int, rollouts: int) -> tuple[float, float]:
             reward = agent.wm.heads["reward"](traj["feat"][1:]).mean.float()  # [H, N]
             cont = agent.wm.heads["cont"](traj["feat"][1:]).mean.float()
             ones = torch.ones(1, rollouts, device=reward.device)
-            disc = torch.cumprod(torch.cat([ones, cont[:-1] * gamma]), 0)
-            ret = (disc * reward).sum(0)
+            weight = discount_weights(torch.cat([ones, cont]), gamma)  # [H+1, N]
+            ret = (weight[:-1] * reward).sum(0)
             value = agent.manager_critic.value(traj["feat"][-1]).float()
-            full = ret + disc[-1] * cont[-1] * gamma * value
+            full = ret + weight[-1] * value
     finally:
         agent.manager = own
     return round(ret.mean().item(), 3), round(full.mean().item(), 3)

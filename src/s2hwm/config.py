@@ -124,6 +124,13 @@ class WorldModelConfig:
     # model needs the stage on every step between an event and the reward it leads to, not only
     # at the reward (docs/design.md §2).
     coarse_return: float = 0.0
+    # > 0: weight of the coarse effect head (vector observations only), which predicts the
+    # change of the observation from the context and the previous action alone,
+    # (x_t - x_{t-1}) / sigma ~ W(m_t) a_{t-1}, sigma the running RMS of each dim's change. What
+    # an action does to the world (the tool moves alone, or the block moves with it) is then
+    # read from m only, so m must switch where the effect of the actions switches: at contact
+    # events, also on a Markov observation (docs/design.md §2). 0: no effect head (THICK).
+    coarse_effect: float = 0.0
     # Gradient of the gate rho = ReLU(tanh(pre)): "relu" (THICK/GateL0RD: none while closed) or
     # "through" (tanh's gradient also where closed; same forward values) or "through_candidate"
     # ("through", and the candidate m~ gets the gradient of an open gate, d m / d m~ = 1).
@@ -541,7 +548,13 @@ def _validate(cfg: Config) -> None:
         raise ConfigError(
             f"config key 'world_model.target_change_rate' must be in [0, 1), got {rate}"
         )
-    for key in ("sparse_warmup", "sparse_free", "gate_grad_after", "sparse_dual_lr"):
+    for key in (
+        "sparse_warmup",
+        "sparse_free",
+        "gate_grad_after",
+        "sparse_dual_lr",
+        "coarse_effect",
+    ):
         value = getattr(cfg.world_model, key)
         if value < 0:
             raise ConfigError(f"config key 'world_model.{key}' must be >= 0, got {value}")

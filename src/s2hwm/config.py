@@ -131,6 +131,12 @@ class WorldModelConfig:
     # read from m only, so m must switch where the effect of the actions switches: at contact
     # events, also on a Markov observation (docs/design.md §2). 0: no effect head (THICK).
     coarse_effect: float = 0.0
+    # What trains the context cell and the coarse latent: "all" = every loss (THICK: the fine
+    # model's losses reach m through h, the priors, the posterior and the heads; the coarse
+    # posterior's losses reach the encoder) or "coarse" = the coarse path's losses and the
+    # sparsity penalty only: the fine model reads sg(m) and the coarse posterior sg(e), so the
+    # fine model learns as plain DreamerV3 with m as one more input (docs/design.md §2).
+    context_grad: str = "all"
     # Gradient of the gate rho = ReLU(tanh(pre)): "relu" (THICK/GateL0RD: none while closed) or
     # "through" (tanh's gradient also where closed; same forward values) or "through_candidate"
     # ("through", and the candidate m~ gets the gradient of an open gate, d m / d m~ = 1).
@@ -505,6 +511,7 @@ def _validate(cfg: Config) -> None:
         "world_model.coarse_input": (cfg.world_model.coarse_input, ("stoch", "embed")),
         "world_model.posterior_input": (cfg.world_model.posterior_input, ("full", "context")),
         "world_model.sparse_unit": (cfg.world_model.sparse_unit, ("gate", "step")),
+        "world_model.context_grad": (cfg.world_model.context_grad, ("all", "coarse")),
         "world_model.gate_grad": (
             cfg.world_model.gate_grad,
             ("relu", "through", "through_candidate"),

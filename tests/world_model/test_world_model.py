@@ -385,3 +385,36 @@ def test_coarse_effect_head_reads_only_the_context_and_the_previous_action():
         make("s2hwm_flat", IMG, coarse_effect=1.0)
     with pytest.raises(ConfigError, match="coarse_effect"):
         make_config("s2hwm", "debug", {"world_model": {"coarse_effect": -1.0}})
+
+
+def _grads(wm, b, names):
+    wm.zero_grad()
+    wm.loss(b)[3].backward()
+    params = dict(wm.named_parameters())
+    return [params[n].grad.abs().sum().item() if params[n].grad is not None else 0.0 for n in names]
+
+
+def test_context_grad_coarse_keeps_the_fine_losses_out_of_the_context():
+    """context_grad "coarse": the fine model's losses do not reach the context cell, and the
+    coarse path's losses do not reach the encoder; "all" (THICK): both do."""
+    b = batch(VEC, B=4, T=8)
+    fine_only = {"coarse_scale": 0.0, "lambda_sparse": 0.0}
+    coarse_only = {
+        "vector_scale": 0.0,
+        "reward_scale": 0.0,
+        "cont_scale": 0.0,
+        "dyn_scale": 0.0,
+        "rep_scale": 0.0,
+        "free_bits": 0.0,
+    }
+    cell = ["rssm.ctx.weight", "rssm.ctx_in.0.weight"]
+    encoder = [n for n, _ in make("s2hwm").named_parameters() if n.startswith("encoder.")]
+    for grad, expect in (("all", True), ("coarse", False)):
+        g_cell = _grads(make("s2hwm", context_grad=grad, **fine_only), b, cell)
+        g_enc = _grads(make("s2hwm", context_grad=grad, **coarse_only), b, encoder)
+        assert (min(g_cell) > 0) == expect, (grad, g_cell)
+        assert (max(g_enc) > 0) == expect, (grad, g_enc)
+    # the coarse losses still train the context cell under "coarse"
+    assert min(_grads(make("s2hwm", context_grad="coarse", **coarse_only), b, cell)) > 0
+    with pytest.raises(ConfigError, match="context_grad"):
+        make_config("s2hwm", "debug", {"world_model": {"context_grad": "fine"}})

@@ -76,6 +76,8 @@ class RSSM(nn.Module):
         self.unimix = cfg.unimix
         self.gate_noise = cfg.gate_noise
         self.gate_grad = cfg.gate_grad
+        # context_grad "coarse": the fine model reads sg(m) and the coarse posterior sg(e).
+        self.coarse_only = self.context and cfg.context_grad == "coarse"
         self.action_size = action_size
         Z, A, M, D, H = self.zsize, action_size, self.msize, cfg.deter, cfg.hidden
         self.img_in = nn.Sequential(
@@ -131,8 +133,12 @@ class RSSM(nn.Module):
         """f = [z, h, m] (paper Eq. context-augmented-feature). -> [..., Z + D + M]"""
         parts = [state["stoch"], state["deter"]]
         if self.context:
-            parts.append(state["context"])
+            parts.append(self._fine_m(state["context"]))
         return torch.cat(parts, -1)
+
+    def _fine_m(self, m: Tensor | None) -> Tensor | None:
+        """The context as the fine model reads it: m, or sg(m) with context_grad "coarse"."""
+        return m.detach() if self.coarse_only and m is not None else m
 
     def coarse_z(self, state: State) -> tuple[Tensor, Tensor]:
         """The latent the coarse path reads: (z^c, its log-probs) with `coarse_latent`, else the
@@ -162,7 +168,7 @@ class RSSM(nn.Module):
         pre = embed_proj
         if self.post_in is not None:
             h = state["deter"] if self.post_full else None
-            pre = pre + self.post_in(self._cat(h, state.get("context")))
+            pre = pre + self.post_in(self._cat(h, self._fine_m(state.get("context"))))
         state["stoch"], state["logits"] = self._dist(self.post_out(pre), sample)
         return state
 
@@ -179,7 +185,7 @@ class RSSM(nn.Module):
         out: State = {}
         m = None
         if self.context:
-            xc = x
+            xc = x.detach() if self.coarse_only else x
             if self.coarse_latent:
                 xc = self.ctx_in(torch.cat([prev["coarse_stoch"], action], -1))
             y = self.ctx(torch.cat([xc, prev["context"]], -1)).float()
@@ -190,7 +196,7 @@ class RSSM(nn.Module):
                 cand_pre, gate_pre, prev["context"], self.gate_grad
             )
             out.update(context=m, rho=rho, gate=gate)
-        out["deter"] = self.gru(self._cat(x, m), prev["deter"])
+        out["deter"] = self.gru(self._cat(x, self._fine_m(m)), prev["deter"])
         return out
 
     # ------------------------------------------------------------ steps
@@ -198,7 +204,7 @@ class RSSM(nn.Module):
     def img_step(self, prev: State, prev_action: Tensor, sample: bool = True) -> State:
         """Prior step p(z_t | h_t, m_t), with the context update. state [N], [N, A] -> state [N]"""
         state = self._core(prev, prev_action)
-        raw = self.prior(self._cat(state["deter"], state.get("context")))
+        raw = self.prior(self._cat(state["deter"], self._fine_m(state.get("context"))))
         state["stoch"], state["logits"] = self._dist(raw, sample)
         if self.coarse_latent:
             craw = self._coarse_prior(state["context"], prev["coarse_stoch"], prev_action)
@@ -222,7 +228,8 @@ class RSSM(nn.Module):
     def _project(self, embed: Tensor) -> Tensor:
         """Embedding projections of the posterior(s): [..., E] -> [..., H] (or [..., 2H])."""
         if self.coarse_latent:
-            return torch.cat([self.post_embed(embed), self.cpost_embed(embed)], -1)
+            coarse = self.cpost_embed(embed.detach() if self.coarse_only else embed)
+            return torch.cat([self.post_embed(embed), coarse], -1)
         return self.post_embed(embed)
 
     def _obs_step(self, prev, prev_action, embed_proj, is_first, sample) -> State:
@@ -266,7 +273,8 @@ class RSSM(nn.Module):
         post = {k: torch.stack([s[k] for s in steps]) for k in steps[0]}
         # The prior is not needed to advance the posterior: one batched pass after the loop.
         m = post.get("context")
-        prior = {"logits": self._dist(self.prior(self._cat(post["deter"], m)), False)[1]}
+        fine = self.prior(self._cat(post["deter"], self._fine_m(m)))
+        prior = {"logits": self._dist(fine, False)[1]}
         if self.context:
             keep = (~is_first.bool()).float().unsqueeze(-1)
             z = self.coarse_z(post)[0]

@@ -367,14 +367,16 @@ PRESETS: dict[str, dict[str, Any]] = {
 
 # The sparse-context world model of every S²-HWM method (docs/design.md §2; evidence:
 # docs/results/events/README.md): the coarse path has its own h-free latent, the coarse reward
-# head predicts the discounted return, a closed gate passes tanh's gradient, and the sparsity
-# weight ramps in over the first 1000 world-model updates.
+# head predicts the discounted return, a closed gate passes tanh's gradient, the sparsity
+# weight ramps in over the first 1000 world-model updates, and only the coarse path's losses
+# train the context (the fine model reads sg(m)).
 CONTEXT_MODEL: dict[str, Any] = {
     "context": True,
     "coarse_latent": True,
     "coarse_return": 0.8,
     "gate_grad": "through",
     "sparse_warmup": 1000,
+    "context_grad": "coarse",
 }
 
 METHODS: dict[str, dict[str, Any]] = {

@@ -7,12 +7,12 @@ KeyDoor (default layouts), mean return / 500 on CartPole-v1. Claim: >= 0.9 for `
 and for `s2hwm`, on each of 3 seeds, each run <= 10 CPU minutes. The Corridor and KeyDoor
 budgets are the ones at which `gas_dreamerv3` reached 0.9 on every seed. Measured (AMD EPYC,
 one thread; docs/results/learning/toy.md, "The slow tests with the posterior sampled" and
-"Both entropy targets at the goal weight 0.1"), seeds 0, 1, 2: `gas_dreamerv3` Corridor 1.0,
+"The context trained by the coarse path only"), seeds 0, 1, 2: `gas_dreamerv3` Corridor 1.0,
 1.0, 1.0, KeyDoor 1.0, 1.0, 1.0, CartPole 0.31, 1.00, 0.65; `s2hwm` at its defaults Corridor
-1.0, 1.0, 1.0, KeyDoor 1.0, 1.0, 1.0, CartPole 0.13, 0.12, 0.22. So the CartPole case fails
+1.0, 1.0, 1.0, KeyDoor 1.0, 1.0, 1.0, CartPole 0.37, 0.43, 0.22. So the CartPole case fails
 on both methods: at 4000 steps the flat agent itself reaches 0.9 on 1 seed of 3 on this
-machine, at 10,000 on 2 of 3 (1.00, 1.00, 0.37; `s2hwm` 0.25, 0.34, 0.25; toy.md, "CartPole at
-10,000 env steps"), so no CartPole budget is known at which the claim's premise holds.
+machine, at 10,000 on 2 of 3 (1.00, 1.00, 0.37; toy.md, "CartPole at 10,000 env steps"), so
+no CartPole budget is known at which the claim's premise holds.
 
 `-m slow` only: 18 runs of 2-10 minutes each. Run one case with e.g.
 `python -m pytest -m slow tests/learning/test_defaults.py -k "s2hwm and corridor and 0" -s`.

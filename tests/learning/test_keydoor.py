@@ -10,13 +10,15 @@ Task: KeyDoor with the key beyond the door (length 6, start 0, door 1, key 5) an
 hidden, so the way to the key passes the door without it and the stage is held only in memory.
 Settings beyond the debug preset are in OVERRIDES, each with its reason; the context model is
 the method's default (config.CONTEXT_MODEL: the coarse path's own h-free latent, the coarse
-return target, the `through` gate gradient, the sparsity warmup; docs/design.md §2), and so
-are the hierarchy's (worker goal weight 0.1, both entropy targets 0.5; §5). Measured on this
-test's settings at the defaults (the posterior sampled in evaluation), one run per seed, 2000
-env steps, AMD EPYC, one thread (docs/results/learning/toy.md, "Both entropy targets at the
-goal weight 0.1"): both claims on seeds 0-7, success 1.00 on each; manager boundaries at the
-pickup 1.00, 1.00, 1.00, 1.00, 0.94, 1.00, 1.00, 0.98 against chance 0.62, 0.54, 0.54, 0.58,
-0.58, 0.60, 0.55, 0.65 over 48 episodes. With the goal weight 1 and fixed entropy scales
+return target, the `through` gate gradient, the sparsity warmup, the context trained by the
+coarse path only; docs/design.md §2), and so are the hierarchy's (worker goal weight 0.1, both
+entropy targets 0.5; §5). Measured on this test's settings at the defaults (the posterior
+sampled in evaluation), one run per seed, 2000 env steps, AMD EPYC, one thread
+(docs/results/learning/toy.md, "The context trained by the coarse path only"): success 1.00
+on seeds 0-7; manager boundaries at the pickup 0.98, 0.96, 1.00, 1.00, 0.81, 1.00, 1.00, 1.00
+against chance 0.58, 0.56, 0.57, 0.55, 0.58, 0.55, 0.54, 0.55 over 48 episodes, so claim 2
+fails on seed 4 (it held on all 8 with `world_model.context_grad=all`, 0.94 vs 0.58 there).
+With the goal weight 1 and fixed entropy scales
 both claims held on seeds 0, 1 and 7 only (the worker's goal advantage held it from the
 task); with the goal weight 0.1 alone on 5 of 8 (seed 0's manager collapsed onto one code).
 A result that holds for some seeds only is a finding (docs/paper_to_code.md).

@@ -129,9 +129,12 @@ def effect_loss(pred: Tensor, change: Tensor, rms: Tensor, valid: Tensor) -> Ten
     return 0.5 * err * valid.float()
 
 
-def update_rms(mean_sq: Tensor, change: Tensor, valid: Tensor, decay: float) -> Tensor:
-    """EMA of the mean squared change per dim over the valid steps. [n], [T, B, n], [T, B] -> [n]"""
-    if not bool(valid.any()):
-        return mean_sq
-    batch = change[valid].square().mean(0)
-    return decay * mean_sq + (1.0 - decay) * batch
+def update_rms(mean_sq: Tensor, change: Tensor, valid: Tensor, decay: float | Tensor) -> Tensor:
+    """EMA of the mean squared change per dim over the valid steps; unchanged without any.
+
+    mean_sq [n], change [T, B, n], valid [T, B], decay [] -> [n] (no host synchronisation).
+    """
+    w = valid.float().unsqueeze(-1)
+    count = w.sum((0, 1))
+    batch = (change.square() * w).sum((0, 1)) / count.clamp(min=1.0)
+    return torch.where(count > 0, decay * mean_sq + (1.0 - decay) * batch, mean_sq)

@@ -185,9 +185,10 @@ class RSSM(nn.Module):
         out: State = {}
         m = None
         if self.context:
-            xc = x.detach() if self.coarse_only else x
             if self.coarse_latent:
                 xc = self.ctx_in(torch.cat([prev["coarse_stoch"], action], -1))
+            else:
+                xc = x.detach() if self.coarse_only else x
             y = self.ctx(torch.cat([xc, prev["context"]], -1)).float()
             cand_pre, gate_pre = y.chunk(2, -1)
             if self.training and self.gate_noise > 0:

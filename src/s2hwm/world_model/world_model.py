@@ -288,11 +288,10 @@ class WorldModel(nn.Module):
         change, valid = observation_change(obs, is_first)
         if self.training:
             with torch.no_grad():
-                fresh = not bool(self.effect_sq.any())
-                decay = 0.0 if fresh else EFFECT_DECAY
+                decay = torch.where(self.effect_sq.any(), EFFECT_DECAY, 0.0)  # 0: first batch
                 self.effect_sq.copy_(update_rms(self.effect_sq, change, valid, decay))
         rms = self.effect_sq.sqrt()
-        rms = rms.clamp(min=float(EFFECT_FLOOR * rms.max()) + 1e-8)
+        rms = rms.clamp(min=EFFECT_FLOOR * rms.max() + 1e-8)
         pred = self.heads["coarse_effect"](context, prev_action)
         return effect_loss(pred, change, rms, valid)
 

@@ -1,8 +1,9 @@
 """How much of PegTransfer's per-step change of the state vector a mode-only model explains.
 
-`world_model.coarse_effect` asks the context m to explain (x_t - x_{t-1}) / sigma from m and
-a_{t-1} alone. This script measures, without any learning, how much of that target is a
-function of the action and a few discrete modes: it collects eps-random oracle episodes
+A coarse effect head (predicting (x_t - x_{t-1}) / sigma from the context m and a_{t-1}
+alone; tried and removed, docs/results/events/README.md) would ask m to switch where the
+actions' effect switches. This script measures, without any learning, how much of that target
+is a function of the action and a few discrete modes: it collects eps-random oracle episodes
 (as `s2hwm events` does), divides each dim's change by its RMS over all steps and prints,
 per dim, the variance left after subtracting the mean change per action, per (action, held)
 and per (action, held, jaw open). A dim whose variance stays near 1 is not explained by any

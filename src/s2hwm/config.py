@@ -124,13 +124,6 @@ class WorldModelConfig:
     # model needs the stage on every step between an event and the reward it leads to, not only
     # at the reward (docs/design.md §2).
     coarse_return: float = 0.0
-    # > 0: weight of the coarse effect head (vector observations only), which predicts the
-    # change of the observation from the context and the previous action alone,
-    # (x_t - x_{t-1}) / sigma ~ W(m_t) a_{t-1}, sigma the running RMS of each dim's change. What
-    # an action does to the world (the tool moves alone, or the block moves with it) is then
-    # read from m only, so m must switch where the effect of the actions switches: at contact
-    # events, also on a Markov observation (docs/design.md §2). 0: no effect head (THICK).
-    coarse_effect: float = 0.0
     # What trains the context cell and the coarse latent: "all" = every loss (THICK: the fine
     # model's losses reach m through h, the priors, the posterior and the heads; the coarse
     # posterior's losses reach the encoder) or "coarse" = the coarse path's losses and the
@@ -562,7 +555,6 @@ def _validate(cfg: Config) -> None:
         "sparse_free",
         "gate_grad_after",
         "sparse_dual_lr",
-        "coarse_effect",
     ):
         value = getattr(cfg.world_model, key)
         if value < 0:

@@ -4,12 +4,9 @@ import pytest
 import torch
 
 from s2hwm.world_model.losses import (
-    effect_loss,
     kl_balanced,
     kl_dyn_rep,
-    observation_change,
     sparsity_loss,
-    update_rms,
 )
 
 P = [0.5, 0.5]
@@ -122,35 +119,3 @@ def test_discounted_returns_stop_at_terminals_new_episodes_and_the_sequence_end(
     assert g[2].item() == 1.0 and g[0].item() == pytest.approx(0.25)
     # discount 0 is the reward itself
     assert torch.equal(discounted_returns(reward, cont, first, 0.0), reward)
-
-
-def test_observation_change_is_undefined_at_sequence_and_episode_starts():
-    obs = torch.tensor([[0.0], [1.0], [3.0], [10.0], [11.0]]).view(5, 1, 1)  # [T, B, n]
-    is_first = torch.tensor([True, False, False, True, False]).view(5, 1)
-    change, valid = observation_change(obs, is_first)
-    assert valid.view(-1).tolist() == [False, True, True, False, True]
-    assert change.view(-1).tolist() == [0.0, 1.0, 2.0, 0.0, 1.0]
-    obs2 = obs.clone()
-    obs2[0] = 5.0  # the sequence's first row has no predecessor in the batch
-    change2, valid2 = observation_change(obs2, torch.zeros(5, 1, dtype=torch.bool))
-    assert not valid2[0].any() and change2[1].item() == pytest.approx(-4.0)
-
-
-def test_effect_loss_standardises_per_dim_and_masks():
-    pred = torch.tensor([[[1.0, 0.0]], [[0.0, 0.0]]])  # [T=2, B=1, n=2]
-    change = torch.tensor([[[2.0, 0.3]], [[5.0, 5.0]]])
-    rms = torch.tensor([2.0, 0.1])
-    valid = torch.tensor([[True], [False]])
-    loss = effect_loss(pred, change, rms, valid)
-    assert loss.shape == (2, 1)
-    assert loss[0, 0].item() == pytest.approx(0.5 * (0.0 + 3.0**2))
-    assert loss[1, 0].item() == 0.0
-
-
-def test_update_rms_is_an_ema_over_valid_steps():
-    change = torch.tensor([[[2.0]], [[100.0]]])
-    valid = torch.tensor([[True], [False]])
-    out = update_rms(torch.tensor([1.0]), change, valid, 0.9)
-    assert out.item() == pytest.approx(0.9 * 1.0 + 0.1 * 4.0)
-    none = torch.zeros(2, 1, dtype=torch.bool)
-    assert update_rms(torch.tensor([1.0]), change, none, 0.9).item() == 1.0

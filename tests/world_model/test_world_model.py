@@ -346,47 +346,6 @@ def test_world_model_dual_ascent_moves_lambda_towards_the_target():
         make_config("s2hwm", "debug", {"world_model": {"target_change_rate": 1.5}})
 
 
-def test_coarse_effect_head_reads_only_the_context_and_the_previous_action():
-    """coarse_effect > 0: a head predicts x_t - x_{t-1} from (m_t, a_{t-1}); its loss is a
-    term, its gradient reaches the context cell, it learns a context-free effect, and it
-    refuses image observations with a message naming the key."""
-    b = batch(VEC, B=4, T=8)
-    wm = make("s2hwm_flat", VEC, coarse_effect=1.0)
-    assert "coarse_effect" in wm.heads and "coarse_effect" not in make("s2hwm_flat").heads
-    _, _, metrics, loss = wm.loss(b)
-    assert "wm/coarse_effect_loss" in metrics and wm.effect_sq.gt(0).all()
-    loss.backward()
-    cell = [p for n, p in wm.rssm.named_parameters() if "ctx" in n or "context" in n]
-    assert cell and any(p.grad is not None and p.grad.abs().sum() > 0 for p in cell)
-    head = wm.heads["coarse_effect"]
-    m = torch.zeros(2, wm.rssm.msize)
-    a = torch.nn.functional.one_hot(torch.tensor([0, 3]), 4).float()
-    assert head(m, a).shape == (2, 5)
-    # the effect of action a on the observation: +1 on dim a (a < 4 < n), nothing else
-    obs = torch.zeros(4, 40, 5)
-    act = torch.randint(0, 4, (4, 40), generator=torch.Generator().manual_seed(1))
-    for t in range(1, 40):
-        obs[:, t] = obs[:, t - 1]
-        obs[torch.arange(4), t, act[:, t - 1]] += 1.0
-    b = {**b, "obs": obs, "action": act, "is_first": torch.zeros(4, 40, dtype=torch.bool)}
-    b["reward"], b["is_terminal"] = torch.zeros(4, 40), torch.zeros(4, 40, dtype=torch.bool)
-    wm = make("s2hwm_flat", VEC, coarse_effect=1.0)
-    opt = torch.optim.Adam(wm.heads["coarse_effect"].parameters(), 1e-2)
-    first = None
-    for _ in range(150):
-        _, _, metrics, _ = wm.loss(b)
-        term = metrics["wm/coarse_effect_loss"]
-        first = term.item() if first is None else first
-        opt.zero_grad()
-        wm.loss(b)[3].backward()
-        opt.step()
-    assert term.item() < 0.05 * first
-    with pytest.raises(ValueError, match="coarse_effect"):
-        make("s2hwm_flat", IMG, coarse_effect=1.0)
-    with pytest.raises(ConfigError, match="coarse_effect"):
-        make_config("s2hwm", "debug", {"world_model": {"coarse_effect": -1.0}})
-
-
 def _grads(wm, b, names):
     wm.zero_grad()
     wm.loss(b)[3].backward()

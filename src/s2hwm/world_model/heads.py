@@ -5,7 +5,6 @@ Heads map features [..., F] to distributions with `.mean`, `.mode` and `.log_pro
 
 from __future__ import annotations
 
-import torch
 from torch import Tensor, nn
 
 from s2hwm.config import WorldModelConfig
@@ -103,25 +102,3 @@ class ContHead(nn.Module):
 
     def forward(self, feat: Tensor) -> Bernoulli:
         return Bernoulli(self.net(feat).squeeze(-1))
-
-
-class EffectHead(nn.Module):
-    """Coarse effect head: what the previous action does to the observation, read from the
-    context alone. m [..., M], a [..., A] -> predicted standardised change [..., n] = W(m) a,
-    W(m) = MLP(m) reshaped to [n, A] (one column per discrete action)."""
-
-    def __init__(self, context_size: int, size: int, action_size: int, cfg: WorldModelConfig):
-        super().__init__()
-        self.size, self.action_size = size, action_size
-        self.net = MLP(
-            context_size,
-            cfg.units,
-            cfg.mlp_layers,
-            out=size * action_size,
-            act=cfg.act,
-            norm_kind=cfg.norm,
-        )
-
-    def forward(self, context: Tensor, action: Tensor) -> Tensor:
-        w = self.net(context).unflatten(-1, (self.size, self.action_size))  # [..., n, A]
-        return torch.einsum("...na,...a->...n", w, action.to(w.dtype))

@@ -105,36 +105,3 @@ def dual_ascent_log_weight(log_weight: Tensor, rate: Tensor, target: float, lr: 
     """
     error = ((rate - target) / target).clamp(-1.0, 1.0)
     return log_weight + lr * error
-
-
-def observation_change(obs: Tensor, is_first: Tensor) -> tuple[Tensor, Tensor]:
-    """x_t - x_{t-1} and where it is defined (t >= 1 of the sequence, not an episode start).
-
-    obs [T, B, n], is_first [T, B] -> change [T, B, n] (0 where undefined), valid [T, B] bool.
-    """
-    x = obs.float()
-    change = torch.cat([torch.zeros_like(x[:1]), x[1:] - x[:-1]], 0)
-    valid = ~is_first.bool()
-    valid[0] = False
-    return change * valid.unsqueeze(-1).float(), valid
-
-
-def effect_loss(pred: Tensor, change: Tensor, rms: Tensor, valid: Tensor) -> Tensor:
-    """Squared error of the coarse effect head, summed over dims, per step.
-
-    pred [T, B, n] (standardised), change [T, B, n] (raw), rms [n] (> 0), valid [T, B]
-    -> [T, B]: 0.5 * sum_n (pred - change / rms)^2 where valid, 0 elsewhere.
-    """
-    err = (pred.float() - change / rms).square().sum(-1)
-    return 0.5 * err * valid.float()
-
-
-def update_rms(mean_sq: Tensor, change: Tensor, valid: Tensor, decay: float | Tensor) -> Tensor:
-    """EMA of the mean squared change per dim over the valid steps; unchanged without any.
-
-    mean_sq [n], change [T, B, n], valid [T, B], decay [] -> [n] (no host synchronisation).
-    """
-    w = valid.float().unsqueeze(-1)
-    count = w.sum((0, 1))
-    batch = (change.square() * w).sum((0, 1)) / count.clamp(min=1.0)
-    return torch.where(count > 0, decay * mean_sq + (1.0 - decay) * batch, mean_sq)

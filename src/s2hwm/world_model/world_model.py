@@ -24,7 +24,6 @@ from s2hwm.config import WorldModelConfig
 from s2hwm.nets.layers import pixels
 from s2hwm.world_model.heads import (
     ContHead,
-    EffectHead,
     ImageHead,
     ScalarHead,
     VectorHead,
@@ -33,16 +32,10 @@ from s2hwm.world_model.heads import (
 from s2hwm.world_model.losses import (
     discounted_returns,
     dual_ascent_log_weight,
-    effect_loss,
     kl_loss,
-    observation_change,
     sparsity_loss,
-    update_rms,
 )
 from s2hwm.world_model.rssm import RSSM, Policy, State
-
-EFFECT_DECAY = 0.99  # EMA decay of the effect head's per-dim mean squared change
-EFFECT_FLOOR = 1e-3  # smallest per-dim RMS, relative to the largest (dims that never change)
 
 
 def is_image_space(space: gym.Space) -> bool:
@@ -89,16 +82,6 @@ class WorldModel(nn.Module):
             heads.update(coarse_reward=ScalarHead(cs, cfg), coarse_cont=ContHead(cs, cfg))
             if not self.image or cfg.coarse_image:
                 heads["coarse_decoder"] = self._decoder(cs)
-            if cfg.coarse_effect > 0:
-                if self.image:
-                    raise ValueError(
-                        f"world_model.coarse_effect = {cfg.coarse_effect} needs vector "
-                        f"observations, got {obs_space}; allowed with images: 0"
-                    )
-                n = self.obs_shape[0]
-                heads["coarse_effect"] = EffectHead(self.rssm.msize, n, self.action_size, cfg)
-                # Running mean squared change per dim, 0 until the first training batch.
-                self.register_buffer("effect_sq", torch.zeros(n))
         self.heads = nn.ModuleDict(heads)
         if cfg.context and cfg.target_change_rate > 0:
             # log(lambda_sparse) under dual ascent; a buffer: checkpointed, so resume is exact.
@@ -243,11 +226,6 @@ class WorldModel(nn.Module):
                 cflat = coarse_feat.reshape(T * B, -1)
                 nll = self.heads["coarse_decoder"].nll(cflat, target).view(T, B)
                 terms[f"coarse_{recon}"] = (nll, c)
-            if "coarse_effect" in self.heads:
-                terms["coarse_effect"] = (
-                    self._effect_loss(obs, prev_action, post["context"], is_first),
-                    cfg.coarse_effect,
-                )
             gate = post["gate"]
             metrics["wm/sparsity_loss"] = sparsity_loss(gate, cfg.sparse_free, cfg.sparse_unit)
             metrics["wm/gate_open"] = (gate > 0).float().mean()
@@ -281,19 +259,6 @@ class WorldModel(nn.Module):
         metrics["wm/loss"] = total
         metrics = {k: v.detach() for k, v in metrics.items()}
         return swap(post), swap(prior), metrics, total
-
-    def _effect_loss(self, obs, prev_action, context, is_first) -> Tensor:
-        """The coarse effect head's loss: (x_t - x_{t-1}) / rms ~ W(m_t) a_{t-1}.
-        obs [T, B, n], prev_action [T, B, A], context [T, B, M], is_first [T, B] -> [T, B]"""
-        change, valid = observation_change(obs, is_first)
-        if self.training:
-            with torch.no_grad():
-                decay = torch.where(self.effect_sq.any(), EFFECT_DECAY, 0.0)  # 0: first batch
-                self.effect_sq.copy_(update_rms(self.effect_sq, change, valid, decay))
-        rms = self.effect_sq.sqrt()
-        rms = rms.clamp(min=EFFECT_FLOOR * rms.max() + 1e-8)
-        pred = self.heads["coarse_effect"](context, prev_action)
-        return effect_loss(pred, change, rms, valid)
 
 
 def _entropy(logp: Tensor) -> Tensor:

@@ -155,3 +155,12 @@ def test_merge_overrides_is_nested_and_does_not_modify_inputs():
     merged = merge_overrides(base, extra)
     assert merged == {"env": {"obs": "state", "setting": "single"}, "seed": 2}
     assert base == {"env": {"obs": "dsa4", "setting": "single"}, "seed": 0}
+
+
+def test_saved_configs_with_a_removed_key_load_at_its_no_op_value_only():
+    saved = to_dict(make_config("s2hwm", "debug"))
+    saved["world_model"]["coarse_effect"] = 0.0  # a run directory written before the removal
+    assert from_dict(saved) == make_config("s2hwm", "debug")
+    saved["world_model"]["coarse_effect"] = 1.0
+    with pytest.raises(ConfigError, match="coarse_effect.*removed after commit adbc8fd"):
+        from_dict(saved)

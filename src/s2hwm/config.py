@@ -610,9 +610,35 @@ def to_dict(cfg: Config) -> dict[str, Any]:
     return dataclasses.asdict(cfg)
 
 
+# Fields that saved configs (run directories, checkpoints) may still hold: (the value at which
+# the field did nothing, the last commit that had it). Such a config loads with the field
+# dropped; with any other value it needs that commit.
+REMOVED_KEYS: dict[str, tuple[Any, str]] = {
+    "world_model.coarse_effect": (0.0, "adbc8fd"),
+}
+
+
+def drop_removed_keys(data: dict[str, Any]) -> dict[str, Any]:
+    """A saved config without the fields of REMOVED_KEYS that it held at their no-op value."""
+    out = dict(data)
+    for key, (noop, commit) in REMOVED_KEYS.items():
+        section, name = key.split(".")
+        node = out.get(section)
+        if not isinstance(node, dict) or name not in node:
+            continue
+        if node[name] != noop:
+            raise ConfigError(
+                f"config key '{key}' = {node[name]!r} was removed after commit {commit}; "
+                f"a run that used it loads with that commit (allowed here: absent or {noop!r})"
+            )
+        out[section] = {k: v for k, v in node.items() if k != name}
+    return out
+
+
 def from_dict(data: dict[str, Any]) -> Config:
     """Rebuild a config from `to_dict` output (e.g. a run directory's config.yaml)."""
     cfg = Config()
+    data = drop_removed_keys(data)
     apply_overrides(cfg, data)
     if "runner" not in data.get("train", {}):  # configs written before the field existed
         cfg.train.runner = METHODS.get(cfg.method, {}).get("train", {}).get("runner", "dreamer")

@@ -11,8 +11,9 @@ one thread; docs/results/learning/toy.md, "The slow tests with the posterior sam
 1.0, 1.0, KeyDoor 1.0, 1.0, 1.0, CartPole 0.31, 1.00, 0.65; `s2hwm` at its defaults Corridor
 1.0, 1.0, 1.0, KeyDoor 1.0, 1.0, 1.0, CartPole 0.37, 0.43, 0.22. So the CartPole case fails
 on both methods: at 4000 steps the flat agent itself reaches 0.9 on 1 seed of 3 on this
-machine, at 10,000 on 2 of 3 (1.00, 1.00, 0.37; toy.md, "CartPole at 10,000 env steps"), so
-no CartPole budget is known at which the claim's premise holds.
+machine, at 10,000 on 2 of 3 (1.00, 1.00, 0.37; toy.md, "CartPole at 10,000 env steps"), and
+up to 40,000 not on seed 2, whose cart drifts off the track with the pole up (toy.md, "CartPole
+to 16,000 and 40,000 env steps"): no CartPole budget is known at which the claim's premise holds.
 
 `-m slow` only: 18 runs of 2-10 minutes each. Run one case with e.g.
 `python -m pytest -m slow tests/learning/test_defaults.py -k "s2hwm and corridor and 0" -s`.
